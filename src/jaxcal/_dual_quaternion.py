@@ -1,0 +1,55 @@
+"""Unit dual quaternions ``q = r + eps d`` for rigid transforms, scalar-first parts.
+
+For ``T = [[R, t], [0, 1]]``: ``r`` is the unit quaternion of ``R`` and ``d = (1/2) (0, t) r``.
+Then ``T_1 T_2`` corresponds to the product ``q_1 q_2`` with ``r = r_1 r_2`` and
+``d = r_1 d_2 + d_1 r_2``. A dual quaternion is stored as an 8-vector ``(r, d)``.
+Unit constraints: ``|r| = 1`` and ``r . d = 0``. ``q`` and ``-q`` are the same transform.
+"""
+
+import jax.numpy as jnp
+from jaxtyping import Array, Float
+
+from ._quaternion import (
+    quaternion_conjugate,
+    quaternion_from_matrix,
+    quaternion_multiply,
+    quaternion_to_matrix,
+)
+from ._se3 import make_pose
+
+
+def _pure(v):
+    return jnp.concatenate([jnp.zeros_like(v[..., :1]), v], axis=-1)
+
+
+def dual_quaternion_from_se3(T: Float[Array, "*batch 4 4"]) -> Float[Array, "*batch 8"]:
+    """``(r, d)`` with ``d = (1/2) (0, t) r``; ``r`` has ``w >= 0``."""
+    r = quaternion_from_matrix(T[..., :3, :3])
+    d = 0.5 * quaternion_multiply(_pure(T[..., :3, 3]), r)
+    return jnp.concatenate([r, d], axis=-1)
+
+
+def dual_quaternion_to_se3(q: Float[Array, "*batch 8"]) -> Float[Array, "*batch 4 4"]:
+    """Rigid transform of ``(r, d)``; ``r`` need not be unit: ``t = 2 vec(d r*) / |r|^2``.
+
+    The scalar part of ``d r*`` (``r . d``, zero for a unit dual quaternion) is discarded.
+    """
+    r, d = q[..., :4], q[..., 4:]
+    n2 = jnp.sum(r * r, axis=-1)
+    n2 = jnp.where(n2 > 0, n2, 1.0)
+    t = 2.0 * quaternion_multiply(d, quaternion_conjugate(r))[..., 1:] / n2[..., None]
+    return make_pose(quaternion_to_matrix(r), t)
+
+
+def dual_quaternion_multiply(
+    p: Float[Array, "*batch 8"], q: Float[Array, "*batch 8"]
+) -> Float[Array, "*batch 8"]:
+    """``p q = p_r q_r + eps (p_r q_d + p_d q_r)``."""
+    pr, pd, qr, qd = p[..., :4], p[..., 4:], q[..., :4], q[..., 4:]
+    return jnp.concatenate(
+        [
+            quaternion_multiply(pr, qr),
+            quaternion_multiply(pr, qd) + quaternion_multiply(pd, qr),
+        ],
+        axis=-1,
+    )

@@ -1,0 +1,102 @@
+"""Li, Wang & Wu (2010), dual-quaternion method: an 8n x 16 homogeneous system."""
+
+import jax.numpy as jnp
+from jaxtyping import Array, Float
+
+from ._dual_quaternion import dual_quaternion_from_se3, dual_quaternion_to_se3
+from ._eigh import eigh_extreme
+from ._quaternion import quaternion_left_matrix, quaternion_right_matrix
+from ._signs import consistent_signs
+from ._solution import LinearSolution, solve_batched, translation_scale
+
+
+def _positive_sqrt(x):
+    ok = x > 0
+    return jnp.where(ok, jnp.sqrt(jnp.where(ok, x, 1.0)), 0.0)
+
+
+def dual_quaternion_system(A: Float[Array, "n 4 4"], B: Float[Array, "n 4 4"]):
+    """Per-pose 8 x 16 blocks ``T_i`` of ``T_i (r_X, d_X, r_Z, d_Z) = 0``.
+
+    ``q_A q_X = q_Z q_B`` in dual quaternions, real and dual parts:
+    ``L(r_A) r_X - R(r_B) r_Z = 0`` and
+    ``L(d_A) r_X + L(r_A) d_X - R(d_B) r_Z - R(r_B) d_Z = 0``,
+    with ``L``/``R`` the left/right quaternion multiplication matrices and each ``q_B_i``
+    sign-aligned to its ``q_A_i`` (:mod:`jaxcal._signs`).
+    """
+    _, _, s = consistent_signs(A, B)
+    qA = dual_quaternion_from_se3(A)
+    qB = dual_quaternion_from_se3(B) * s[:, None]
+    LrA, LdA = quaternion_left_matrix(qA[:, :4]), quaternion_left_matrix(qA[:, 4:])
+    RrB, RdB = quaternion_right_matrix(qB[:, :4]), quaternion_right_matrix(qB[:, 4:])
+    zero = jnp.zeros_like(LrA)
+    real = jnp.concatenate([LrA, zero, -RrB, zero], axis=-1)
+    dual = jnp.concatenate([LdA, LrA, -RdB, -RrB], axis=-1)
+    return jnp.concatenate([real, dual], axis=-2)
+
+
+def unit_dual_quaternion_in_span(V: Float[Array, "16 2"]) -> Float[Array, " 16"]:
+    """The ``v = V g`` whose ``X`` and ``Z`` parts are unit dual quaternions (least squares).
+
+    With ``v = (r_X, d_X, r_Z, d_Z)`` the unit conditions are ``|r| = 1`` and ``r . d = 0``
+    for each of X and Z. Summing the two transforms' conditions gives two quadratic forms
+    in ``g``: ``g^T P g = 0`` (``P = sym(a^T b + c^T e)``) and ``g^T N g = 2``
+    (``N = a^T a + c^T c``), where ``a, b, c, e`` are the ``r_X, d_X, r_Z, d_Z`` rows of
+    ``V``. On exact data ``P`` is indefinite with null directions ``sqrt(-beta) e_alpha +-
+    sqrt(alpha) e_beta`` (its eigenpairs ``alpha >= 0 >= beta``); one is the solution, the
+    other the pure-dual direction ``(0, r_X, 0, r_Z)``, which has ``g^T N g = 0``: the one with
+    the larger ``g^T N g`` is taken and scaled to ``g^T N g = 2``. (The paper states the
+    constraints for X only and its printed quadratic has a misprinted cross term; using both
+    transforms is symmetric in X and Z and identical on exact data.)
+    """
+    a, b, c, e = V[0:4], V[4:8], V[8:12], V[12:16]
+    P = a.T @ b + c.T @ e
+    P = 0.5 * (P + P.T)
+    N = a.T @ a + c.T @ c
+    p, q, r = P[0, 0], P[0, 1], P[1, 1]
+    mean = 0.5 * (p + r)
+    half_gap = _positive_sqrt((0.5 * (p - r)) ** 2 + q * q)
+    alpha, beta = mean + half_gap, mean - half_gap
+    # Eigenvector of alpha: the better conditioned of (q, alpha - p) and (alpha - r, q).
+    v1 = jnp.stack([q, alpha - p])
+    v2 = jnp.stack([alpha - r, q])
+    n1, n2 = jnp.sum(v1 * v1), jnp.sum(v2 * v2)
+    ea = jnp.where(n1 >= n2, v1, v2)
+    ea_n2 = jnp.maximum(n1, n2)
+    ea = jnp.where(ea_n2 > 0, ea / jnp.sqrt(jnp.where(ea_n2 > 0, ea_n2, 1.0)), jnp.asarray([1.0, 0.0], V.dtype))
+    eb = jnp.stack([-ea[1], ea[0]])
+    u, w = _positive_sqrt(-beta), _positive_sqrt(alpha)
+    g_plus, g_minus = u * ea + w * eb, u * ea - w * eb
+    n_plus, n_minus = g_plus @ N @ g_plus, g_minus @ N @ g_minus
+    g = jnp.where(n_plus >= n_minus, g_plus, g_minus)
+    ng = jnp.maximum(n_plus, n_minus)
+    g = g * jnp.sqrt(2.0 / jnp.where(ng > 0, ng, 1.0))
+    return V @ g
+
+
+def _dual_quaternion_single(A, B):
+    s = translation_scale(A, B)
+    An = A.at[:, :3, 3].divide(s)
+    Bn = B.at[:, :3, 3].divide(s)
+    T = dual_quaternion_system(An, Bn)
+    G = jnp.einsum("nij,nik->jk", T, T)
+    _, V = eigh_extreme(G, 2, False)
+    v = unit_dual_quaternion_in_span(V)
+    X = dual_quaternion_to_se3(v[:8])
+    Z = dual_quaternion_to_se3(v[8:])
+    return X.at[:3, 3].multiply(s), Z.at[:3, 3].multiply(s)
+
+
+def dual_quaternion(
+    A: Float[Array, "*batch n 4 4"], B: Float[Array, "*batch n 4 4"], *, check: bool = True
+) -> LinearSolution:
+    """Li et al.'s dual-quaternion solution of ``A_i X = Z B_i``.
+
+    Stacks the 8n x 16 homogeneous system ``q_A_i q_X - q_Z q_B_i = 0``
+    (:func:`dual_quaternion_system`), takes its 2-D null space (the two smallest eigenvectors
+    of the 16 x 16 Gram matrix, i.e. the last right singular vectors), and fixes the two
+    coefficients by the unit-dual-quaternion constraints
+    (:func:`unit_dual_quaternion_in_span`). Translations are normalised by their RMS length
+    first, so the result is unit-equivariant. Same call conventions as :func:`kronecker`.
+    """
+    return solve_batched(_dual_quaternion_single, A, B, check)

@@ -1,0 +1,123 @@
+"""Unit quaternions, scalar first: ``q = (w, x, y, z)``.
+
+This is the one quaternion order used everywhere in jaxcal. Use
+:func:`wxyz_to_xyzw` / :func:`xyzw_to_wxyz` to talk to scalar-last code (ROS, SciPy, evo).
+A rotation matrix ``R`` and a quaternion ``q`` are related by ``R v = q (0, v) q*``.
+``q`` and ``-q`` are the same rotation; :func:`quaternion_from_matrix` returns the one with
+``w >= 0``.
+"""
+
+import jax
+import jax.numpy as jnp
+from jaxtyping import Array, Float
+
+
+def wxyz_to_xyzw(q: Float[Array, "*batch 4"]) -> Float[Array, "*batch 4"]:
+    """Scalar-first ``(w, x, y, z)`` to scalar-last ``(x, y, z, w)``."""
+    return jnp.roll(q, -1, axis=-1)
+
+
+def xyzw_to_wxyz(q: Float[Array, "*batch 4"]) -> Float[Array, "*batch 4"]:
+    """Scalar-last ``(x, y, z, w)`` to scalar-first ``(w, x, y, z)``."""
+    return jnp.roll(q, 1, axis=-1)
+
+
+def quaternion_conjugate(q: Float[Array, "*batch 4"]) -> Float[Array, "*batch 4"]:
+    """``q* = (w, -x, -y, -z)``; the inverse of a unit quaternion."""
+    return jnp.concatenate([q[..., :1], -q[..., 1:]], axis=-1)
+
+
+def quaternion_left_matrix(p: Float[Array, "*batch 4"]) -> Float[Array, "*batch 4 4"]:
+    """``L(p)`` with ``p q = L(p) q`` (Hamilton product, scalar first)."""
+    w, x, y, z = p[..., 0], p[..., 1], p[..., 2], p[..., 3]
+    rows = [
+        [w, -x, -y, -z],
+        [x, w, -z, y],
+        [y, z, w, -x],
+        [z, -y, x, w],
+    ]
+    return jnp.stack([jnp.stack(r, axis=-1) for r in rows], axis=-2)
+
+
+def quaternion_right_matrix(p: Float[Array, "*batch 4"]) -> Float[Array, "*batch 4 4"]:
+    """``R(p)`` with ``q p = R(p) q`` (Hamilton product, scalar first)."""
+    w, x, y, z = p[..., 0], p[..., 1], p[..., 2], p[..., 3]
+    rows = [
+        [w, -x, -y, -z],
+        [x, w, z, -y],
+        [y, -z, w, x],
+        [z, y, -x, w],
+    ]
+    return jnp.stack([jnp.stack(r, axis=-1) for r in rows], axis=-2)
+
+
+def quaternion_multiply(
+    p: Float[Array, "*batch 4"], q: Float[Array, "*batch 4"]
+) -> Float[Array, "*batch 4"]:
+    """Hamilton product ``p q`` (scalar first); ``R(p q) = R(p) R(q)``."""
+    pw, px, py, pz = p[..., 0], p[..., 1], p[..., 2], p[..., 3]
+    qw, qx, qy, qz = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
+    return jnp.stack(
+        [
+            pw * qw - px * qx - py * qy - pz * qz,
+            pw * qx + px * qw + py * qz - pz * qy,
+            pw * qy - px * qz + py * qw + pz * qx,
+            pw * qz + px * qy - py * qx + pz * qw,
+        ],
+        axis=-1,
+    )
+
+
+def quaternion_to_matrix(q: Float[Array, "*batch 4"]) -> Float[Array, "*batch 3 3"]:
+    """Rotation matrix of ``q``; ``q`` need not be normalised (it is divided by ``|q|^2``)."""
+    w, x, y, z = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
+    n2 = w * w + x * x + y * y + z * z
+    s = 2.0 / jnp.where(n2 > 0, n2, 1.0)
+    rows = [
+        [1 - s * (y * y + z * z), s * (x * y - w * z), s * (x * z + w * y)],
+        [s * (x * y + w * z), 1 - s * (x * x + z * z), s * (y * z - w * x)],
+        [s * (x * z - w * y), s * (y * z + w * x), 1 - s * (x * x + y * y)],
+    ]
+    return jnp.stack([jnp.stack(r, axis=-1) for r in rows], axis=-2)
+
+
+def quaternion_from_matrix(R: Float[Array, "*batch 3 3"]) -> Float[Array, "*batch 4"]:
+    """Unit quaternion ``(w, x, y, z)`` with ``w >= 0`` of a rotation matrix.
+
+    Shepperd's method: of the four algebraically equivalent formulas the one dividing by the
+    largest of ``4w^2, 4x^2, 4y^2, 4z^2`` is used, so the result is accurate for every angle,
+    180 degrees included. All four are evaluated with clamped square roots and the choice is a
+    ``select``, so values and gradients are finite everywhere.
+    """
+    m00, m01, m02 = R[..., 0, 0], R[..., 0, 1], R[..., 0, 2]
+    m10, m11, m12 = R[..., 1, 0], R[..., 1, 1], R[..., 1, 2]
+    m20, m21, m22 = R[..., 2, 0], R[..., 2, 1], R[..., 2, 2]
+    t = jnp.stack(
+        [
+            1 + m00 + m11 + m22,
+            1 + m00 - m11 - m22,
+            1 - m00 + m11 - m22,
+            1 - m00 - m11 + m22,
+        ],
+        axis=-1,
+    )
+    candidates = jnp.stack(
+        [
+            jnp.stack([t[..., 0], m21 - m12, m02 - m20, m10 - m01], axis=-1),
+            jnp.stack([m21 - m12, t[..., 1], m10 + m01, m02 + m20], axis=-1),
+            jnp.stack([m02 - m20, m10 + m01, t[..., 2], m21 + m12], axis=-1),
+            jnp.stack([m10 - m01, m02 + m20, m21 + m12, t[..., 3]], axis=-1),
+        ],
+        axis=-2,
+    )  # (..., 4 candidates, 4 components)
+    scale = 0.5 / jnp.sqrt(jnp.maximum(t, 1e-6))
+    candidates = candidates * scale[..., None]
+    onehot = jax.nn.one_hot(jnp.argmax(t, axis=-1), 4, dtype=R.dtype)
+    q = jnp.sum(candidates * onehot[..., None], axis=-2)
+    sign = jnp.where(q[..., :1] < 0, -1.0, 1.0).astype(R.dtype)
+    return q * sign
+
+
+def quaternion_canonical(q: Float[Array, "*batch 4"]) -> Float[Array, "*batch 4"]:
+    """The representative of ``{q, -q}`` with ``w >= 0``."""
+    return q * jnp.where(q[..., :1] < 0, -1.0, 1.0).astype(q.dtype)

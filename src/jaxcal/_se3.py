@@ -1,0 +1,99 @@
+"""SE(3) as 4 x 4 homogeneous matrices ``T = [[R, t], [0, 1]]``, ``x_a = R x_b + t``.
+
+Tangent vectors are ordered ``xi = (rho, omega)``, translation part first (jaxlie's order):
+``T = expm([[hat(omega), rho], [0, 0]])``. Composition is matrix product; ``T_a<-c = T_a<-b T_b<-c``.
+"""
+
+import jax
+import jax.numpy as jnp
+from jaxtyping import Array, Float, PRNGKeyArray
+
+from ._so3 import _theta_from_squared, hat, random_rotation, so3_exp, so3_log
+
+
+def make_pose(
+    R: Float[Array, "*batch 3 3"], t: Float[Array, "*batch 3"]
+) -> Float[Array, "*batch 4 4"]:
+    """Homogeneous matrix from a rotation ``R`` and translation ``t``."""
+    R, t = jnp.asarray(R), jnp.asarray(t)
+    top = jnp.concatenate([R, t[..., :, None]], axis=-1)
+    bottom = jnp.zeros((*top.shape[:-2], 1, 4), dtype=top.dtype)
+    bottom = bottom.at[..., 0, 3].set(1.0)
+    return jnp.concatenate([top, bottom], axis=-2)
+
+
+def rotation(T: Float[Array, "*batch 4 4"]) -> Float[Array, "*batch 3 3"]:
+    """Rotation block ``R`` of ``T``."""
+    return T[..., :3, :3]
+
+
+def translation(T: Float[Array, "*batch 4 4"]) -> Float[Array, "*batch 3"]:
+    """Translation ``t`` of ``T``."""
+    return T[..., :3, 3]
+
+
+def se3_inverse(T: Float[Array, "*batch 4 4"]) -> Float[Array, "*batch 4 4"]:
+    """``T^-1 = [[R^T, -R^T t], [0, 1]]`` (exact, no general matrix inverse)."""
+    Rt = jnp.swapaxes(rotation(T), -1, -2)
+    return make_pose(Rt, -jnp.einsum("...ij,...j->...i", Rt, translation(T)))
+
+
+def _left_jacobian_coefficients(theta2):
+    small, theta = _theta_from_squared(theta2)
+    b = jnp.where(
+        small,
+        0.5 - theta2 / 24 + theta2**2 / 720,
+        2.0 * (jnp.sin(theta / 2) / theta) ** 2,
+    )
+    c = jnp.where(
+        small,
+        1.0 / 6 - theta2 / 120 + theta2**2 / 5040,
+        (theta - jnp.sin(theta)) / theta**3,
+    )
+    return b, c
+
+
+def _inverse_left_jacobian_coefficient(theta2):
+    # D = (1 - (theta/2) cot(theta/2)) / theta^2 ; finite at theta = pi (D = 1/pi^2).
+    small, theta = _theta_from_squared(theta2)
+    half = theta / 2
+    d_big = (1.0 - half * jnp.cos(half) / jnp.sin(half)) / jnp.where(small, 1.0, theta2)
+    return jnp.where(small, 1.0 / 12 + theta2 / 720 + theta2**2 / 30240, d_big)
+
+
+def se3_exp(xi: Float[Array, "*batch 6"]) -> Float[Array, "*batch 4 4"]:
+    """``T = exp(xi)`` for ``xi = (rho, omega)``: ``R = exp(omega)``, ``t = V(omega) rho``."""
+    rho, omega = xi[..., :3], xi[..., 3:]
+    b, c = _left_jacobian_coefficients(jnp.sum(omega * omega, axis=-1))
+    K = hat(omega)
+    Kr = jnp.einsum("...ij,...j->...i", K, rho)
+    KKr = jnp.einsum("...ij,...j->...i", K, Kr)
+    t = rho + b[..., None] * Kr + c[..., None] * KKr
+    return make_pose(so3_exp(omega), t)
+
+
+def se3_log(T: Float[Array, "*batch 4 4"]) -> Float[Array, "*batch 6"]:
+    """``xi = (rho, omega)`` with ``exp(xi) = T``, rotation angle in ``[0, pi]``."""
+    omega = so3_log(rotation(T))
+    t = translation(T)
+    d = _inverse_left_jacobian_coefficient(jnp.sum(omega * omega, axis=-1))
+    K = hat(omega)
+    Kt = jnp.einsum("...ij,...j->...i", K, t)
+    KKt = jnp.einsum("...ij,...j->...i", K, Kt)
+    rho = t - 0.5 * Kt + d[..., None] * KKt
+    return jnp.concatenate([rho, omega], axis=-1)
+
+
+def random_pose(
+    key: PRNGKeyArray,
+    shape: tuple[int, ...] = (),
+    translation_scale: float = 1.0,
+    dtype=None,
+) -> Array:
+    """Poses with Haar-uniform rotation and ``N(0, translation_scale^2 I)`` translation."""
+    dtype = jnp.zeros(()).dtype if dtype is None else dtype
+    kr, kt = jax.random.split(key)
+    R = random_rotation(kr, shape, dtype)
+    t = translation_scale * jax.random.normal(kt, (*shape, 3), dtype=dtype)
+    return make_pose(R, t)
+

@@ -1,0 +1,51 @@
+"""The result of a linear solver, and the plumbing shared by all of them."""
+
+from collections.abc import Callable
+
+import equinox as eqx
+import jax.numpy as jnp
+from jaxtyping import Array, Float
+
+from ._validate import as_pose_array, check_pose_pairs
+
+
+class LinearSolution(eqx.Module):
+    """``X`` and ``Z`` of ``A_i X = Z B_i``; unpacks as ``X, Z = solution``."""
+
+    X: Float[Array, "*batch 4 4"]
+    Z: Float[Array, "*batch 4 4"]
+
+    def __iter__(self):
+        yield self.X
+        yield self.Z
+
+
+def prepare_pose_pairs(A, B, check: bool) -> tuple[Array, Array]:
+    """Arrays of one floating dtype; validated (raising ``ValueError``) when ``check``."""
+    A = as_pose_array(A, "A")
+    B = as_pose_array(B, "B")
+    if check:
+        check_pose_pairs(A, B)
+    elif A.shape != B.shape:
+        raise ValueError(f"A and B must have the same shape, got {A.shape} and {B.shape}")
+    dtype = jnp.promote_types(A.dtype, B.dtype)
+    return A.astype(dtype), B.astype(dtype)
+
+
+def solve_batched(single: Callable, A, B, check: bool) -> LinearSolution:
+    """Apply a single-problem solver ``(n,4,4),(n,4,4) -> (4,4),(4,4)`` over batch dims."""
+    A, B = prepare_pose_pairs(A, B, check)
+    X, Z = jnp.vectorize(single, signature="(n,4,4),(n,4,4)->(4,4),(4,4)")(A, B)
+    return LinearSolution(X, Z)
+
+
+def translation_scale(A: Float[Array, "n 4 4"], B: Float[Array, "n 4 4"]) -> Float[Array, ""]:
+    """RMS length of all translations of ``A`` and ``B`` (1 if they are all zero).
+
+    Dividing every translation by it makes a solver's output independent of the length
+    unit: scaling all translations by ``s`` scales this by ``s`` and leaves the normalised
+    problem unchanged.
+    """
+    ms = 0.5 * jnp.mean(jnp.sum(A[:, :3, 3] ** 2, axis=-1) + jnp.sum(B[:, :3, 3] ** 2, axis=-1))
+    positive = ms > 0
+    return jnp.where(positive, jnp.sqrt(jnp.where(positive, ms, 1.0)), 1.0)

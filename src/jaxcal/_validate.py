@@ -1,0 +1,125 @@
+"""Input checks for pose pairs: Python errors outside ``jit``, a status code inside it."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jaxtyping import Array, Float, Int
+
+#: Default tolerance on ``max |R^T R - I|`` and ``|det R - 1|``. Poses printed with six
+#: decimals (as most robot controllers and calibration tools write them) are orthonormal to
+#: about 1e-6; a scaled, sheared or transposed-translation matrix is off by far more.
+RIGID_TOLERANCE = 1e-4
+
+#: Status codes of :func:`pose_pairs_status` (0 means the input is usable).
+POSES_OK = 0
+POSES_NONFINITE = 1
+POSES_NOT_RIGID = 2
+
+
+def is_traced(*xs) -> bool:
+    """True if any argument is a JAX tracer (inside ``jit``, ``vmap`` or ``grad``)."""
+    return any(isinstance(x, jax.core.Tracer) for x in xs)
+
+
+def as_pose_array(x, name: str) -> Array:
+    """``x`` as a floating JAX array of shape ``(..., n, 4, 4)``, or a ``ValueError``."""
+    arr = jnp.asarray(x)
+    if not jnp.issubdtype(arr.dtype, jnp.floating):
+        arr = arr.astype(jnp.zeros(()).dtype)
+    if arr.ndim < 3 or arr.shape[-2:] != (4, 4):
+        raise ValueError(
+            f"{name} must be an array of 4x4 homogeneous transforms with shape (..., n, 4, 4); "
+            f"got shape {tuple(arr.shape)}"
+        )
+    return arr
+
+
+def _where(name: str, index: tuple[int, ...]) -> str:
+    *batch, pose = index
+    if batch:
+        return f"{name}[{', '.join(map(str, index))}] (pose {pose} of problem {tuple(batch)})"
+    return f"{name}[{pose}] (pose {pose})"
+
+
+def check_poses(T, name: str = "A", atol: float = RIGID_TOLERANCE) -> None:
+    """Raise ``ValueError`` naming the first pose of ``T`` that is not a rigid transform.
+
+    Checks: all entries finite; last row ``[0, 0, 0, 1]`` (within ``atol``); rotation block
+    orthonormal (``max |R^T R - I| <= atol``) with ``det R = +1`` (within ``atol``).
+    Does nothing for traced values (inside ``jit``), where values are unknown.
+    """
+    if is_traced(T):
+        return
+    T = np.asarray(T, dtype=np.float64)
+    finite = np.isfinite(T).all(axis=(-2, -1))
+    if not finite.all():
+        idx = tuple(int(i) for i in np.argwhere(~finite)[0])
+        raise ValueError(f"{_where(name, idx)} contains non-finite values (nan or inf)")
+    last = np.abs(T[..., 3, :] - np.array([0.0, 0.0, 0.0, 1.0])).max(axis=-1)
+    if (last > atol).any():
+        idx = tuple(int(i) for i in np.argwhere(last > atol)[0])
+        raise ValueError(
+            f"{_where(name, idx)}: last row must be [0, 0, 0, 1], got {T[idx][3].tolist()}"
+        )
+    R = T[..., :3, :3]
+    ortho = np.abs(np.swapaxes(R, -1, -2) @ R - np.eye(3)).max(axis=(-2, -1))
+    if (ortho > atol).any():
+        idx = tuple(int(i) for i in np.argwhere(ortho > atol)[0])
+        raise ValueError(
+            f"{_where(name, idx)}: rotation block is not orthonormal "
+            f"(max |R^T R - I| = {ortho[idx]:.3g} > tolerance {atol:g}); "
+            "is it a rigid transform, in the right layout (row-major, translation in the last column)?"
+        )
+    det = np.linalg.det(R)
+    if (np.abs(det - 1.0) > atol).any():
+        idx = tuple(int(i) for i in np.argwhere(np.abs(det - 1.0) > atol)[0])
+        raise ValueError(
+            f"{_where(name, idx)}: rotation block has determinant {det[idx]:.6g}, expected +1 "
+            "(a reflection, not a rotation)"
+        )
+
+
+def check_pose_pairs(A, B, atol: float = RIGID_TOLERANCE, min_poses: int = 3) -> None:
+    """Validate the pose pairs of ``A_i X = Z B_i``; raise ``ValueError`` naming the problem.
+
+    Shapes are always checked (they are static under ``jit``); values only outside ``jit``.
+    """
+    A = as_pose_array(A, "A")
+    B = as_pose_array(B, "B")
+    if A.shape != B.shape:
+        if A.shape[-3] != B.shape[-3]:
+            raise ValueError(
+                f"A and B must hold the same number of poses: A has {A.shape[-3]}, "
+                f"B has {B.shape[-3]}"
+            )
+        raise ValueError(
+            f"A and B must have the same batch shape: got {tuple(A.shape)} and {tuple(B.shape)}"
+        )
+    if A.shape[-3] < min_poses:
+        raise ValueError(
+            f"at least {min_poses} pose pairs are needed to solve A_i X = Z B_i, got {A.shape[-3]}"
+        )
+    check_poses(A, "A", atol)
+    check_poses(B, "B", atol)
+
+
+def pose_pairs_status(
+    A: Float[Array, "*batch n 4 4"],
+    B: Float[Array, "*batch n 4 4"],
+    atol: float = RIGID_TOLERANCE,
+) -> Int[Array, "*batch"]:
+    """Jittable check: ``POSES_OK``, ``POSES_NONFINITE`` or ``POSES_NOT_RIGID`` per problem."""
+
+    def bad_rigid(T):
+        R = T[..., :3, :3]
+        RtR = jnp.swapaxes(R, -1, -2) @ R
+        eye = jnp.broadcast_to(jnp.eye(3, dtype=T.dtype), RtR.shape)
+        ortho = jnp.max(jnp.abs(RtR - eye), axis=(-2, -1))
+        det = jnp.abs(jnp.linalg.det(R) - 1.0)
+        last = jnp.broadcast_to(jnp.asarray([0.0, 0.0, 0.0, 1.0], dtype=T.dtype), T[..., 3, :].shape)
+        row = jnp.max(jnp.abs(T[..., 3, :] - last), axis=-1)
+        return jnp.any((ortho > atol) | (det > atol) | (row > atol), axis=-1)
+
+    nonfinite = ~(jnp.all(jnp.isfinite(A), axis=(-3, -2, -1)) & jnp.all(jnp.isfinite(B), axis=(-3, -2, -1)))
+    not_rigid = bad_rigid(A) | bad_rigid(B)
+    return jnp.where(nonfinite, POSES_NONFINITE, jnp.where(not_rigid, POSES_NOT_RIGID, POSES_OK))

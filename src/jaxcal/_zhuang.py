@@ -1,0 +1,46 @@
+"""Zhuang, Roth & Sudhakar (1994): linear quaternion method, rotations then translations."""
+
+import jax.numpy as jnp
+from jax.scipy.linalg import cho_factor, cho_solve
+from jaxtyping import Array, Float
+
+from ._quaternion import quaternion_left_matrix, quaternion_right_matrix, quaternion_to_matrix
+from ._se3 import make_pose
+from ._signs import consistent_signs
+from ._solution import LinearSolution, solve_batched
+from ._translation import translations_given_rotation
+
+
+def _zhuang_single(A, B):
+    qA, qB, s = consistent_signs(A, B)
+    qB = qB * s[:, None]
+    L = quaternion_left_matrix(qA)  # (n, 4, 4)
+    Rb = quaternion_right_matrix(qB)
+    # L(q_A) q_X - R(q_B) q_Z = 0 with q_Z = (1, z1, z2, z3): unknowns (q_X, z1, z2, z3).
+    M = jnp.concatenate([L, -Rb[:, :, 1:]], axis=-1)  # (n, 4, 7)
+    rhs = Rb[:, :, 0]
+    N = jnp.einsum("nij,nik->jk", M, M)
+    b = jnp.einsum("nij,ni->j", M, rhs)
+    u = cho_solve(cho_factor(N), b)
+    qX = u[:4]
+    qZ = jnp.concatenate([jnp.ones((1,), A.dtype), u[4:]])
+    R_X, R_Z = quaternion_to_matrix(qX), quaternion_to_matrix(qZ)
+    t_X, t_Z = translations_given_rotation(A, B, R_Z)
+    return make_pose(R_X, t_X), make_pose(R_Z, t_Z)
+
+
+def zhuang(
+    A: Float[Array, "*batch n 4 4"], B: Float[Array, "*batch n 4 4"], *, check: bool = True
+) -> LinearSolution:
+    """Zhuang et al.'s linear quaternion solution of ``A_i X = Z B_i``.
+
+    Rotations first: with sign-consistent quaternions (see :mod:`jaxcal._signs`),
+    ``q_A_i q_X = q_Z q_B_i`` is linear in ``(q_X, q_Z)``; fixing the scalar part of ``q_Z``
+    to 1 turns it into a 4n x 7 least-squares problem. Then ``t_X, t_Z`` by linear least
+    squares with ``R_Z`` fixed, so rotation errors propagate into the translations.
+
+    Degenerate angles: the normalisation ``w(q_Z) = 1`` excludes rotations ``R_Z`` by 180
+    degrees (``w(q_Z) = 0``), and the problem is ill-conditioned near them. The other
+    solvers have no such exclusion. Same call conventions as :func:`kronecker`.
+    """
+    return solve_batched(_zhuang_single, A, B, check)
