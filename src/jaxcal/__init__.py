@@ -61,3 +61,31 @@ LINEAR_METHODS = {
 }
 
 __version__ = "0.1.0"
+from ._refine import Refinement as Refinement, refine as refine
+from ._calibrate import (
+    RESULTS as RESULTS,
+    TANGENT_NAMES as TANGENT_NAMES,
+    Calibration as Calibration,
+    DegenerateCalibrationWarning as DegenerateCalibrationWarning,
+    calibrate as calibrate,
+)
+from ._datasets import (
+    CalibrationDataset as CalibrationDataset,
+    find_datasets_dir as find_datasets_dir,
+    load_ali2019_kuka as load_ali2019_kuka,
+    load_tabb_ds1 as load_tabb_ds1,
+)
+from ._euler import (
+    euler_zyz_to_matrix as euler_zyz_to_matrix,
+    matrix_to_euler_zyz as matrix_to_euler_zyz,
+)
+from ._simulate import (
+    NO_NOISE as NO_NOISE,
+    PAPER_NOISE as PAPER_NOISE,
+    NoiseModel as NoiseModel,
+    SimulatedProblem as SimulatedProblem,
+    perturb_poses as perturb_poses,
+    simulate_batch as simulate_batch,
+    simulate_problem as simulate_problem,
+)
+from . import io as io  # noqa: E402

@@ -1,0 +1,214 @@
+"""One call: linear initialisation, LM refinement, residuals, uncertainty and a status."""
+
+import warnings
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optimistix as optx
+from jaxtyping import Array, Bool, Float, Int
+
+from ._refine import Loss, Weighting, refine
+from ._residuals import pose_residuals
+from ._solution import prepare_pose_pairs, translation_scale
+from ._validate import POSES_NONFINITE, POSES_NOT_RIGID, is_traced, pose_pairs_status
+
+
+class RESULTS(optx.RESULTS):  # pyright: ignore[reportGeneralTypeIssues]
+    """Status of :func:`calibrate` (extends optimistix's ``RESULTS``)."""
+
+    degenerate = (
+        "The poses do not determine X and Z: some degrees of freedom are unobservable "
+        "(too few poses, or rotations about a single axis, or pure translations)."
+    )
+    nonfinite_poses = "Some pose contains a non-finite value (nan or inf)."
+    not_rigid_poses = "Some pose is not a rigid transform (rotation block not orthonormal)."
+
+
+#: Names of the 12 tangent coordinates of ``(X, Z)``: ``X_true = X exp(dx)``, body frame.
+TANGENT_NAMES = (
+    "t_X.x", "t_X.y", "t_X.z", "R_X.x", "R_X.y", "R_X.z",
+    "t_Z.x", "t_Z.y", "t_Z.z", "R_Z.x", "R_Z.y", "R_Z.z",
+)  # fmt: skip
+
+#: An information eigenvalue below this fraction of the largest marks an unobservable
+#: direction (translations normalised by the data's RMS translation, rotations in radians).
+DEGENERACY_THRESHOLD = 1e-9
+
+
+class Calibration(eqx.Module):
+    """Result of :func:`calibrate`. Leading batch dimensions, if any, lead every field.
+
+    Poses: ``X``, ``Z`` (4 x 4). Fit: ``E`` (the paper's ``sum_i ||A_i X - Z B_i||_F^2``),
+    ``rotation_residuals_deg`` / ``translation_residuals`` per pose, ``weights`` per pose
+    (robust loss; < 0.5 means down-weighted). Uncertainty: ``covariance`` 12 x 12 over the
+    tangent ``(rho_X, omega_X, rho_Z, omega_Z)`` with ``X_true = X exp(dx)`` (input length
+    units, radians), ``X_rotation_std_deg`` / ``Z_rotation_std_deg`` (body-frame axes) and
+    ``X_translation_std`` / ``Z_translation_std`` (components of ``t``, input units).
+    Conditioning: ``information_eigenvalues`` (ascending, of the information matrix in
+    normalised units) and ``unobservable`` (12 bools: the coordinates that dominate the
+    unobservable directions). Solver: ``num_steps`` and ``status`` (a :class:`RESULTS`).
+    """
+
+    X: Float[Array, "*batch 4 4"]
+    Z: Float[Array, "*batch 4 4"]
+    E: Float[Array, "*batch"]
+    rotation_residuals_deg: Float[Array, "*batch n"]
+    translation_residuals: Float[Array, "*batch n"]
+    weights: Float[Array, "*batch n"]
+    covariance: Float[Array, "*batch 12 12"]
+    X_rotation_std_deg: Float[Array, "*batch 3"]
+    X_translation_std: Float[Array, "*batch 3"]
+    Z_rotation_std_deg: Float[Array, "*batch 3"]
+    Z_translation_std: Float[Array, "*batch 3"]
+    residual_cov: Float[Array, "*batch 6 6"]
+    information_eigenvalues: Float[Array, "*batch 12"]
+    unobservable: Bool[Array, "*batch 12"]
+    num_steps: Int[Array, "*batch"]
+    status: RESULTS
+    method: str = eqx.field(static=True)
+
+    def unobservable_names(self) -> list[str]:
+        """Names of the unobservable tangent coordinates (unbatched results only)."""
+        mask = np.asarray(self.unobservable)
+        if mask.ndim != 1:
+            raise ValueError("unobservable_names() needs an unbatched Calibration")
+        return [name for name, bad in zip(TANGENT_NAMES, mask, strict=True) if bad]
+
+    def downweighted_poses(self, threshold: float = 0.5) -> list[int]:
+        """Indices of poses whose robust weight is below ``threshold`` (unbatched only)."""
+        w = np.asarray(self.weights)
+        if w.ndim != 1:
+            raise ValueError("downweighted_poses() needs an unbatched Calibration")
+        return [int(i) for i in np.flatnonzero(w < threshold)]
+
+
+def _std_from_cov(cov, X, Z):
+    def block(i):
+        return cov[..., i : i + 3, i : i + 3]
+
+    def rot_std(i):
+        return jnp.degrees(jnp.sqrt(jnp.maximum(jnp.diagonal(block(i), axis1=-2, axis2=-1), 0.0)))
+
+    def trans_std(i, T):
+        R = T[..., :3, :3]
+        C = R @ block(i) @ jnp.swapaxes(R, -1, -2)
+        return jnp.sqrt(jnp.maximum(jnp.diagonal(C, axis1=-2, axis2=-1), 0.0))
+
+    return rot_std(3), trans_std(0, X), rot_std(9), trans_std(6, Z)
+
+
+def _unobservable(information, s):
+    """Eigen-analysis of the information matrix in normalised units."""
+    ones = jnp.ones((*s.shape, 3), information.dtype)
+    D = jnp.concatenate([s[..., None] * ones, ones, s[..., None] * ones, ones], axis=-1)
+    Hn = information * D[..., :, None] * D[..., None, :]
+    lam, V = jnp.linalg.eigh(0.5 * (Hn + jnp.swapaxes(Hn, -1, -2)))
+    lam_max = jnp.max(lam, axis=-1, keepdims=True)
+    null = lam < DEGENERACY_THRESHOLD * lam_max
+    # A coordinate is unobservable if it carries a large share of some null direction.
+    share = jnp.abs(V) * null[..., None, :].astype(V.dtype)
+    mask = jnp.max(share, axis=-1) > 0.3
+    rel = lam / jnp.where(lam_max > 0, lam_max, 1.0)
+    return rel, mask, jnp.any(null, axis=-1)
+
+
+def _combine_status(result, degenerate, pstatus):
+    status = RESULTS.promote(result)
+    status = RESULTS.where(degenerate, RESULTS.degenerate, status)
+    status = RESULTS.where(pstatus == POSES_NOT_RIGID, RESULTS.not_rigid_poses, status)
+    return RESULTS.where(pstatus == POSES_NONFINITE, RESULTS.nonfinite_poses, status)
+
+
+def calibrate(
+    A: Float[Array, "*batch n 4 4"],
+    B: Float[Array, "*batch n 4 4"],
+    method: str = "kronecker",
+    refine_solution: bool = True,
+    *,
+    weighting: Weighting = "auto",
+    rotation_sigma: float | None = None,
+    translation_sigma: float | None = None,
+    loss: Loss = "squared",
+    loss_scale: float | None = None,
+    rounds: int = 4,
+    max_steps: int = 100,
+    check: bool = True,
+    warn: bool = True,
+) -> Calibration:
+    """Solve ``A_i X = Z B_i``: linear ``method``, then (by default) LM refinement.
+
+    ``method``: ``"kronecker"``, ``"dual_quaternion"``, ``"zhuang"`` or ``"shah"``.
+    ``refine_solution``: run :func:`jaxcal.refine` (with ``weighting``, ``loss`` and the other
+    keywords, see there); without it the covariance is that of the linearised problem at the
+    linear solution. Outside ``jit`` the poses are validated (``ValueError`` naming the pose)
+    and a degenerate configuration triggers a warning naming the unobservable coordinates;
+    inside ``jit`` read ``status``.
+    """
+    from . import LINEAR_METHODS
+
+    if method not in LINEAR_METHODS:
+        raise ValueError(f"method must be one of {sorted(LINEAR_METHODS)}, got {method!r}")
+    A, B = prepare_pose_pairs(A, B, check)
+    X0, Z0 = LINEAR_METHODS[method](A, B, check=False)
+    ref = refine(
+        A,
+        B,
+        X0,
+        Z0,
+        weighting=weighting,
+        rotation_sigma=rotation_sigma,
+        translation_sigma=translation_sigma,
+        loss=loss,
+        loss_scale=loss_scale,
+        rounds=rounds if refine_solution else 0,
+        max_steps=max_steps if refine_solution else 0,
+        check=False,
+    )
+    res = pose_residuals(A, B, ref.X, ref.Z)
+    s = jnp.vectorize(translation_scale, signature="(n,4,4),(n,4,4)->()")(A, B)
+    rel, mask, degenerate = _unobservable(ref.information, s)
+    rX, tX, rZ, tZ = _std_from_cov(ref.covariance, ref.X, ref.Z)
+    pstatus = pose_pairs_status(A, B)
+    combine = _combine_status
+    for _ in range(degenerate.ndim):
+        combine = jax.vmap(combine)
+    status = combine(ref.result, degenerate, pstatus)
+    cal = Calibration(
+        X=ref.X,
+        Z=ref.Z,
+        E=ref.E,
+        rotation_residuals_deg=res.rotation_deg,
+        translation_residuals=res.translation,
+        weights=ref.weights,
+        covariance=ref.covariance,
+        X_rotation_std_deg=rX,
+        X_translation_std=tX,
+        Z_rotation_std_deg=rZ,
+        Z_translation_std=tZ,
+        residual_cov=ref.residual_cov,
+        information_eigenvalues=rel,
+        unobservable=mask,
+        num_steps=ref.num_steps,
+        status=status,
+        method=method,
+    )
+    if warn and not is_traced(A, B, cal.X) and bool(jnp.any(degenerate)):
+        names = (
+            cal.unobservable_names()
+            if degenerate.ndim == 0
+            else "see Calibration.unobservable per problem"
+        )
+        warnings.warn(
+            f"AX = ZB is degenerate for these poses: unobservable coordinates {names}. "
+            "Collect poses with rotations about at least two non-parallel axes.",
+            DegenerateCalibrationWarning,
+            stacklevel=2,
+        )
+    return cal
+
+
+class DegenerateCalibrationWarning(UserWarning):
+    """The poses do not determine all of X and Z."""
+

@@ -1,0 +1,251 @@
+"""Levenberg-Marquardt refinement and ``calibrate``: accuracy, covariance honesty (NEES),
+robust losses, degeneracy detection, jit/vmap and implicit-function-theorem gradients."""
+
+import warnings
+
+import helpers
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import jaxcal
+
+
+def _problems(key, batch, n, rot_sigma, trans_sigma, side="B"):
+    """Problems with mm-scale translations and Gaussian tangent noise on ``side``."""
+    kx, kz, ka, kna, knb = jax.random.split(key, 5)
+    X = jaxcal.random_pose(kx, (batch,), 100.0, jnp.float64)
+    Z = jaxcal.random_pose(kz, (batch,), 1000.0, jnp.float64)
+    A = jaxcal.random_pose(ka, (batch, n), 300.0, jnp.float64)
+    B = jaxcal.se3_inverse(Z)[:, None] @ A @ X[:, None]
+    An = helpers.perturb(kna, A, rot_sigma, trans_sigma) if "A" in side else A
+    Bn = helpers.perturb(knb, B, rot_sigma, trans_sigma) if "B" in side else B
+    return An, Bn, X, Z
+
+
+def _tangent_errors(T_est, T_true):
+    return jaxcal.se3_log(jaxcal.se3_inverse(T_est) @ T_true)
+
+
+def _errors(T_est, T_true):
+    """(rotation deg, translation) errors, numpy."""
+    d = np.asarray(jaxcal.se3_inverse(T_est) @ T_true)
+    c = np.clip((np.trace(d[..., :3, :3], axis1=-2, axis2=-1) - 1) / 2, -1, 1)
+    return np.degrees(np.arccos(c)), np.linalg.norm(
+        np.asarray(T_est)[..., :3, 3] - np.asarray(T_true)[..., :3, 3], axis=-1
+    )
+
+
+@pytest.fixture(scope="module")
+def noisy_batch():
+    return _problems(jax.random.key(7), 64, 15, 0.005, 0.5, side="AB")
+
+
+@pytest.mark.parametrize("weighting", ["paper", "auto"])
+def test_noise_free_refinement_is_exact_and_finite(weighting):
+    A, B, X, Z = _problems(jax.random.key(1), 8, 6, 0.0, 0.0)
+    X0, Z0 = jaxcal.kronecker(A, B)
+    r = jaxcal.refine(A, B, X0, Z0, weighting=weighting)
+    er, et = _errors(r.X, X)
+    assert er.max() < 1e-9 and (et / np.linalg.norm(np.asarray(X)[:, :3, 3], axis=-1)).max() < 1e-7
+    er, et = _errors(r.Z, Z)
+    assert er.max() < 1e-9 and (et / np.linalg.norm(np.asarray(Z)[:, :3, 3], axis=-1)).max() < 1e-7
+    for leaf in jax.tree_util.tree_leaves(r):
+        if jnp.issubdtype(jnp.asarray(leaf).dtype, jnp.floating):
+            assert jnp.all(jnp.isfinite(leaf))
+
+
+def test_same_minimum_from_linear_and_from_truth(noisy_batch):
+    """The paper's E reaches the same minimum from every linear start and from the truth."""
+    A, B, X, Z = noisy_batch
+    ref_truth = jaxcal.refine(A, B, X, Z, weighting="paper")
+    for method in ("dual_quaternion", "kronecker", "zhuang", "shah"):
+        X0, Z0 = jaxcal.LINEAR_METHODS[method](A, B)
+        r = jaxcal.refine(A, B, X0, Z0, weighting="paper")
+        rel = np.abs(np.asarray(r.E) / np.asarray(ref_truth.E) - 1)
+        assert np.mean(rel < 1e-9) >= 0.99, (method, np.sort(rel)[-3:])
+        assert jnp.all(r.E <= jaxcal.total_error(A, B, X0, Z0) * (1 + 1e-12))
+
+
+def test_refined_is_more_accurate_than_linear(noisy_batch):
+    A, B, X, Z = noisy_batch
+    cal = jaxcal.calibrate(A, B)
+    assert np.all(np.asarray(cal.status._value) == 0)
+    t_ref = np.median(_errors(cal.Z, Z)[1])
+    r_ref = np.median(_errors(cal.X, X)[0])
+    for method in ("dual_quaternion", "kronecker", "zhuang", "shah"):
+        X0, Z0 = jaxcal.LINEAR_METHODS[method](A, B)
+        assert t_ref < np.median(_errors(Z0, Z)[1]), method
+        assert r_ref <= 1.05 * np.median(_errors(X0, X)[0]), method
+
+
+def test_vmap_and_jit_match_batched(noisy_batch):
+    A, B, _, _ = noisy_batch
+    A, B = A[:4], B[:4]
+    X0, Z0 = jaxcal.kronecker(A, B)
+    batched = jaxcal.refine(A, B, X0, Z0)
+    vm = jax.jit(jax.vmap(lambda a, b, x, z: jaxcal.refine(a, b, x, z, check=False)))(A, B, X0, Z0)
+    np.testing.assert_allclose(vm.X, batched.X, atol=1e-9)
+    np.testing.assert_allclose(vm.Z, batched.Z, atol=1e-7)
+    one = jaxcal.refine(A[2], B[2], X0[2], Z0[2])
+    np.testing.assert_allclose(one.X, batched.X[2], atol=1e-9)
+
+
+@pytest.mark.parametrize("weighting", ["paper", "auto"])
+def test_gradient_matches_finite_differences(weighting):
+    """d(f(refined X, Z))/dA by optimistix's implicit adjoint vs central differences."""
+    A, B, _, _ = _problems(jax.random.key(3), 1, 8, 0.003, 0.3, side="AB")
+    A, B = A[0], B[0]
+    X0, Z0 = jaxcal.kronecker(A, B)
+    w1 = jax.random.normal(jax.random.key(4), (4, 4), jnp.float64)
+    w2 = jax.random.normal(jax.random.key(5), (4, 4), jnp.float64)
+
+    def f(xi):
+        Ap = A @ jaxcal.se3_exp(xi)
+        r = jaxcal.refine(Ap, B, X0, Z0, weighting=weighting, check=False)
+        return jnp.sum(r.X * w1) + 1e-3 * jnp.sum(r.Z * w2)
+
+    xi0 = jnp.zeros((8, 6), jnp.float64)
+    g = jax.grad(f)(xi0)
+    assert jnp.all(jnp.isfinite(g))
+    eps = 1e-6
+    for i, j in [(0, 0), (3, 4), (7, 2), (5, 5)]:
+        e = xi0.at[i, j].set(eps)
+        fd = (f(e) - f(-e)) / (2 * eps)
+        np.testing.assert_allclose(g[i, j], fd, rtol=2e-4, atol=1e-8)
+
+
+def test_gradient_finite_at_zero_noise():
+    A, B, _, _ = _problems(jax.random.key(8), 1, 6, 0.0, 0.0)
+    A, B = A[0], B[0]
+
+    def f(A):
+        c = jaxcal.calibrate(A, B, check=False, warn=False)
+        return jnp.sum(c.X) + jnp.sum(c.Z) + jnp.sum(c.X_rotation_std_deg)
+
+    g = jax.grad(f)(A)
+    assert jnp.all(jnp.isfinite(g))
+
+
+def test_nees_given_noise_scales():
+    """Covariance honesty: mean NEES over 500 trials within 20% of 12 (given sigmas)."""
+    sr, st = 0.004, 0.4
+    A, B, X, Z = _problems(jax.random.key(11), 500, 20, sr, st, side="B")
+    cal = jax.jit(
+        lambda A, B: jaxcal.calibrate(
+            A, B, weighting="given", rotation_sigma=sr, translation_sigma=st, check=False
+        )
+    )(A, B)
+    d = jnp.concatenate([_tangent_errors(cal.X, X), _tangent_errors(cal.Z, Z)], axis=-1)
+    nees = jnp.einsum("bi,bij,bj->b", d, jnp.linalg.inv(cal.covariance), d)
+    mean = float(jnp.mean(nees))
+    print(f"NEES mean (given sigmas, 500 trials): {mean:.2f} (expected 12)")
+    assert abs(mean - 12.0) < 0.2 * 12.0
+
+
+def test_nees_auto_noise_scales():
+    """Covariance honesty with noise scales estimated from the residuals (noise on A and B)."""
+    A, B, X, Z = _problems(jax.random.key(12), 500, 20, 0.004, 0.4, side="AB")
+    cal = jax.jit(lambda A, B: jaxcal.calibrate(A, B, check=False))(A, B)
+    d = jnp.concatenate([_tangent_errors(cal.X, X), _tangent_errors(cal.Z, Z)], axis=-1)
+    nees = jnp.einsum("bi,bij,bj->b", d, jnp.linalg.inv(cal.covariance), d)
+    mean = float(jnp.mean(nees))
+    print(f"NEES mean (auto weighting, noise on A and B, 500 trials): {mean:.2f} (expected 12)")
+    assert abs(mean - 12.0) < 0.2 * 12.0
+
+
+@pytest.mark.parametrize("loss", ["huber", "cauchy"])
+def test_robust_loss_resists_gross_outliers(loss):
+    """15% of the pose pairs replaced by wrong pairings (B from another pose)."""
+    n, batch = 20, 32
+    A, B, X, Z = _problems(jax.random.key(21), batch, n, 0.003, 0.3, side="AB")
+    n_out = 3
+    Bo = B.at[:, :n_out].set(jnp.roll(B, 7, axis=1)[:, :n_out])  # mismatched pairings
+    clean = jaxcal.calibrate(A, B)
+    robust = jaxcal.calibrate(A, Bo, loss=loss, rounds=6)
+    plain = jaxcal.calibrate(A, Bo)
+    e_clean = np.median(_errors(clean.Z, Z)[1])
+    e_rob = np.median(_errors(robust.Z, Z)[1])
+    e_plain = np.median(_errors(plain.Z, Z)[1])
+    r_clean, r_rob = np.median(_errors(clean.X, X)[0]), np.median(_errors(robust.X, X)[0])
+    print(f"{loss}: median |dt_Z| clean {e_clean:.3f}, robust {e_rob:.3f}, squared {e_plain:.3f}")
+    assert e_rob <= 1.5 * e_clean and r_rob <= 1.5 * r_clean
+    assert e_plain > 1.5 * e_clean
+    # The outliers are the poses that were down-weighted.
+    w = np.asarray(robust.weights)
+    assert np.all(w[:, :n_out].max(axis=1) < 0.5)
+    assert np.median(w[:, n_out:]) > 0.9
+
+
+def _single_axis_problem(key, n=12):
+    k1, k2, k3, k4 = jax.random.split(key, 4)
+    X = jaxcal.random_pose(k1, (), 100.0, jnp.float64)
+    Z = jaxcal.random_pose(k2, (), 1000.0, jnp.float64)
+    ang = jax.random.uniform(k3, (n, 1), jnp.float64, -2.0, 2.0)
+    axis = jnp.asarray([[0.0, 0.0, 1.0]])
+    A = jaxcal.make_pose(jaxcal.so3_exp(ang * axis), 300.0 * jax.random.normal(k4, (n, 3), jnp.float64))
+    B = jaxcal.se3_inverse(Z) @ A @ X
+    return A, B
+
+
+def test_degenerate_single_rotation_axis_is_reported():
+    A, B = _single_axis_problem(jax.random.key(31))
+    with pytest.warns(jaxcal.DegenerateCalibrationWarning, match="unobservable"):
+        cal = jaxcal.calibrate(A, B)
+    assert cal.status == jaxcal.RESULTS.degenerate
+    names = cal.unobservable_names()
+    assert "t_X.z" in names or "t_Z.z" in names, names
+    # Under jit: no warning, but the status says it.
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        jcal = jax.jit(lambda A, B: jaxcal.calibrate(A, B, check=False))(A, B)
+    assert jcal.status == jaxcal.RESULTS.degenerate
+
+
+def test_degenerate_pure_translations_is_reported():
+    k1, k2, k3 = jax.random.split(jax.random.key(32), 3)
+    X = jaxcal.random_pose(k1, (), 100.0, jnp.float64)
+    Z = jaxcal.random_pose(k2, (), 1000.0, jnp.float64)
+    R0 = jaxcal.random_rotation(k3, (), jnp.float64)
+    t = 300.0 * jax.random.normal(k3, (10, 3), jnp.float64)
+    A = jaxcal.make_pose(jnp.broadcast_to(R0, (10, 3, 3)), t)
+    B = jaxcal.se3_inverse(Z) @ A @ X
+    with pytest.warns(jaxcal.DegenerateCalibrationWarning):
+        cal = jaxcal.calibrate(A, B, method="shah")
+    assert cal.status == jaxcal.RESULTS.degenerate
+    assert any(name.startswith("R_") for name in cal.unobservable_names())
+
+
+def test_well_posed_is_not_degenerate(noisy_batch):
+    A, B, _, _ = noisy_batch
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        cal = jaxcal.calibrate(A[0], B[0])
+    assert cal.status == jaxcal.RESULTS.successful
+    assert cal.unobservable_names() == []
+    assert np.all(np.asarray(cal.X_rotation_std_deg) > 0)
+
+
+def test_calibrate_validates_input_outside_jit():
+    A, B, _, _ = _problems(jax.random.key(41), 1, 6, 0.0, 0.0)
+    bad = A[0].at[2, 0, 0].set(jnp.nan)
+    with pytest.raises(ValueError, match=r"A\[2\].*non-finite"):
+        jaxcal.calibrate(bad, B[0])
+    with pytest.raises(ValueError, match="method must be one of"):
+        jaxcal.calibrate(A[0], B[0], method="tsai")
+    with pytest.raises(ValueError, match="rotation_sigma"):
+        jaxcal.calibrate(A[0], B[0], weighting="given")
+    # Under jit the status reports it instead.
+    cal = jax.jit(lambda A, B: jaxcal.calibrate(A, B, check=False))(bad, B[0])
+    assert cal.status == jaxcal.RESULTS.nonfinite_poses
+
+
+def test_calibrate_every_linear_method_and_no_refine(noisy_batch):
+    A, B, X, Z = noisy_batch
+    for method in ("dual_quaternion", "kronecker", "zhuang", "shah"):
+        lin = jaxcal.calibrate(A[:4], B[:4], method=method, refine_solution=False)
+        X0, _ = jaxcal.LINEAR_METHODS[method](A[:4], B[:4])
+        np.testing.assert_allclose(lin.X, X0, atol=1e-12)
+        assert np.all(np.asarray(lin.num_steps) == 0)
+        assert np.all(np.isfinite(np.asarray(lin.covariance)))
