@@ -1,0 +1,260 @@
+"""The ``jaxcal`` command line, run in-process through ``main([...])``.
+
+All calibrations use 20 stations (the demo's size), so the jitted ``calibrate`` and the
+convention check compile once for the whole module.
+"""
+
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from jaxcal import io
+from jaxcal.__main__ import main
+from jaxcal._conventions import _inv
+from jaxcal._demo import demo_scene, solution_errors
+
+N = 20
+
+
+@pytest.fixture(scope="module")
+def scene():
+    return demo_scene(N, seed=11)
+
+
+@pytest.fixture
+def files(tmp_path, scene):
+    """Robot poses T_base<-flange (.txt, mm); camera poses T_cam<-board (.csv, m, quaternions)."""
+    robot = tmp_path / "robot.txt"
+    camera = tmp_path / "camera.csv"
+    io.save_poses(robot, scene.robot_poses)
+    cam_m = scene.camera_poses.copy()
+    cam_m[:, :3, 3] /= 1000.0
+    io.save_poses(camera, cam_m, rotation="quaternion")
+    assert camera.read_text().splitlines()[0] == "x,y,z,qw,qx,qy,qz"
+    return robot, camera
+
+
+UNITS = ["--robot-units", "mm", "--camera-units", "m", "--units", "mm"]
+
+
+def one_line_error(err: str) -> str:
+    lines = [ln for ln in err.splitlines() if ln.strip()]
+    assert len(lines) == 1, err
+    assert "Traceback" not in err
+    return lines[0]
+
+
+def test_demo_prints_every_method(capsys):
+    assert main(["demo"]) == 0
+    out = capsys.readouterr().out
+    for label in ("dual_quaternion", "kronecker", "zhuang", "shah", "calibrate (kronecker + LM)"):
+        assert label in out
+    assert "rot X (deg)" in out and "trans Z (mm)" in out
+    row = next(ln for ln in out.splitlines() if ln.startswith("calibrate (kronecker"))
+    rot_x, trans_x, rot_z, trans_z = (float(v) for v in row[28:].split()[:4])
+    assert rot_x < 1.0 and rot_z < 1.0 and trans_x < 10.0 and trans_z < 10.0
+
+
+def test_calibrate_writes_result(files, scene, tmp_path, capsys):
+    robot, camera = files
+    out = tmp_path / "result.json"
+    code = main(["calibrate", str(robot), str(camera), *UNITS, "--output", str(out)])
+    captured = capsys.readouterr()
+    assert code == 0, captured.err
+    report = captured.out
+    for text in (
+        "X = T_flange<-cam",
+        "Z = T_base<-board",
+        "quaternion (w, x, y, z)",
+        "±",
+        "Status:   successful",
+        "Observability: all 12",
+        "Convention check",
+        "OK: the given directions close the loop",
+    ):
+        assert text in report
+    result = io.load_result(out)
+    errs = solution_errors(result["X"], result["Z"], scene.X, scene.Z)
+    assert errs["rot_X_deg"] < 1.0 and errs["trans_X"] < 10.0
+    assert errs["rot_Z_deg"] < 1.0 and errs["trans_Z"] < 10.0
+    assert result["units"] == "mm"
+    assert result["setup"] == "eye-in-hand"
+    assert result["robot_direction"] == "base<-flange"
+    assert result["camera_direction"] == "cam<-board"
+    assert result["method"] == "kronecker"
+    assert result["status"] == "successful"
+    assert result["X_frame"] == "T_flange<-cam"
+    assert len(result["rotation_residuals_deg"]) == N
+
+
+def test_wrong_direction_is_detected(files, tmp_path, capsys, scene):
+    robot, camera = files
+    inverted = tmp_path / "robot_inv.txt"
+    io.save_poses(inverted, _inv(scene.robot_poses))  # T_flange<-base
+    out = tmp_path / "result.json"
+    code = main(["calibrate", str(inverted), str(camera), *UNITS, "--output", str(out)])
+    captured = capsys.readouterr()
+    assert code == 2
+    msg = one_line_error(captured.err)
+    assert "flange<-base" in msg and "--robot-direction flange<-base" in msg
+    assert "Convention check" in captured.out  # the table, so the user sees the evidence
+    assert not out.exists()
+    # Following the advice works; so does --convention-mismatch fix.
+    code = main(
+        ["calibrate", str(inverted), str(camera), *UNITS, "--robot-direction", "flange<-base"]
+    )
+    assert code == 0
+    capsys.readouterr()
+    code = main(
+        ["calibrate", str(inverted), str(camera), *UNITS, "--convention-mismatch", "fix",
+         "-o", str(out)]
+    )  # fmt: skip
+    captured = capsys.readouterr()
+    assert code == 0 and out.exists()
+    assert "replaced the given directions" in captured.out
+    assert io.load_result(out)["robot_direction"] == "flange<-base"
+
+
+def test_units_mismatch_is_detected(files, tmp_path, capsys):
+    robot, camera = files  # camera file is in metres; claim mm
+    out = tmp_path / "result.json"
+    code = main(["calibrate", str(robot), str(camera), "--units", "mm", "-o", str(out)])
+    msg = one_line_error(capsys.readouterr().err)
+    assert code == 2 and "--camera-units m" in msg
+    assert not out.exists()
+
+
+@pytest.mark.parametrize(
+    "case", ["garbage", "count", "missing", "extension", "not_rigid", "bad_option"]
+)
+def test_bad_input(files, tmp_path, capsys, case):
+    robot, camera = files
+    out = tmp_path / "result.json"
+    args = [str(robot), str(camera), *UNITS, "--output", str(out)]
+    if case == "garbage":
+        bad = tmp_path / "bad.txt"
+        lines = robot.read_text().splitlines()
+        lines[3] = "1.0 0.0 banana 2.0"
+        bad.write_text("\n".join(lines) + "\n")
+        args[0] = str(bad)
+    elif case == "count":
+        short = tmp_path / "short.csv"
+        short.write_text("\n".join(camera.read_text().splitlines()[:-1]) + "\n")
+        args[1] = str(short)
+    elif case == "missing":
+        args[0] = str(tmp_path / "nope.txt")
+    elif case == "extension":
+        out = tmp_path / "result.txt"
+        args[-1] = str(out)
+    elif case == "not_rigid":
+        bad = tmp_path / "scaled.npy"
+        T = io.load_poses(robot)
+        T[4, :3, :3] *= 1.1
+        np.save(bad, T)
+        args[0] = str(bad)
+    else:
+        args += ["--setup", "eye-on-hand"]
+    code = main(["calibrate", *args])
+    msg = one_line_error(capsys.readouterr().err)
+    assert code != 0
+    assert msg.startswith("jaxcal calibrate: error:")
+    assert not out.exists()
+
+
+@pytest.mark.parametrize("command", [[], ["calibrate"], ["simulate"], ["demo"]])
+def test_help(command, capsys):
+    assert main([*command, "--help"]) == 0
+    out = capsys.readouterr().out
+    assert out.startswith("usage: jaxcal")
+    if command == ["calibrate"]:
+        for flag in ("--setup", "--robot-direction", "--camera-direction", "--robot-units",
+                     "--units", "--method", "--no-refine", "--loss", "--output",
+                     "--quaternion-order", "T_flange<-cam"):  # fmt: skip
+            assert flag in out
+
+
+def test_module_help_subprocess():
+    r = subprocess.run(
+        [sys.executable, "-m", "jaxcal", "--help"], capture_output=True, text=True, timeout=120
+    )
+    assert r.returncode == 0, r.stderr
+    assert "calibrate" in r.stdout and "simulate" in r.stdout and "demo" in r.stdout
+
+
+def test_simulate_table_and_figure(tmp_path, capsys, monkeypatch):
+    table, fig = tmp_path / "table.csv", tmp_path / "fig.png"
+    args = ["simulate", "--n", "6", "--trials", "3", "--methods", "shah", "--no-progress",
+            "--output", str(table)]  # fmt: skip
+    assert main([*args, "--figure", str(fig)]) == 0
+    out = capsys.readouterr().out
+    assert "shah" in out and "rot X (deg)" in out
+    rows = table.read_text().splitlines()
+    assert rows[0].startswith("condition,n,method") and len(rows) == 2
+    assert fig.stat().st_size > 0
+    # Without matplotlib: one line saying so, the table is still written.
+    table.unlink()
+    monkeypatch.setitem(sys.modules, "matplotlib", None)
+    assert main([*args, "--figure", str(tmp_path / "fig2.png")]) == 0
+    err = capsys.readouterr().err
+    assert "matplotlib is not installed" in one_line_error(err)
+    assert table.exists() and not (tmp_path / "fig2.png").exists()
+
+
+def test_eye_to_hand(tmp_path, capsys):
+    s = demo_scene(N, seed=12, setup="eye-to-hand")
+    robot, camera, out = tmp_path / "robot.json", tmp_path / "camera.txt", tmp_path / "r.yaml"
+    io.save_poses(robot, s.robot_poses, units="mm")  # JSON declares its unit
+    io.save_poses(camera, s.camera_poses, layout="rows")
+    code = main(["calibrate", str(robot), str(camera), "--setup", "eye-to-hand", "-o", str(out)])
+    report = capsys.readouterr().out
+    assert code == 0
+    assert "X = T_base<-cam" in report and "Z = T_flange<-board" in report
+    result = io.load_result(out)
+    assert result["units"] == "mm" and result["setup"] == "eye-to-hand"
+    errs = solution_errors(result["X"], result["Z"], s.X, s.Z)
+    assert errs["rot_X_deg"] < 1.0 and errs["trans_X"] < 10.0
+
+
+def planar_files(tmp_path, noise):
+    """Rotations about one axis only: t_X.z and t_Z.z are not determined."""
+    from jaxcal._demo import _noisy, _pose, _rot
+    from jaxcal._simulate import NoiseModel
+
+    s = demo_scene(N, seed=11, noise=None)
+    angles = np.random.default_rng(0).uniform(-90, 90, N)
+    A = np.stack(
+        [_pose(_rot([0, 0, 1], a), [400 + 100 * np.cos(a), 100 * np.sin(a), 300.0]) for a in angles]
+    )
+    cam = _inv(_inv(s.Z) @ A @ s.X)
+    if noise:
+        small = NoiseModel(rotation=0.01, translation=0.01)
+        A, cam = _noisy(5, A, small), _noisy(6, cam, small)
+    robot, camera = tmp_path / "planar_robot.txt", tmp_path / "planar_camera.txt"
+    io.save_poses(robot, A)
+    io.save_poses(camera, cam)
+    return robot, camera
+
+
+def test_degenerate_poses_are_reported(tmp_path, capsys):
+    robot, camera = planar_files(tmp_path, noise=True)
+    out = tmp_path / "r.json"
+    code = main(["calibrate", str(robot), str(camera), "-o", str(out)])
+    report = capsys.readouterr().out
+    assert code in (0, 3)  # 3 once calibrate() flags this as degenerate
+    assert "inconclusive" in report  # the convention check cannot be sure either
+    line = next(ln for ln in report.splitlines() if ln.startswith("Observability"))
+    assert ("WEAKLY for t_X.z, t_Z.z" in line) or ("DEGENERATE" in line and "t_X.z" in line)
+
+
+def test_exactly_degenerate_poses(tmp_path, capsys):
+    robot, camera = planar_files(tmp_path, noise=False)
+    out = tmp_path / "r.json"
+    code = main(["calibrate", str(robot), str(camera), "-o", str(out)])
+    captured = capsys.readouterr()
+    assert code == 3
+    if out.exists():  # a finite, flagged result is written with its status
+        assert io.load_result(out)["status"] != "successful"
+    else:  # a non-finite one is not
+        assert "not finite" in one_line_error(captured.err)
