@@ -29,12 +29,15 @@ def _tangent_errors(T_est, T_true):
 
 
 def _errors(T_est, T_true):
-    """(rotation deg, translation) errors, numpy."""
-    d = np.asarray(jaxcal.se3_inverse(T_est) @ T_true)
-    c = np.clip((np.trace(d[..., :3, :3], axis1=-2, axis2=-1) - 1) / 2, -1, 1)
-    return np.degrees(np.arccos(c)), np.linalg.norm(
-        np.asarray(T_est)[..., :3, 3] - np.asarray(T_true)[..., :3, 3], axis=-1
-    )
+    """(rotation error in degrees, translation error), numpy.
+
+    The angle uses ``||R1 - R2||_F = 2 sqrt(2) sin(theta / 2)``, accurate for tiny angles
+    (``arccos`` of the trace is not: it loses half the digits near 0).
+    """
+    T_est, T_true = np.asarray(T_est), np.asarray(T_true)
+    dR = np.linalg.norm(T_est[..., :3, :3] - T_true[..., :3, :3], axis=(-2, -1))
+    angle = 2 * np.arcsin(np.clip(dR / (2 * np.sqrt(2)), 0, 1))
+    return np.degrees(angle), np.linalg.norm(T_est[..., :3, 3] - T_true[..., :3, 3], axis=-1)
 
 
 @pytest.fixture(scope="module")
@@ -48,9 +51,9 @@ def test_noise_free_refinement_is_exact_and_finite(weighting):
     X0, Z0 = jaxcal.kronecker(A, B)
     r = jaxcal.refine(A, B, X0, Z0, weighting=weighting)
     er, et = _errors(r.X, X)
-    assert er.max() < 1e-9 and (et / np.linalg.norm(np.asarray(X)[:, :3, 3], axis=-1)).max() < 1e-7
+    assert np.radians(er).max() < 1e-9 and (et / np.linalg.norm(np.asarray(X)[:, :3, 3], axis=-1)).max() < 1e-7
     er, et = _errors(r.Z, Z)
-    assert er.max() < 1e-9 and (et / np.linalg.norm(np.asarray(Z)[:, :3, 3], axis=-1)).max() < 1e-7
+    assert np.radians(er).max() < 1e-9 and (et / np.linalg.norm(np.asarray(Z)[:, :3, 3], axis=-1)).max() < 1e-7
     for leaf in jax.tree_util.tree_leaves(r):
         if jnp.issubdtype(jnp.asarray(leaf).dtype, jnp.floating):
             assert jnp.all(jnp.isfinite(leaf))

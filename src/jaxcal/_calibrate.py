@@ -134,6 +134,7 @@ def calibrate(
     loss_scale: float | None = None,
     rounds: int = 4,
     max_steps: int = 100,
+    residual_frame: str = "X.source",
     check: bool = True,
     warn: bool = True,
 ) -> Calibration:
@@ -164,6 +165,7 @@ def calibrate(
         loss_scale=loss_scale,
         rounds=rounds if refine_solution else 0,
         max_steps=max_steps if refine_solution else 0,
+        residual_frame=residual_frame,
         check=False,
     )
     res = pose_residuals(A, B, ref.X, ref.Z)

@@ -10,14 +10,15 @@ rigid, ``||A_i X - Z B_i||_F = ||E_i - I||_F`` exactly, so
 
 * ``weighting="paper"`` uses the 12 entries of the top of ``E_i - I`` and minimises the
   paper's ``E = sum_i ||A_i X - Z B_i||_F^2`` itself;
-* ``weighting="given"`` and ``"auto"`` use the 6-vector ``r_i = log(E_i)`` whitened by
-  ``C = diag(sigma_t^2 I, sigma_r^2 I)``, from given noise scales or (``"auto"``) from the
-  residuals themselves, re-estimated for a few rounds, so that neither the unitless
-  rotation part nor the metric translation part dominates.
+* ``weighting="given"`` and ``"auto"`` use the 6-vector ``r_i = log(E_i)`` whitened by a
+  diagonal ``C``: ``diag(sigma_t^2 I, sigma_r^2 I)`` from given noise scales, or
+  (``"auto"``) one scale per coordinate estimated from the residuals themselves,
+  re-estimated for a few rounds, so that neither the unitless rotation part nor the metric
+  translation part dominates.
 
 To first order ``log(E_i) = Ad(X^-1) xi_A,i - xi_B,i`` for tangent noise ``xi`` on ``A_i``
 and ``B_i``: its covariance is the same for every pose (noise on ``A`` also correlates
-rotation and translation through the lever arm ``t_X``, which the two-scale model
+rotation and translation through the lever arm ``t_X``, which the diagonal model
 ignores). The reported covariance is the Gauss--Newton ``H^-1`` of the whitened problem for
 ``"given"`` and ``"auto"``; for ``"paper"``, whose unweighted residuals have no noise model,
 it is the sandwich ``H^-1 M H^-1`` with the pooled residual covariance in ``M``
@@ -103,18 +104,72 @@ def _robust_weights(u, loss: Loss, c):
 
 
 def _tolerances(dtype):
-    return (1e-10, 1e-10) if dtype == jnp.float64 else (1e-5, 1e-6)
+    # Tighter than this only adds LM steps rejected for round-off (y is already exact to
+    # ~1e-8 rad and 1e-8 of the data scale, which leaves E exact to far below 1e-9 relative).
+    return (1e-8, 1e-8) if dtype == jnp.float64 else (1e-4, 1e-5)
+
+
+#: The four frames a loop error can be expressed in: ``E_f = G_i E_i G_i^-1`` with
+#: ``E_i = (Z B_i)^-1 A_i X`` and ``G_i = I, X, Z B_i, B_i``. Rotation noise far from a frame's
+#: origin reaches the translation part through a lever arm; in the frame where the noise
+#: "lives" (e.g. the board frame for PnP noise) rotation and translation noise decouple.
+RESIDUAL_FRAMES = ("X.source", "X.target", "Z.target", "Z.source")
+
+
+def _adjoint_apply(G, r):
+    """``Ad(G) r`` for tangent ``r = (rho, omega)``: ``(R rho + t x R omega, R omega)``."""
+    R, t = G[..., :3, :3], G[..., :3, 3]
+    Rw = jnp.einsum("...ij,...j->...i", R, r[..., 3:])
+    Rr = jnp.einsum("...ij,...j->...i", R, r[..., :3])
+    return jnp.concatenate([Rr + jnp.cross(t, Rw), Rw], axis=-1)
+
+
+def frame_residuals(A, B, X, Z, frame):
+    """``log`` of the loop errors in the frame selected by the one-hot ``frame`` (4,).
+
+    ``log(G E G^-1) = Ad(G) log(E)``; the selection is a one-hot combination of the four
+    candidate ``G_i`` (exact: the others are multiplied by 0), so it can be traced.
+    """
+    r = se3_log(loop_errors(A, B, X, Z))
+    eye = jnp.broadcast_to(jnp.eye(4, dtype=A.dtype), A.shape)
+    G = (
+        frame[0] * eye
+        + frame[1] * _bcast(X, A)
+        + frame[2] * (_bcast(Z, B) @ B)
+        + frame[3] * B
+    )
+    return _adjoint_apply(G, r)
 
 
 def _residuals(y, args, paper: bool):
-    """Whitened, weighted residuals at ``X = Xc exp(y[:6])``, ``Z = Zc exp(y[6:])``."""
-    A, B, Xc, Zc, W, sqrt_w = args
-    E = loop_errors(A, B, Xc @ se3_exp(y[:6]), Zc @ se3_exp(y[6:]))
-    r = _paper_residuals(E) if paper else se3_log(E) @ W.T
+    """Whitened, weighted residuals at ``X = Xc exp(y[:6])``, ``Z = Zc exp(y[6:])``.
+
+    ``W`` is the 6 x 6 whitening matrix of the loop error's log in the chosen ``frame``, or
+    for ``paper`` a (12,) weight vector for the entries of ``E_i - I`` (1 for rotation, the
+    data scale for translation entries, so that the objective is ``E`` in input units
+    although the data are normalised).
+    """
+    A, B, Xc, Zc, W, sqrt_w, frame = args
+    X, Z = Xc @ se3_exp(y[:6]), Zc @ se3_exp(y[6:])
+    if paper:
+        r = _paper_residuals(loop_errors(A, B, X, Z)) * W[None, :]
+    else:
+        r = frame_residuals(A, B, X, Z, frame) @ W.T
     return r * sqrt_w[:, None]
 
 
-def _solve_round(A, B, Xc, Zc, W, sqrt_w, paper: bool, max_steps: int):
+def _best_frame(A, B, X, Z):
+    """One-hot of the frame with the smallest RMS translation residual."""
+    ms = jnp.stack(
+        [
+            jnp.sum(frame_residuals(A, B, X, Z, jax.nn.one_hot(k, 4, dtype=A.dtype))[:, :3] ** 2)
+            for k in range(4)
+        ]
+    )
+    return jax.nn.one_hot(jnp.argmin(ms), 4, dtype=A.dtype)
+
+
+def _solve_round(A, B, Xc, Zc, W, sqrt_w, frame, paper: bool, max_steps: int):
     """One LM solve around ``(Xc, Zc)`` with fixed whitening ``W`` and pose weights."""
     residuals = partial(_residuals, paper=paper)
 
@@ -127,7 +182,7 @@ def _solve_round(A, B, Xc, Zc, W, sqrt_w, paper: bool, max_steps: int):
         residuals,
         solver,
         y0,
-        args=(A, B, Xc, Zc, W, sqrt_w),
+        args=(A, B, Xc, Zc, W, sqrt_w, frame),
         max_steps=max_steps,
         throw=False,
     )
@@ -136,16 +191,16 @@ def _solve_round(A, B, Xc, Zc, W, sqrt_w, paper: bool, max_steps: int):
 
 
 def _pooled_cov(r, w, floor):
-    """``diag(sigma_t^2 I, sigma_r^2 I)`` from weighted residuals ``r`` (n, 6).
+    """``diag(sigma_1^2, ..., sigma_6^2)`` of the weighted residuals ``r`` (n, 6).
 
-    Two scales only (not the full 6 x 6 covariance, which 20 poses estimate too poorly for
-    the estimate to be used as its own weighting); 6 of the 6n residual degrees of freedom
-    per block are taken by the 12 parameters.
+    One scale per coordinate of the loop error (in the frame of ``(Z B_i)^-1 A_i X``, for an
+    eye-in-hand set-up the camera frame, where a camera's depth noise is one axis). The full
+    6 x 6 covariance is not estimated: with 20 poses its sampling noise, fed back as the
+    weighting, made the reported covariance over-confident. The 12 parameters take 2 of the
+    n residual degrees of freedom of each coordinate.
     """
-    dof = jnp.maximum(3.0 * jnp.sum(w) - 6.0, 1.0)
-    sig_t2 = jnp.einsum("n,ni->", w, r[:, :3] ** 2) / dof
-    sig_r2 = jnp.einsum("n,ni->", w, r[:, 3:] ** 2) / dof
-    diag = jnp.concatenate([jnp.full(3, sig_t2), jnp.full(3, sig_r2)])
+    dof = jnp.maximum(jnp.sum(w) - 2.0, 1.0)
+    diag = jnp.einsum("n,ni->i", w, r**2) / dof
     return jnp.diag(diag + 1e-9 * jnp.sum(diag) / 6.0 + floor)
 
 
@@ -161,6 +216,7 @@ def _refine_single(
     loss_scale: float,
     rounds: int,
     max_steps: int,
+    residual_frame: str,
 ):
     dtype = A.dtype
     s = translation_scale(A, B)
@@ -175,17 +231,22 @@ def _refine_single(
     else:
         C = jnp.eye(6, dtype=dtype)
     adaptive = weighting == "auto" or loss != "squared"
+    # Entries of the top 3 x 4 of E_i - I, row-major: translations are entries 3, 7, 11.
+    paper_weights = jnp.where(jnp.arange(12) % 4 == 3, s, 1.0).astype(dtype)
+
+    def whitening(C):
+        return paper_weights if paper else _whitener(C)
 
     def reweight(X, Z, w, C):
         """New (whitening covariance, pose weights) from the residuals at ``(X, Z)``."""
         if paper:
             if loss == "squared":
                 return C, w
-            e = _paper_residuals(loop_errors(An, Bn, X, Z))
+            e = _paper_residuals(loop_errors(An, Bn, X, Z)) * paper_weights[None, :]
             sigma2 = jnp.sum(w[:, None] * e**2) / jnp.maximum(jnp.sum(w) * 12.0 - 12.0, 1.0)
             u = jnp.sqrt(jnp.sum(e**2, axis=-1) / (sigma2 + floor) / 2.0 + floor)
             return C, _robust_weights(u, loss, loss_scale)
-        r = se3_log(loop_errors(An, Bn, X, Z))
+        r = frame_residuals(An, Bn, X, Z, frame)
         if weighting == "auto":
             C = _pooled_cov(r, w, floor)
         u = jnp.sqrt(jnp.sum((r @ _whitener(C).T) ** 2, axis=-1) + floor)
@@ -196,12 +257,18 @@ def _refine_single(
         if adaptive:
             C, w = reweight(X, Z, w, C)
         X, Z, num, result = _solve_round(
-            An, Bn, X, Z, _whitener(C), jnp.sqrt(w), paper, max_steps
+            An, Bn, X, Z, whitening(C), jnp.sqrt(w), frame, paper, max_steps
         )
         return (X, Z, w, C, steps + num), result
 
+    if residual_frame == "auto":
+        frame = _best_frame(An, Bn, X, Z)
+    else:
+        frame = jax.nn.one_hot(RESIDUAL_FRAMES.index(residual_frame), 4, dtype=dtype)
     init = (X, Z, jnp.ones(n, dtype), C, jnp.zeros((), jnp.int32))
-    n_rounds = (rounds if adaptive else 1) if max_steps > 0 else 0
+    # Fixed weights still get two rounds: the restart (fresh trust region, re-centred chart)
+    # takes the final Gauss-Newton steps that round-off-driven step rejections stall on.
+    n_rounds = (rounds if adaptive else 2) if max_steps > 0 else 0
     if n_rounds > 0:
         (X, Z, w, C, steps), results = jax.lax.scan(one_round, init, None, length=n_rounds)
         result = jax.tree_util.tree_map(lambda x: x[-1], results)
@@ -209,10 +276,12 @@ def _refine_single(
         w, steps = init[2], init[4]
         result = optx.RESULTS.where(jnp.asarray(True), optx.RESULTS.successful, optx.RESULTS.successful)
     # Noise covariance, information and covariance at the optimum (normalised units).
-    r = se3_log(loop_errors(An, Bn, X, Z))
+    r = frame_residuals(An, Bn, X, Z, frame)
     if weighting == "auto":
         C = _pooled_cov(r, w, floor)
-    stats = linearised_statistics(An, Bn, X, Z, C, w, paper, model_is_exact=not paper)
+    stats = linearised_statistics(
+        An, Bn, X, Z, whitening(C), w, frame, paper, model_is_exact=not paper
+    )
     info, cov, objective = stats
     # Back to input length units: tangent order (rho_X, omega_X, rho_Z, omega_Z).
     Ds = jnp.concatenate([jnp.full(3, s), jnp.ones(3, dtype)])
@@ -223,12 +292,10 @@ def _refine_single(
     Xu, Zu = X.at[:3, 3].multiply(s), Z.at[:3, 3].multiply(s)
     D_loop = A @ _bcast(Xu, A) - _bcast(Zu, B) @ B
     E = jnp.sum(D_loop * D_loop)
-    if paper:
-        objective = jnp.sum(w[:, None, None] * D_loop * D_loop)
     return Xu, Zu, E, objective, w, C_user, info_user, cov_user, steps, result
 
 
-def linearised_statistics(A, B, X, Z, C, w, paper: bool, model_is_exact: bool):
+def linearised_statistics(A, B, X, Z, W, w, frame, paper: bool, model_is_exact: bool):
     """``(H, Cov, objective)`` of the whitened, weighted problem linearised at ``(X, Z)``.
 
     ``H = sum_i J_i^T J_i`` over the per-pose residual Jacobians with respect to the
@@ -239,8 +306,7 @@ def linearised_statistics(A, B, X, Z, C, w, paper: bool, model_is_exact: bool):
     below ``1e-12`` of the largest are given a huge variance (they are unobservable).
     """
     dtype = A.dtype
-    W = _whitener(C)
-    args = (A, B, X, Z, W, jnp.sqrt(w))
+    args = (A, B, X, Z, W, jnp.sqrt(w), frame)
     y0 = jnp.zeros(12, dtype)
     resid = _residuals(y0, args, paper)  # (n, k)
     J = jax.jacfwd(lambda y: _residuals(y, args, paper))(y0)  # (n, k, 12)
@@ -273,6 +339,7 @@ def refine(
     loss_scale: float | None = None,
     rounds: int = 4,
     max_steps: int = 100,
+    residual_frame: str = "X.source",
     check: bool = True,
 ) -> Refinement:
     """Refine ``(X0, Z0)`` by Levenberg--Marquardt on SE(3) (see the module docstring).
@@ -282,8 +349,12 @@ def refine(
     ``translation_sigma`` (input length units); ``"auto"`` (default) estimates the 6 x 6
     residual covariance from the residuals, ``rounds`` times. ``loss``: ``"squared"``,
     ``"huber"`` or ``"cauchy"`` (iteratively reweighted per pose, threshold ``loss_scale``
-    on the whitened residual norm). Runs under ``jit``/``vmap``; differentiable (optimistix's
-    implicit adjoint) with respect to ``A``, ``B``, ``X0``, ``Z0``.
+    on the whitened residual norm). ``residual_frame``: where the loop error is expressed
+    (:data:`RESIDUAL_FRAMES`, default ``"X.source"``: ``(Z B_i)^-1 A_i X``; ``"auto"`` picks the
+    one with the smallest translation residuals at the start, where rotation noise has the
+    shortest lever arm; it did not improve held-out residuals on the real data sets, hence
+    not the default). Runs under ``jit``/``vmap``; differentiable (optimistix's implicit
+    adjoint) with respect to ``A``, ``B``, ``X0``, ``Z0``.
     """
     from ._solution import prepare_pose_pairs
 
@@ -292,6 +363,10 @@ def refine(
     Z0 = jnp.asarray(Z0, A.dtype)
     if weighting not in ("auto", "given", "paper"):
         raise ValueError(f"weighting must be 'auto', 'given' or 'paper', got {weighting!r}")
+    if residual_frame != "auto" and residual_frame not in RESIDUAL_FRAMES:
+        raise ValueError(
+            f"residual_frame must be 'auto' or one of {RESIDUAL_FRAMES}, got {residual_frame!r}"
+        )
     if loss not in LOSS_SCALES:
         raise ValueError(f"loss must be one of {sorted(LOSS_SCALES)}, got {loss!r}")
     if weighting == "given":
@@ -319,6 +394,7 @@ def refine(
             loss_scale=c,
             rounds=rounds,
             max_steps=max_steps,
+            residual_frame=residual_frame,
         )
 
     batch = A.shape[:-3]
