@@ -89,3 +89,14 @@ from ._simulate import (
     simulate_problem as simulate_problem,
 )
 from . import io as io  # noqa: E402
+from ._conventions import (  # noqa: E402
+    CAMERA_DIRECTIONS as CAMERA_DIRECTIONS,
+    FRAMES as FRAMES,
+    ROBOT_DIRECTIONS as ROBOT_DIRECTIONS,
+    SETUPS as SETUPS,
+    ConventionReport as ConventionReport,
+    convention_check as convention_check,
+    pose_pairs as pose_pairs,
+)
+from ._refine import RESIDUAL_FRAMES as RESIDUAL_FRAMES  # noqa: E402
+from ._report import format_report as format_report  # noqa: E402

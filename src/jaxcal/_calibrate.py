@@ -134,7 +134,7 @@ def calibrate(
     loss_scale: float | None = None,
     rounds: int = 4,
     max_steps: int = 100,
-    residual_frame: str = "X.source",
+    residual_frame: str = "auto",
     check: bool = True,
     warn: bool = True,
 ) -> Calibration:
@@ -213,4 +213,3 @@ def calibrate(
 
 class DegenerateCalibrationWarning(UserWarning):
     """The poses do not determine all of X and Z."""
-

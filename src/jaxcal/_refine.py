@@ -16,10 +16,16 @@ rigid, ``||A_i X - Z B_i||_F = ||E_i - I||_F`` exactly, so
   re-estimated for a few rounds, so that neither the unitless rotation part nor the metric
   translation part dominates.
 
-To first order ``log(E_i) = Ad(X^-1) xi_A,i - xi_B,i`` for tangent noise ``xi`` on ``A_i``
-and ``B_i``: its covariance is the same for every pose (noise on ``A`` also correlates
-rotation and translation through the lever arm ``t_X``, which the diagonal model
-ignores). The reported covariance is the Gauss--Newton ``H^-1`` of the whitened problem for
+To first order ``log(E_i) = Ad(X^-1) xi_A,i - xi_B,i`` for right-multiplied tangent noise
+``xi`` on ``A_i`` and ``B_i``: its covariance is the same for every pose, but rotation noise
+about a distant point (a PnP error seen from a camera 1 m away from the board) reaches the
+translation part through the lever arm, which a diagonal model would count twice. The loop
+error can be expressed in any of four frames (:data:`RESIDUAL_FRAMES`,
+``E_f = G_i E_i G_i^-1``); by default the refinement runs in all four (vmapped) and keeps
+the fit whose rotation misfit ``sum_i w_i ||R_E_i - I||_F^2`` (the same in every frame) is
+smallest: in a frame where rotation noise is double-counted as translation the rotations
+are pulled away from the data. On both real data sets the chosen frame is the board's, and
+it keeps held-out rotation residuals at the level of Shah's rotation-only estimate. The reported covariance is the Gauss--Newton ``H^-1`` of the whitened problem for
 ``"given"`` and ``"auto"``; for ``"paper"``, whose unweighted residuals have no noise model,
 it is the sandwich ``H^-1 M H^-1`` with the pooled residual covariance in ``M``
 (see :func:`linearised_statistics`). A full 6 x 6 covariance estimated from the residuals
@@ -132,12 +138,7 @@ def frame_residuals(A, B, X, Z, frame):
     """
     r = se3_log(loop_errors(A, B, X, Z))
     eye = jnp.broadcast_to(jnp.eye(4, dtype=A.dtype), A.shape)
-    G = (
-        frame[0] * eye
-        + frame[1] * _bcast(X, A)
-        + frame[2] * (_bcast(Z, B) @ B)
-        + frame[3] * B
-    )
+    G = frame[0] * eye + frame[1] * _bcast(X, A) + frame[2] * (_bcast(Z, B) @ B) + frame[3] * B
     return _adjoint_apply(G, r)
 
 
@@ -156,17 +157,6 @@ def _residuals(y, args, paper: bool):
     else:
         r = frame_residuals(A, B, X, Z, frame) @ W.T
     return r * sqrt_w[:, None]
-
-
-def _best_frame(A, B, X, Z):
-    """One-hot of the frame with the smallest RMS translation residual."""
-    ms = jnp.stack(
-        [
-            jnp.sum(frame_residuals(A, B, X, Z, jax.nn.one_hot(k, 4, dtype=A.dtype))[:, :3] ** 2)
-            for k in range(4)
-        ]
-    )
-    return jax.nn.one_hot(jnp.argmin(ms), 4, dtype=A.dtype)
 
 
 def _solve_round(A, B, Xc, Zc, W, sqrt_w, frame, paper: bool, max_steps: int):
@@ -221,15 +211,15 @@ def _refine_single(
     dtype = A.dtype
     s = translation_scale(A, B)
     An, Bn = A.at[:, :3, 3].divide(s), B.at[:, :3, 3].divide(s)
-    X, Z = X0.at[:3, 3].divide(s), Z0.at[:3, 3].divide(s)
+    X0n, Z0n = X0.at[:3, 3].divide(s), Z0.at[:3, 3].divide(s)
     n = A.shape[0]
     paper = weighting == "paper"
     floor = 1e-30 if dtype == jnp.float64 else 1e-20
     if weighting == "given":
         sig_t, sig_r = sigmas[0] / s, sigmas[1]
-        C = jnp.diag(jnp.concatenate([jnp.full(3, sig_t**2), jnp.full(3, sig_r**2)]))
+        C0 = jnp.diag(jnp.concatenate([jnp.full(3, sig_t**2), jnp.full(3, sig_r**2)]))
     else:
-        C = jnp.eye(6, dtype=dtype)
+        C0 = jnp.eye(6, dtype=dtype)
     adaptive = weighting == "auto" or loss != "squared"
     # Entries of the top 3 x 4 of E_i - I, row-major: translations are entries 3, 7, 11.
     paper_weights = jnp.where(jnp.arange(12) % 4 == 3, s, 1.0).astype(dtype)
@@ -237,7 +227,7 @@ def _refine_single(
     def whitening(C):
         return paper_weights if paper else _whitener(C)
 
-    def reweight(X, Z, w, C):
+    def reweight(X, Z, w, C, frame):
         """New (whitening covariance, pose weights) from the residuals at ``(X, Z)``."""
         if paper:
             if loss == "squared":
@@ -252,29 +242,48 @@ def _refine_single(
         u = jnp.sqrt(jnp.sum((r @ _whitener(C).T) ** 2, axis=-1) + floor)
         return C, _robust_weights(u, loss, loss_scale)
 
-    def one_round(carry, _):
-        X, Z, w, C, steps = carry
-        if adaptive:
-            C, w = reweight(X, Z, w, C)
-        X, Z, num, result = _solve_round(
-            An, Bn, X, Z, whitening(C), jnp.sqrt(w), frame, paper, max_steps
-        )
-        return (X, Z, w, C, steps + num), result
-
-    if residual_frame == "auto":
-        frame = _best_frame(An, Bn, X, Z)
-    else:
-        frame = jax.nn.one_hot(RESIDUAL_FRAMES.index(residual_frame), 4, dtype=dtype)
-    init = (X, Z, jnp.ones(n, dtype), C, jnp.zeros((), jnp.int32))
     # Fixed weights still get two rounds: the restart (fresh trust region, re-centred chart)
     # takes the final Gauss-Newton steps that round-off-driven step rejections stall on.
     n_rounds = (rounds if adaptive else 2) if max_steps > 0 else 0
-    if n_rounds > 0:
-        (X, Z, w, C, steps), results = jax.lax.scan(one_round, init, None, length=n_rounds)
-        result = jax.tree_util.tree_map(lambda x: x[-1], results)
-    else:  # no refinement: statistics at the initial estimate
-        w, steps = init[2], init[4]
-        result = optx.RESULTS.where(jnp.asarray(True), optx.RESULTS.successful, optx.RESULTS.successful)
+
+    def run(frame):
+        def one_round(carry, _):
+            X, Z, w, C, steps = carry
+            if adaptive:
+                C, w = reweight(X, Z, w, C, frame)
+            X, Z, num, result = _solve_round(
+                An, Bn, X, Z, whitening(C), jnp.sqrt(w), frame, paper, max_steps
+            )
+            return (X, Z, w, C, steps + num), result
+
+        init = (X0n, Z0n, jnp.ones(n, dtype), C0, jnp.zeros((), jnp.int32))
+        if n_rounds == 0:  # no refinement: statistics at the initial estimate
+            ok = optx.RESULTS.successful
+            return init, optx.RESULTS.where(jnp.asarray(True), ok, ok)
+        carry, results = jax.lax.scan(one_round, init, None, length=n_rounds)
+        return carry, jax.tree_util.tree_map(lambda x: x[-1], results)
+
+    if residual_frame != "auto" or paper:
+        index = 0 if paper else RESIDUAL_FRAMES.index(residual_frame)
+        frame = jax.nn.one_hot(index, 4, dtype=dtype)
+        (X, Z, w, C, steps), result = run(frame)
+    else:
+        # Refine in all four frames (vmapped) and keep the fit whose rotations agree best
+        # (the rotation residual is the same in every frame): a frame in which rotation
+        # noise is double-counted as translation pulls the rotations away from it.
+        frames = jnp.eye(4, dtype=dtype)
+        (Xs, Zs, ws, Cs, stepss), results = jax.vmap(run)(frames)
+        rot_entries = jnp.asarray([0, 1, 2, 4, 5, 6, 8, 9, 10])
+
+        def rotation_misfit(X, Z, w):
+            e = _paper_residuals(loop_errors(An, Bn, X, Z))[:, rot_entries]
+            return jnp.sum(w[:, None] * e**2)
+
+        k = jnp.argmin(jax.vmap(rotation_misfit)(Xs, Zs, ws))
+        frame = frames[k]
+        X, Z, w, C = Xs[k], Zs[k], ws[k], Cs[k]
+        steps = jnp.sum(stepss)
+        result = jax.tree_util.tree_map(lambda x: x[k], results)
     # Noise covariance, information and covariance at the optimum (normalised units).
     r = frame_residuals(An, Bn, X, Z, frame)
     if weighting == "auto":
@@ -320,7 +329,9 @@ def linearised_statistics(A, B, X, Z, W, w, frame, paper: bool, model_is_exact: 
     lam, V = jnp.linalg.eigh(0.5 * (H + H.T))
     lam_max = jnp.max(lam)
     ok = lam > 1e-12 * lam_max
-    inv_lam = jnp.where(ok, 1.0 / jnp.where(ok, lam, 1.0), 1e12 / jnp.where(lam_max > 0, lam_max, 1.0))
+    inv_lam = jnp.where(
+        ok, 1.0 / jnp.where(ok, lam, 1.0), 1e12 / jnp.where(lam_max > 0, lam_max, 1.0)
+    )
     H_inv = (V * inv_lam[None, :]) @ V.T
     cov = H_inv @ M @ H_inv
     return H, 0.5 * (cov + cov.T), jnp.sum(resid**2)
@@ -339,7 +350,7 @@ def refine(
     loss_scale: float | None = None,
     rounds: int = 4,
     max_steps: int = 100,
-    residual_frame: str = "X.source",
+    residual_frame: str = "auto",
     check: bool = True,
 ) -> Refinement:
     """Refine ``(X0, Z0)`` by Levenberg--Marquardt on SE(3) (see the module docstring).
@@ -350,10 +361,8 @@ def refine(
     residual covariance from the residuals, ``rounds`` times. ``loss``: ``"squared"``,
     ``"huber"`` or ``"cauchy"`` (iteratively reweighted per pose, threshold ``loss_scale``
     on the whitened residual norm). ``residual_frame``: where the loop error is expressed
-    (:data:`RESIDUAL_FRAMES`, default ``"X.source"``: ``(Z B_i)^-1 A_i X``; ``"auto"`` picks the
-    one with the smallest translation residuals at the start, where rotation noise has the
-    shortest lever arm; it did not improve held-out residuals on the real data sets, hence
-    not the default). Runs under ``jit``/``vmap``; differentiable (optimistix's implicit
+    (:data:`RESIDUAL_FRAMES`; default ``"auto"``: refine in all four, vmapped, and keep the
+    fit with the smallest rotation misfit, which is the same quantity in every frame). Runs under ``jit``/``vmap``; differentiable (optimistix's implicit
     adjoint) with respect to ``A``, ``B``, ``X0``, ``Z0``.
     """
     from ._solution import prepare_pose_pairs
@@ -377,9 +386,7 @@ def refine(
                 f"noise scales must be positive, got rotation_sigma={rotation_sigma}, "
                 f"translation_sigma={translation_sigma}"
             )
-    sigmas = jnp.asarray(
-        [translation_sigma or 1.0, rotation_sigma or 1.0], dtype=A.dtype
-    )
+    sigmas = jnp.asarray([translation_sigma or 1.0, rotation_sigma or 1.0], dtype=A.dtype)
     c = LOSS_SCALES[loss] if loss_scale is None else float(loss_scale)
 
     def single(A, B, X0, Z0):
