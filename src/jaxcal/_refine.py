@@ -25,7 +25,9 @@ error can be expressed in any of four frames (:data:`RESIDUAL_FRAMES`,
 the fit whose rotation misfit ``sum_i w_i ||R_E_i - I||_F^2`` (the same in every frame) is
 smallest: in a frame where rotation noise is double-counted as translation the rotations
 are pulled away from the data. On both real data sets the chosen frame is the board's, and
-it keeps held-out rotation residuals at the level of Shah's rotation-only estimate. The reported covariance is the Gauss--Newton ``H^-1`` of the whitened problem for
+it keeps held-out rotation residuals at the level of Shah's rotation-only estimate.
+
+The reported covariance is the Gauss--Newton ``H^-1`` of the whitened problem for
 ``"given"`` and ``"auto"``; for ``"paper"``, whose unweighted residuals have no noise model,
 it is the sandwich ``H^-1 M H^-1`` with the pooled residual covariance in ``M``
 (see :func:`linearised_statistics`). A full 6 x 6 covariance estimated from the residuals
@@ -362,8 +364,9 @@ def refine(
     ``"huber"`` or ``"cauchy"`` (iteratively reweighted per pose, threshold ``loss_scale``
     on the whitened residual norm). ``residual_frame``: where the loop error is expressed
     (:data:`RESIDUAL_FRAMES`; default ``"auto"``: refine in all four, vmapped, and keep the
-    fit with the smallest rotation misfit, which is the same quantity in every frame). Runs under ``jit``/``vmap``; differentiable (optimistix's implicit
-    adjoint) with respect to ``A``, ``B``, ``X0``, ``Z0``.
+    fit with the smallest rotation misfit, which is the same quantity in every frame).
+    Runs under ``jit``/``vmap``; differentiable (optimistix's implicit adjoint) with respect
+    to ``A``, ``B``, ``X0``, ``Z0``.
     """
     from ._solution import prepare_pose_pairs
 
