@@ -1,0 +1,111 @@
+"""Refinement: accuracy against the linear methods and speed against SciPy (printed tables).
+
+    python benchmarks/bench_refine.py [--trials 1000] [--n 5 10 20 50] [--speed-batch 1000]
+
+Accuracy: medians over trials of the paper's setting (uniform noise on Z-Y-Z Euler angles
++-0.5 deg and positions +-1 mm, noise on A and B), for each linear method and for
+``calibrate`` (Kronecker + LM, auto weighting): rotation error of X (deg) and translation
+error of X and Z (mm). Convergence: the fraction of problems on which the paper's ``E``
+refined from each linear start reaches the minimum refined from the truth (1e-9 relative).
+Speed: ``refine(weighting="paper")`` of a batch under jit+vmap against
+``scipy.optimize.least_squares(method="lm")`` on the same residual, problem by problem.
+"""
+
+import argparse
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+jax.config.update("jax_enable_x64", True)
+
+import jaxcal  # noqa: E402
+
+
+def _err(T, T0):
+    T, T0 = np.asarray(T), np.asarray(T0)
+    dR = np.linalg.norm(T[..., :3, :3] - T0[..., :3, :3], axis=(-2, -1))
+    ang = np.degrees(2 * np.arcsin(np.clip(dR / (2 * np.sqrt(2)), 0, 1)))
+    return ang, np.linalg.norm(T[..., :3, 3] - T0[..., :3, 3], axis=-1)
+
+
+def accuracy(trials, ns):
+    print(f"\nMedian errors over {trials} trials, paper's noise on A and B")
+    print(f"{'n':>3} {'method':>16} {'R_X deg':>9} {'t_X mm':>8} {'t_Z mm':>8} {'E reached':>10}")
+    cal_fn = jax.jit(lambda A, B: jaxcal.calibrate(A, B, check=False, warn=False))
+    ref_fn = jax.jit(lambda A, B, X, Z: jaxcal.refine(A, B, X, Z, weighting="paper", check=False))
+    for n in ns:
+        p = jaxcal.simulate_batch(jax.random.key(n), trials, n)
+        E_truth = np.asarray(ref_fn(p.A, p.B, p.X, p.Z).E)
+        for m, f in jaxcal.LINEAR_METHODS.items():
+            X, Z = f(p.A, p.B, check=False)
+            E = np.asarray(ref_fn(p.A, p.B, X, Z).E)
+            reached = np.mean(np.abs(E / E_truth - 1) < 1e-9)
+            rx, tx = _err(X, p.X)
+            _, tz = _err(Z, p.Z)
+            print(
+                f"{n:>3} {m:>16} {np.median(rx):>9.4f} {np.median(tx):>8.3f}"
+                f" {np.median(tz):>8.3f} {reached:>10.4f}"
+            )
+        c = cal_fn(p.A, p.B)
+        rx, tx = _err(c.X, p.X)
+        _, tz = _err(c.Z, p.Z)
+        print(
+            f"{n:>3} {'calibrate':>16} {np.median(rx):>9.4f} {np.median(tx):>8.3f}"
+            f" {np.median(tz):>8.3f} {'':>10}"
+        )
+
+
+def speed(batch, n):
+    from scipy.optimize import least_squares
+
+    p = jaxcal.simulate_batch(jax.random.key(99), batch, n)
+    X0, Z0 = jaxcal.kronecker(p.A, p.B)
+    f = jax.jit(lambda A, B, X, Z: jaxcal.refine(A, B, X, Z, weighting="paper", check=False))
+    t = time.perf_counter()
+    jax.block_until_ready(f(p.A, p.B, X0, Z0).X)
+    compile_s = time.perf_counter() - t
+    t = time.perf_counter()
+    out = f(p.A, p.B, X0, Z0)
+    jax.block_until_ready(out.X)
+    jax_s = (time.perf_counter() - t) / batch
+
+    A, B, X0n, Z0n = (np.asarray(v) for v in (p.A, p.B, X0, Z0))
+
+    def se3_exp_np(xi):
+        return np.asarray(jaxcal.se3_exp(jnp.asarray(xi)))
+
+    def residual(y, A, B, X0, Z0):
+        X = X0 @ se3_exp_np(y[:6])
+        Z = Z0 @ se3_exp_np(y[6:])
+        return (A @ X - Z @ B)[:, :3, :].ravel()
+
+    m = min(batch, 50)
+    t = time.perf_counter()
+    for k in range(m):
+        least_squares(residual, np.zeros(12), method="lm", args=(A[k], B[k], X0n[k], Z0n[k]))
+    scipy_s = (time.perf_counter() - t) / m
+    print(
+        f"\nRefinement speed, n = {n}: jaxcal jit+vmap batch {batch}: {jax_s * 1e3:.3f} ms/problem "
+        f"(compile {compile_s:.1f} s); scipy least_squares(lm), one by one ({m} problems): "
+        f"{scipy_s * 1e3:.2f} ms/problem; ratio {scipy_s / jax_s:.1f}x"
+    )
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--trials", type=int, default=1000)
+    ap.add_argument("--n", type=int, nargs="+", default=[5, 10, 20, 50])
+    ap.add_argument("--speed-batch", type=int, default=1000)
+    ap.add_argument("--quick", action="store_true", help="100 trials, n = 10, batch 100")
+    a = ap.parse_args()
+    if a.quick:
+        a.trials, a.n, a.speed_batch = 100, [10], 100
+    print(f"jax {jax.__version__}, backend {jax.default_backend()}")
+    speed(a.speed_batch, 20)
+    accuracy(a.trials, a.n)
+
+
+if __name__ == "__main__":
+    main()
