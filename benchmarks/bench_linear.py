@@ -48,7 +48,7 @@ def throughput(batches, ns):
             for name, solver in jaxcal.LINEAR_METHODS.items():
                 f = jax.jit(lambda a, b, s=solver: tuple(s(a, b, check=False)))
                 jax.block_until_ready(f(A, B))
-                row[name] = _time(lambda f=f: f(A, B)) / batch * 1e6
+                row[name] = _time(lambda f=f, A=A, B=B: f(A, B)) / batch * 1e6
             cv_times = {}
             if cv2 is not None:
                 An, Bn = np.asarray(A), np.asarray(B)

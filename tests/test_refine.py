@@ -3,13 +3,26 @@ robust losses, degeneracy detection, jit/vmap and implicit-function-theorem grad
 
 import warnings
 
-import helpers
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
 import jaxcal
+
+
+def _perturb(key, T, rotation_sigma, translation_sigma):
+    """``T exp(xi)``, ``xi = (rho, omega)`` Gaussian (noise in T's source frame)."""
+    kr, kt = jax.random.split(key)
+    shape = T.shape[:-2]
+    xi = jnp.concatenate(
+        [
+            translation_sigma * jax.random.normal(kt, (*shape, 3), dtype=T.dtype),
+            rotation_sigma * jax.random.normal(kr, (*shape, 3), dtype=T.dtype),
+        ],
+        axis=-1,
+    )
+    return T @ jaxcal.se3_exp(xi)
 
 
 def _problems(key, batch, n, rot_sigma, trans_sigma, side="B"):
@@ -19,8 +32,8 @@ def _problems(key, batch, n, rot_sigma, trans_sigma, side="B"):
     Z = jaxcal.random_pose(kz, (batch,), 1000.0, jnp.float64)
     A = jaxcal.random_pose(ka, (batch, n), 300.0, jnp.float64)
     B = jaxcal.se3_inverse(Z)[:, None] @ A @ X[:, None]
-    An = helpers.perturb(kna, A, rot_sigma, trans_sigma) if "A" in side else A
-    Bn = helpers.perturb(knb, B, rot_sigma, trans_sigma) if "B" in side else B
+    An = _perturb(kna, A, rot_sigma, trans_sigma) if "A" in side else A
+    Bn = _perturb(knb, B, rot_sigma, trans_sigma) if "B" in side else B
     return An, Bn, X, Z
 
 
