@@ -7,6 +7,7 @@ from jaxtyping import Array, Float
 from ._se3 import make_pose
 from ._so3 import project_to_so3
 from ._solution import LinearSolution, solve_batched, translation_scale
+from ._translation import translations_given_rotation
 
 
 def _unvec(v):
@@ -59,7 +60,8 @@ def _kronecker_single(A, B):
     x = cho_solve(cho_factor(N), b)
     R_X = project_to_so3(_unvec(x[0:9]))
     R_Z = project_to_so3(_unvec(x[9:18]))
-    return make_pose(R_X, x[18:21] * s), make_pose(R_Z, x[21:24] * s)
+    t_X, t_Z = translations_given_rotation(A, B, R_Z)
+    return make_pose(R_X, t_X), make_pose(R_Z, t_Z)
 
 
 def kronecker(
@@ -70,7 +72,11 @@ def kronecker(
     Solves the joint 12n x 24 least-squares system of the paper's eq. (19) in
     ``(vec R_X, vec R_Z, t_X, t_Z)`` (as its 24 x 24 normal equations, assembled as sums over
     poses and solved by Cholesky), then replaces each 3 x 3 block by the nearest rotation
-    after fixing its determinant sign. The translations are those of the joint solution.
+    after fixing its determinant sign. The translations are then re-solved by linear least
+    squares with the projected ``R_Z`` fixed: the joint solution's ``t_X, t_Z`` belong to
+    the unconstrained 3 x 3 blocks, not to the rotations returned (on Tabb's DS1 keeping
+    them leaves ``t_X`` 64 mm from the published solution, re-solving 45 mm; on noise-free
+    data both are exact).
 
     Unit equivariance: the rotation rows are unitless and the translation rows metric, so
     the plain system (OpenCV's ``CALIB_ROBOT_WORLD_HAND_EYE_LI``) weighs them differently
