@@ -1,0 +1,43 @@
+"""Test configuration: float64, strict promotion rules and a small hypothesis profile.
+
+The JAX flags are set at import time, before any test module (or jaxcal itself) builds an
+array, so every test runs with ``float64`` available, with implicit rank promotion raising
+(``(3,) + (n, 3)`` must be written as an explicit broadcast) and with strict dtype
+promotion (no silent ``float32`` + ``float64`` mixing).
+"""
+
+import jax
+
+jax.config.update("jax_enable_x64", True)
+jax.config.update("jax_numpy_rank_promotion", "raise")
+jax.config.update("jax_numpy_dtype_promotion", "strict")
+
+import pytest  # noqa: E402
+from hypothesis import HealthCheck, settings  # noqa: E402
+
+settings.register_profile(
+    "jaxcal",
+    deadline=None,  # the first example of a test pays for JIT compilation
+    max_examples=50,
+    suppress_health_check=[HealthCheck.too_slow],
+    print_blob=True,
+)
+settings.load_profile("jaxcal")
+
+import helpers  # noqa: E402  (pytest's default "prepend" import mode puts tests/ on sys.path)
+
+
+@pytest.fixture
+def make_problem():
+    """``make_problem(seed, batch=(), n=5, translation_scale=1.0)`` -> ``Problem(A, B, X, Z)``.
+
+    Noise-free: ``X, Z`` and the ``A_i`` from :func:`jaxcal.random_pose`, and
+    ``B_i = inv(Z) A_i X``, all float64.
+    """
+    return helpers.random_problem
+
+
+@pytest.fixture
+def problem():
+    """One noise-free float64 problem with 5 poses and unit-scale translations."""
+    return helpers.random_problem(20240611, n=5)
