@@ -1,0 +1,255 @@
+# ---
+# jupyter:
+#   jupytext:
+#     formats: py:percent
+#     text_representation:
+#       extension: .py
+#       format_name: percent
+#   kernelspec:
+#     display_name: Python 3
+#     language: python
+#     name: python3
+# ---
+
+# %% [markdown]
+# # Reproducing Li, Wang & Wu (2010): Figure 1 and Table 1
+#
+# A. Li, L. Wang and D. Wu, *Simultaneous robot-world and hand-eye calibration using
+# dual-quaternions and Kronecker product*, Int. J. Phys. Sci. 5(10), 2010.
+#
+# **Figure 1** of the paper: Monte Carlo errors against the number of poses `n`, one panel
+# per noise condition (noise on `A` only, on `B` only, on both), for the dual-quaternion
+# method, the Kronecker-product method and Zhuang et al.'s linear quaternion method. The
+# noise is uniform: ±0.5° on each Z-Y-Z Euler angle and ±1 mm on each coordinate of the
+# position (`jaxcal.PAPER_NOISE`). The errors are `σ1 = ||X_est − X||_F` and
+# `σ2 = ||Z_est − Z||_F` (Frobenius norm of the 4 × 4 difference, translations in mm).
+#
+# **Table 1**: `E = Σ_i ||A_i X − Z B_i||_F²` on real data.
+#
+# We add the Levenberg–Marquardt refinement of the Kronecker estimate (`jaxcal.calibrate`,
+# labelled *refined*), which is not in the paper.
+#
+# Budget: `TRIALS` trials per (condition, `n`) come from `$JAXCAL_NOTEBOOK_TRIALS`
+# (default 200), the numbers of poses from `$JAXCAL_NOTEBOOK_N_POSES` (comma-separated)
+# and the real data sets of Table 1 from `$JAXCAL_NOTEBOOK_DATASETS` (comma-separated, of
+# `tabb_ds1`, `ali2019_kuka`), so CI can run the notebook small. The default size takes long
+# on a small CPU: the refinement costs ~50 ms (n = 5) to ~280 ms (n = 30) per problem there,
+# and XLA needs ~50 s to compile it for each `n`.
+#
+# Every method solves the very same simulated problems (common random numbers), so the
+# comparisons below are paired.
+
+# %%
+import os
+
+import jax
+
+jax.config.update("jax_enable_x64", True)
+
+import numpy as np  # noqa: E402
+
+import jaxcal  # noqa: E402
+from jaxcal._montecarlo import run_study  # noqa: E402
+from jaxcal._plot import plot_figure1  # noqa: E402
+
+TRIALS = int(os.environ.get("JAXCAL_NOTEBOOK_TRIALS", 200))
+N_POSES = tuple(
+    int(v) for v in os.environ.get("JAXCAL_NOTEBOOK_N_POSES", "3,5,10,15,20,25,30").split(",")
+)
+DATASETS = tuple(os.environ.get("JAXCAL_NOTEBOOK_DATASETS", "tabb_ds1,ali2019_kuka").split(","))
+CONDITIONS = ("A", "B", "AB")
+METHODS = ("dual_quaternion", "kronecker", "zhuang", "refined")
+print(f"TRIALS = {TRIALS}, N_POSES = {N_POSES}, devices = {jax.devices()}")
+
+# %% [markdown]
+# ## The Monte Carlo study
+#
+# One compiled program per `(n, method)`, vmapped (or `lax.map`ped, for the refinement on
+# CPU) over all trials of all three conditions. Most of the wall time of a small run is XLA
+# compilation, mostly of the refinement.
+
+# %%
+result = run_study(
+    jax.random.key(2010),
+    conditions=CONDITIONS,
+    n_poses=N_POSES,
+    methods=METHODS,
+    trials=TRIALS,
+)
+timings = result.info["timings"]
+print(
+    f"{result.seconds:.0f} s: compile {sum(timings['compile'].values()):.0f} s, "
+    f"solve {sum(timings['run'].values()):.0f} s, "
+    f"simulate {sum(timings['simulate'].values()):.0f} s"
+)
+print(result.summary("sigma_sum"))
+
+# %% [markdown]
+# ## Figure 1
+#
+# Median over the trials (lines) and the interquartile range (bands), log scale.
+
+# %%
+fig = plot_figure1(result, "sigma_sum")
+
+# %%
+fig = plot_figure1(result, "sigma_1")
+
+# %%
+fig = plot_figure1(result, "sigma_2")
+
+# %% [markdown]
+# `σ` mixes the unitless rotation block with the translation in mm, and with the paper's
+# noise it is almost all translation. The rotation errors on their own:
+
+# %%
+fig = plot_figure1(result, "rotation_X_deg")
+fig = plot_figure1(result, "rotation_Z_deg")
+
+# %% [markdown]
+# ## The paper's claims, checked on these numbers
+#
+# The paper concludes from Figure 1 that the Kronecker method is more accurate than the
+# dual-quaternion method, and that both are better than Zhuang et al.'s quaternion method.
+# For each claim and error measure the cell below counts the `(condition, n)` cells in which
+# the claimed-better method has the lower median, and the fraction of (paired) trials it
+# wins. A claim counts as *reproduced* when it holds in at least 80% of the cells, *not
+# reproduced* when it holds in at most 20%, and *mixed* otherwise.
+
+# %%
+CLAIMS = [
+    ("kronecker", "dual_quaternion"),
+    ("dual_quaternion", "zhuang"),
+    ("kronecker", "zhuang"),
+    ("refined", "kronecker"),
+]
+MEASURES = ("sigma_sum", "sigma_1", "sigma_2", "rotation_X_deg", "rotation_Z_deg")
+
+
+def verdict(share):
+    return "reproduced" if share >= 0.8 else "NOT reproduced" if share <= 0.2 else "mixed"
+
+
+verdicts = {}
+print(f"{'claim':<42}{'measure':<16}{'cells won':>10}{'trials won':>12}  verdict")
+for better, worse in CLAIMS:
+    b, w = result.methods.index(better), result.methods.index(worse)
+    for measure in MEASURES:
+        med = result.median(measure)  # (condition, n, method)
+        cells = med[:, :, b] < med[:, :, w]
+        values = result[measure]
+        paired = np.mean(values[:, :, b] < values[:, :, w])
+        share = cells.mean()
+        verdicts[(better, worse, measure)] = (share, paired)
+        print(
+            f"{better + ' better than ' + worse:<42}{measure:<16}"
+            f"{int(cells.sum()):>5}/{cells.size:<4}{paired:>12.2f}  {verdict(share)}"
+        )
+
+# %% [markdown]
+# The medians behind the verdicts (median ratio of the claimed-better method to the other,
+# per condition and `n`; below 1 means the claim holds in that cell):
+
+# %%
+for better, worse in CLAIMS:
+    b, w = result.methods.index(better), result.methods.index(worse)
+    ratio = result.median("sigma_sum")[:, :, b] / result.median("sigma_sum")[:, :, w]
+    print(f"median sigma_sum ratio {better} / {worse}")
+    print("   n " + "".join(f"{c:>8}" for c in result.conditions))
+    for j, n in enumerate(result.n_poses):
+        print(f"{n:>4} " + "".join(f"{ratio[c, j]:>8.3f}" for c in range(len(result.conditions))))
+
+# %% [markdown]
+# ### What we found
+#
+# The cell after this one states the outcome for the run you are looking at, computed from
+# the tables above. What we saw in our own runs (same key; the linear methods at 1000
+# trials for n = 3, 5, 10, 15, 20, 25, 30; the refinement at 100 trials for n = 5 and 20;
+# jaxcal at commit 60a34d6; numbers are medians):
+#
+# * **"Kronecker is more accurate than dual quaternion": not reproduced** for the paper's
+#   `σ1 + σ2`: the dual-quaternion method has the lower median in all 21 (condition, n)
+#   cells (Kronecker / dual-quaternion ratio 1.0 to 1.5; e.g. 3.70 vs 3.19 at n = 30, noise
+#   on A; 6.00 vs 4.55 with noise on both). Split up, Kronecker *is* better in `σ1` (that is
+#   the translation of X) for n ≥ 5 (0.59 vs 0.92 at n = 30, noise on A), but worse in `σ2`
+#   (3.11 vs 2.22) and, by 5-10%, in both rotation errors, everywhere.
+# * **"Both are better than Zhuang's quaternion method": reproduced for the rotations**:
+#   in every cell the rotation errors of X and Z rank dual quaternion < Kronecker < Zhuang
+#   (e.g. X: 0.150, 0.161, 0.192 degrees at n = 30, noise on A). In `σ1 + σ2` it holds for
+#   the dual-quaternion method in all 21 cells, but for Kronecker only in 5 of 21 (n = 5,
+#   and n = 10 with noise on one side): Zhuang's method gets its translations from a
+#   separate least-squares step and beats the joint Kronecker solution in `σ` from n = 15.
+# * Shah's method (not in the paper) has the lowest `σ1 + σ2` for large n (3.09 at n = 30,
+#   noise on A), with rotations between Kronecker's and Zhuang's.
+# * The LM refinement (ours, `jaxcal.calibrate`'s default `weighting="auto"` at that
+#   commit) was no better than its Kronecker start in rotation (it wins 46-56% of the
+#   paired trials) and clearly worse in translation: `σ1` at n = 20 is 1.9-3.2 mm against
+#   Kronecker's 0.57-0.84 mm, and it wins only 15-19% of the paired trials in `σ1 + σ2`.
+
+# %%
+for (better, worse, measure), (share, paired) in verdicts.items():
+    if measure != "sigma_sum":
+        continue
+    print(
+        f"In this run, '{better} more accurate than {worse}' (median sigma_1 + sigma_2) is "
+        f"{verdict(share)}: it holds in {share:.0%} of the (condition, n) cells, "
+        f"and {better} wins {paired:.0%} of the paired trials."
+    )
+
+# %% [markdown]
+# ## Table 1 analogue: `E` on real data
+#
+# `E = Σ_i ||A_i X − Z B_i||_F²` for each linear method and for the refinement, on the real
+# data sets kept in `shared/datasets` (skipped if there are none). Translations are in mm
+# (the KUKA data set, recorded in metres, is converted), so `E` adds the unitless rotation
+# part and the translation part in mm². "refined (paper weighting)" minimises `E` itself;
+# "refined" (the default, `weighting="auto"`) minimises whitened residuals instead.
+
+# %%
+datasets_dir = jaxcal.find_datasets_dir()
+if datasets_dir is None:
+    print("No shared/datasets folder: Table 1 skipped (set $JAXCAL_DATASETS to run it).")
+else:
+    rows = []
+    loaders = {"tabb_ds1": jaxcal.load_tabb_ds1, "ali2019_kuka": jaxcal.load_ali2019_kuka}
+    for name in DATASETS:
+        try:
+            data = loaders[name]()
+        except (FileNotFoundError, ValueError) as err:
+            print(f"{name}: skipped ({err})")
+            continue
+        A, B = np.array(data.A), np.array(data.B)
+        if data.units == "m":  # to mm, like the paper
+            A[:, :3, 3] *= 1000.0
+            B[:, :3, 3] *= 1000.0
+        estimates = {}
+        for method in ("dual_quaternion", "kronecker", "zhuang", "shah"):
+            estimates[method] = tuple(getattr(jaxcal, method)(A, B))
+        cal = jaxcal.calibrate(A, B, method="kronecker", warn=False)
+        estimates["refined"] = (cal.X, cal.Z)
+        cal = jaxcal.calibrate(A, B, method="kronecker", weighting="paper", warn=False)
+        estimates["refined (paper weighting)"] = (cal.X, cal.Z)
+        for name, (X, Z) in estimates.items():
+            D = np.asarray(jaxcal.loop_difference(A, B, X, Z))
+            rows.append(
+                (
+                    data.name,
+                    len(data),
+                    name,
+                    float(np.sum(D * D)),
+                    float(np.sum(D[:, :3, :3] ** 2)),
+                    float(np.sum(D[:, :3, 3] ** 2)),
+                )
+            )
+    print(f"{'data set':<16}{'n':>4}  {'method':<28}{'E':>14}{'rotation':>12}{'translation':>14}")
+    for name, n, method, E, E_rot, E_trans in rows:
+        print(f"{name:<16}{n:>4}  {method:<28}{E:>14.2f}{E_rot:>12.4f}{E_trans:>14.2f}")
+
+# %% [markdown]
+# In our run (commit 60a34d6) `E` was almost entirely its translation part (mm²) on both
+# data sets, and the linear methods ranked dual quaternion < Kronecker < Zhuang ≈ Shah on
+# both (Tabb DS1, 88 pairs: 19594, 19757, 21046, 21042; KUKA, 30 pairs: 40.8, 47.1, 65.8,
+# 65.9), the same order as their rotation accuracy in the simulations. The paper-weighted
+# refinement had the smallest `E` (19257 and 14.3), as it must, since it minimises `E`;
+# the default refinement's `E` (20474 and 69.9) was larger than that of the two linear
+# methods of the paper, because it minimises whitened residuals, not `E`.
