@@ -49,7 +49,7 @@ import optimistix as optx
 from jaxtyping import Array, Float, Int
 
 from ._se3 import se3_exp, se3_inverse, se3_log
-from ._solution import translation_scale
+from ._solution import prepare_pose_pairs, translation_scale
 
 Weighting = Literal["auto", "given", "paper"]
 Loss = Literal["squared", "huber", "cauchy"]
@@ -368,8 +368,6 @@ def refine(
     Runs under ``jit``/``vmap``; differentiable (optimistix's implicit adjoint) with respect
     to ``A``, ``B``, ``X0``, ``Z0``.
     """
-    from ._solution import prepare_pose_pairs
-
     A, B = prepare_pose_pairs(A, B, check)
     X0 = jnp.asarray(X0, A.dtype)
     Z0 = jnp.asarray(Z0, A.dtype)
