@@ -4,6 +4,7 @@ Quaternions are scalar first, ``(w, x, y, z)``, everywhere. Poses are 4 x 4 homo
 matrices ``T_a<-b`` with ``x_a = R x_b + t``; arrays of poses are ``(..., n, 4, 4)``.
 """
 
+from . import _xla_workaround  # noqa: F401  (first: sets XLA_FLAGS before JAX starts)
 from . import io as io
 from ._calibrate import RESULTS as RESULTS
 from ._calibrate import TANGENT_NAMES as TANGENT_NAMES
@@ -36,7 +37,7 @@ from ._quaternion import quaternion_multiply as quaternion_multiply
 from ._quaternion import quaternion_to_matrix as quaternion_to_matrix
 from ._quaternion import wxyz_to_xyzw as wxyz_to_xyzw
 from ._quaternion import xyzw_to_wxyz as xyzw_to_wxyz
-from ._refine import RESIDUAL_FRAMES as RESIDUAL_FRAMES
+from ._refine import NOISE_FRAMES as NOISE_FRAMES
 from ._refine import Refinement as Refinement
 from ._refine import refine as refine
 from ._report import format_report as format_report

@@ -62,7 +62,7 @@ class Calibration(eqx.Module):
     X_translation_std: Float[Array, "*batch 3"]
     Z_rotation_std_deg: Float[Array, "*batch 3"]
     Z_translation_std: Float[Array, "*batch 3"]
-    residual_cov: Float[Array, "*batch 6 6"]
+    noise_std: Float[Array, "*batch 2"]
     information_eigenvalues: Float[Array, "*batch 12"]
     unobservable: Bool[Array, "*batch 12"]
     num_steps: Int[Array, "*batch"]
@@ -134,7 +134,7 @@ def calibrate(
     loss_scale: float | None = None,
     rounds: int = 4,
     max_steps: int = 100,
-    residual_frame: str = "auto",
+    noise_frame: str | None = None,
     check: bool = True,
     warn: bool = True,
 ) -> Calibration:
@@ -165,7 +165,7 @@ def calibrate(
         loss_scale=loss_scale,
         rounds=rounds if refine_solution else 0,
         max_steps=max_steps if refine_solution else 0,
-        residual_frame=residual_frame,
+        noise_frame=noise_frame,
         check=False,
     )
     res = pose_residuals(A, B, ref.X, ref.Z)
@@ -189,7 +189,7 @@ def calibrate(
         X_translation_std=tX,
         Z_rotation_std_deg=rZ,
         Z_translation_std=tZ,
-        residual_cov=ref.residual_cov,
+        noise_std=ref.noise_std,
         information_eigenvalues=rel,
         unobservable=mask,
         num_steps=ref.num_steps,

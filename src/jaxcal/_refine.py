@@ -4,35 +4,36 @@ Frame convention: iterates are ``X = X_c exp(dx)``, ``Z = Z_c exp(dz)`` (right-m
 tangent increments ``(rho, omega)`` around the current centre ``X_c, Z_c``), so every iterate
 is exactly a rigid transform; optimistix optimises the 12-vector ``(dx, dz)``.
 
-The residual of pose ``i`` is written in the loop-error frame
-``E_i = (Z B_i)^-1 A_i X``, which is the identity for a perfect fit. Because ``Z B_i`` is
-rigid, ``||A_i X - Z B_i||_F = ||E_i - I||_F`` exactly, so
+The residual of pose ``i`` is the loop error ``E_i = (Z B_i)^-1 A_i X`` (the identity for a
+perfect fit). Because ``Z B_i`` is rigid, ``||A_i X - Z B_i||_F = ||E_i - I||_F`` exactly,
+and so are the norms of its rotation block and of its translation column separately.
 
-* ``weighting="paper"`` uses the 12 entries of the top of ``E_i - I`` and minimises the
-  paper's ``E = sum_i ||A_i X - Z B_i||_F^2`` itself;
-* ``weighting="given"`` and ``"auto"`` use the 6-vector ``r_i = log(E_i)`` whitened by a
-  diagonal ``C``: ``diag(sigma_t^2 I, sigma_r^2 I)`` from given noise scales, or
-  (``"auto"``) one scale per coordinate estimated from the residuals themselves,
-  re-estimated for a few rounds, so that neither the unitless rotation part nor the metric
-  translation part dominates.
-
-To first order ``log(E_i) = Ad(X^-1) xi_A,i - xi_B,i`` for right-multiplied tangent noise
-``xi`` on ``A_i`` and ``B_i``: its covariance is the same for every pose, but rotation noise
-about a distant point (a PnP error seen from a camera 1 m away from the board) reaches the
-translation part through the lever arm, which a diagonal model would count twice. The loop
-error can be expressed in any of four frames (:data:`RESIDUAL_FRAMES`,
-``E_f = G_i E_i G_i^-1``); by default the refinement runs in all four (vmapped) and keeps
-the fit whose rotation misfit ``sum_i w_i ||R_E_i - I||_F^2`` (the same in every frame) is
-smallest: in a frame where rotation noise is double-counted as translation the rotations
-are pulled away from the data. On both real data sets the chosen frame is the board's, and
-it keeps held-out rotation residuals at the level of Shah's rotation-only estimate.
+* ``weighting="paper"``: the 12 entries of the top of ``E_i - I``; minimises the paper's
+  ``E = sum_i ||A_i X - Z B_i||_F^2`` itself.
+* ``weighting="given"``: the 6-vector ``log(E_i)``, whitened for Gaussian noise of
+  ``rotation_sigma`` (rad) and ``translation_sigma`` per coordinate in one of the four
+  frames the loop passes through (:data:`NOISE_FRAMES`; default ``"X.source"``, noise
+  right-multiplied on the ``B_i``): to first order ``log(E_i) = Ad(G_i^-1) xi`` for noise
+  ``xi`` in frame ``G_i``, so the whitening is ``diag(sigma)^-1 Ad(G_i)``, exact for that
+  noise model (maximum likelihood).
+* ``weighting="auto"`` (default): the same whitening with the two noise scales (rotation,
+  translation) estimated from the residuals, re-estimated for a few rounds, so that neither
+  the unitless rotation part nor the metric translation part dominates. With
+  ``noise_frame=None`` (default) the refinement runs in all four frames (vmapped) and keeps
+  the fit whose rotation misfit ``sum_i w_i ||R(A_i X) - R(Z B_i)||_F^2`` (the same in
+  every frame) is smallest; fits within :data:`FRAME_TIE` of it count as tied and the one
+  with the smallest translation loop residual ``sum_i w_i ||t(A_i X) - t(Z B_i)||^2`` wins.
+  In a frame far from where the noise originates (a PnP error seen from a camera a metre
+  from the board) rotation noise is counted a second time as translation and pulls the
+  rotations off. The maximum-likelihood choice of frame (smallest ``sigma_r sigma_t``; the
+  adjoint has determinant 1) was measured to pick the frame that is worst on held-out poses
+  of both real data sets, so it is not used.
 
 The reported covariance is the Gauss--Newton ``H^-1`` of the whitened problem for
-``"given"`` and ``"auto"``; for ``"paper"``, whose unweighted residuals have no noise model,
-it is the sandwich ``H^-1 M H^-1`` with the pooled residual covariance in ``M``
-(see :func:`linearised_statistics`). A full 6 x 6 covariance estimated from the residuals
-was tried as the weighting and in the sandwich: with 20 poses its sampling noise made the
-covariance over-confident (mean NEES 17-34 instead of 12), so it is not used.
+``"given"``; for ``"auto"`` and ``"paper"``, whose residual model is not exact (rotation
+noise reaches the translations through lever arms, so the entries are correlated), it is
+the sandwich ``H^-1 M H^-1`` with the pooled covariance of the residuals in ``M``
+(see :func:`linearised_statistics`).
 
 Robust losses are iteratively reweighted: each round computes per-pose weights
 ``w_i = psi(u_i) / u_i`` from the whitened residual norm ``u_i`` (Huber or Cauchy).
@@ -58,6 +59,17 @@ Loss = Literal["squared", "huber", "cauchy"]
 #: mean ~2.35; about 95% of inliers are below 3.5).
 LOSS_SCALES = {"huber": 3.5, "cauchy": 3.0, "squared": 1.0}
 
+#: Frames that given noise can live in: ``G_i = I, X, Z B_i, B_i`` for ``"X.source"`` (noise
+#: right-multiplied on ``B``), ``"X.target"`` (right on ``A``), ``"Z.target"`` (left on ``A``),
+#: ``"Z.source"`` (left on ``B``).
+NOISE_FRAMES = ("X.source", "X.target", "Z.target", "Z.source")
+
+#: Rotation misfits within this fraction of the best count as a tie in the frame choice.
+FRAME_TIE = 0.01
+
+#: Entries of the top 3 x 4 of ``E_i - I``, row-major: the translation column is 3, 7, 11.
+_TRANSLATION_ENTRY = jnp.arange(12) % 4 == 3
+
 
 class Refinement(eqx.Module):
     """Result of :func:`refine` (batch dimensions lead every field).
@@ -65,10 +77,11 @@ class Refinement(eqx.Module):
     ``X``, ``Z``: refined transforms. ``E``: the paper's unweighted
     ``sum_i ||A_i X - Z B_i||_F^2`` at them. ``objective``: the minimised weighted sum of
     squares. ``weights``: final robust weight of each pose (1 for the squared loss).
-    ``residual_cov``: 6 x 6 covariance ``C`` of ``log(E_i)`` in ``(rho, omega)`` order, input
-    length units. ``information``: ``J^T J`` of the whitened problem, 12 x 12 over
-    ``(dx, dz)`` with translations in input units. ``num_steps``: LM steps over all rounds.
-    ``result``: optimistix status of the last solve.
+    ``noise_std``: (translation, rotation) noise scales of the loop error per coordinate
+    (input length units, radians): estimated (``"auto"``), given (``"given"``), or the RMS
+    of the residuals (``"paper"``). ``information``: ``J^T J`` of the whitened problem,
+    12 x 12 over ``(dx, dz)`` with translations in input units. ``num_steps``: LM steps over
+    all rounds. ``result``: optimistix status of the last solve.
     """
 
     X: Float[Array, "*batch 4 4"]
@@ -76,7 +89,7 @@ class Refinement(eqx.Module):
     E: Float[Array, "*batch"]
     objective: Float[Array, "*batch"]
     weights: Float[Array, "*batch n"]
-    residual_cov: Float[Array, "*batch 6 6"]
+    noise_std: Float[Array, "*batch 2"]
     information: Float[Array, "*batch 12 12"]
     covariance: Float[Array, "*batch 12 12"]
     num_steps: Int[Array, "*batch"]
@@ -92,15 +105,37 @@ def loop_errors(A, B, X, Z):
     return se3_inverse(_bcast(Z, B) @ B) @ A @ _bcast(X, A)
 
 
-def _paper_residuals(E):
+def _entries(E):
+    """The 12 entries of the top 3 x 4 of ``E - I``, row-major."""
     eye = jnp.broadcast_to(jnp.eye(4, dtype=E.dtype)[:3], E[..., :3, :].shape)
     return (E[..., :3, :] - eye).reshape(*E.shape[:-2], 12)
 
 
-def _whitener(C):
-    """``W`` with ``W C W^T = I`` (inverse Cholesky factor), ``C`` 6 x 6 SPD."""
-    L = jnp.linalg.cholesky(C)
-    return jax.scipy.linalg.solve_triangular(L, jnp.eye(6, dtype=C.dtype), lower=True)
+def adjoint(T: Float[Array, "*batch 4 4"]) -> Float[Array, "*batch 6 6"]:
+    """``Ad(T) = [[R, [t]x R], [0, R]]`` on ``(rho, omega)``: ``log(T e T^-1) = Ad(T) log(e)``."""
+    R, t = T[..., :3, :3], T[..., :3, 3]
+    z = jnp.zeros_like(t[..., 0])
+    tx = jnp.stack(
+        [
+            jnp.stack([z, -t[..., 2], t[..., 1]], -1),
+            jnp.stack([t[..., 2], z, -t[..., 0]], -1),
+            jnp.stack([-t[..., 1], t[..., 0], z], -1),
+        ],
+        -2,
+    )
+    top = jnp.concatenate([R, tx @ R], axis=-1)
+    return jnp.concatenate([top, jnp.concatenate([jnp.zeros_like(R), R], axis=-1)], axis=-2)
+
+
+def noise_frame_poses(A, B, X, Z, frame: Float[Array, "4"]) -> Float[Array, "n 4 4"]:
+    """``G_i`` of the :data:`NOISE_FRAMES` entry selected by the one-hot ``frame``.
+
+    Noise ``xi`` in that frame gives ``log(E_i) = Ad(G_i^-1) xi`` to first order. The
+    selection is an exact one-hot combination (the others are multiplied by 0), so that it
+    can be traced and vmapped.
+    """
+    eye = jnp.broadcast_to(jnp.eye(4, dtype=A.dtype), A.shape)
+    return frame[0] * eye + frame[1] * _bcast(X, A) + frame[2] * (_bcast(Z, B) @ B) + frame[3] * B
 
 
 def _robust_weights(u, loss: Loss, c):
@@ -117,83 +152,37 @@ def _tolerances(dtype):
     return (1e-8, 1e-8) if dtype == jnp.float64 else (1e-4, 1e-5)
 
 
-#: The four frames a loop error can be expressed in: ``E_f = G_i E_i G_i^-1`` with
-#: ``E_i = (Z B_i)^-1 A_i X`` and ``G_i = I, X, Z B_i, B_i``. Rotation noise far from a frame's
-#: origin reaches the translation part through a lever arm; in the frame where the noise
-#: "lives" (e.g. the board frame for PnP noise) rotation and translation noise decouple.
-RESIDUAL_FRAMES = ("X.source", "X.target", "Z.target", "Z.source")
-
-
-def _adjoint_apply(G, r):
-    """``Ad(G) r`` for tangent ``r = (rho, omega)``: ``(R rho + t x R omega, R omega)``."""
-    R, t = G[..., :3, :3], G[..., :3, 3]
-    Rw = jnp.einsum("...ij,...j->...i", R, r[..., 3:])
-    Rr = jnp.einsum("...ij,...j->...i", R, r[..., :3])
-    return jnp.concatenate([Rr + jnp.cross(t, Rw), Rw], axis=-1)
-
-
-def frame_residuals(A, B, X, Z, frame):
-    """``log`` of the loop errors in the frame selected by the one-hot ``frame`` (4,).
-
-    ``log(G E G^-1) = Ad(G) log(E)``; the selection is a one-hot combination of the four
-    candidate ``G_i`` (exact: the others are multiplied by 0), so it can be traced.
-    """
-    r = se3_log(loop_errors(A, B, X, Z))
-    eye = jnp.broadcast_to(jnp.eye(4, dtype=A.dtype), A.shape)
-    G = frame[0] * eye + frame[1] * _bcast(X, A) + frame[2] * (_bcast(Z, B) @ B) + frame[3] * B
-    return _adjoint_apply(G, r)
-
-
-def _residuals(y, args, paper: bool):
+def _residuals(y, args):
     """Whitened, weighted residuals at ``X = Xc exp(y[:6])``, ``Z = Zc exp(y[6:])``.
 
-    ``W`` is the 6 x 6 whitening matrix of the loop error's log in the chosen ``frame``, or
-    for ``paper`` a (12,) weight vector for the entries of ``E_i - I`` (1 for rotation, the
-    data scale for translation entries, so that the objective is ``E`` in input units
-    although the data are normalised).
+    ``W`` is either a (12,) weight vector for the entries of ``E_i - I`` (``"paper"``,
+    ``"auto"``) or the (n, 6, 6) per-pose whitening of ``log(E_i)`` (``"given"``).
     """
-    A, B, Xc, Zc, W, sqrt_w, frame = args
-    X, Z = Xc @ se3_exp(y[:6]), Zc @ se3_exp(y[6:])
-    if paper:
-        r = _paper_residuals(loop_errors(A, B, X, Z)) * W[None, :]
+    A, B, Xc, Zc, W, sqrt_w = args
+    E = loop_errors(A, B, Xc @ se3_exp(y[:6]), Zc @ se3_exp(y[6:]))
+    if W.ndim == 1:
+        r = _entries(E) * W[None, :]
     else:
-        r = frame_residuals(A, B, X, Z, frame) @ W.T
+        r = jnp.einsum("nij,nj->ni", W, se3_log(E))
     return r * sqrt_w[:, None]
 
 
-def _solve_round(A, B, Xc, Zc, W, sqrt_w, frame, paper: bool, max_steps: int):
+def _solve_round(A, B, Xc, Zc, W, sqrt_w, max_steps: int):
     """One LM solve around ``(Xc, Zc)`` with fixed whitening ``W`` and pose weights."""
-    residuals = partial(_residuals, paper=paper)
-
     rtol, atol = _tolerances(A.dtype)
     solver = optx.LevenbergMarquardt(
         rtol=rtol, atol=atol, norm=optx.rms_norm, linear_solver=lx.Normal(lx.Cholesky())
     )
-    y0 = jnp.zeros(12, A.dtype)
     sol = optx.least_squares(
-        residuals,
+        _residuals,
         solver,
-        y0,
-        args=(A, B, Xc, Zc, W, sqrt_w, frame),
+        jnp.zeros(12, A.dtype),
+        args=(A, B, Xc, Zc, W, sqrt_w),
         max_steps=max_steps,
         throw=False,
     )
     y = sol.value
     return Xc @ se3_exp(y[:6]), Zc @ se3_exp(y[6:]), sol.stats["num_steps"], sol.result
-
-
-def _pooled_cov(r, w, floor):
-    """``diag(sigma_1^2, ..., sigma_6^2)`` of the weighted residuals ``r`` (n, 6).
-
-    One scale per coordinate of the loop error (in the frame of ``(Z B_i)^-1 A_i X``, for an
-    eye-in-hand set-up the camera frame, where a camera's depth noise is one axis). The full
-    6 x 6 covariance is not estimated: with 20 poses its sampling noise, fed back as the
-    weighting, made the reported covariance over-confident. The 12 parameters take 2 of the
-    n residual degrees of freedom of each coordinate.
-    """
-    dof = jnp.maximum(jnp.sum(w) - 2.0, 1.0)
-    diag = jnp.einsum("n,ni->i", w, r**2) / dof
-    return jnp.diag(diag + 1e-9 * jnp.sum(diag) / 6.0 + floor)
 
 
 def _refine_single(
@@ -208,105 +197,105 @@ def _refine_single(
     loss_scale: float,
     rounds: int,
     max_steps: int,
-    residual_frame: str,
+    frame: int | None,
 ):
     dtype = A.dtype
     s = translation_scale(A, B)
     An, Bn = A.at[:, :3, 3].divide(s), B.at[:, :3, 3].divide(s)
     X0n, Z0n = X0.at[:3, 3].divide(s), Z0.at[:3, 3].divide(s)
     n = A.shape[0]
-    paper = weighting == "paper"
-    floor = 1e-30 if dtype == jnp.float64 else 1e-20
-    if weighting == "given":
-        sig_t, sig_r = sigmas[0] / s, sigmas[1]
-        C0 = jnp.diag(jnp.concatenate([jnp.full(3, sig_t**2), jnp.full(3, sig_r**2)]))
-    else:
-        C0 = jnp.eye(6, dtype=dtype)
+    floor = 1e-20 if dtype == jnp.float64 else 1e-10  # variance floor, normalised units
+    is_t = _TRANSLATION_ENTRY
+    # "paper": translation entries weighted by the data scale, so that the objective is E in
+    # input units although the data are normalised.
+    paper_weights = jnp.where(is_t, s, 1.0).astype(dtype)
     adaptive = weighting == "auto" or loss != "squared"
-    # Entries of the top 3 x 4 of E_i - I, row-major: translations are entries 3, 7, 11.
-    paper_weights = jnp.where(jnp.arange(12) % 4 == 3, s, 1.0).astype(dtype)
-
-    def whitening(C):
-        return paper_weights if paper else _whitener(C)
-
-    def reweight(X, Z, w, C, frame):
-        """New (whitening covariance, pose weights) from the residuals at ``(X, Z)``."""
-        if paper:
-            if loss == "squared":
-                return C, w
-            e = _paper_residuals(loop_errors(An, Bn, X, Z)) * paper_weights[None, :]
-            sigma2 = jnp.sum(w[:, None] * e**2) / jnp.maximum(jnp.sum(w) * 12.0 - 12.0, 1.0)
-            u = jnp.sqrt(jnp.sum(e**2, axis=-1) / (sigma2 + floor) / 2.0 + floor)
-            return C, _robust_weights(u, loss, loss_scale)
-        r = frame_residuals(An, Bn, X, Z, frame)
-        if weighting == "auto":
-            C = _pooled_cov(r, w, floor)
-        u = jnp.sqrt(jnp.sum((r @ _whitener(C).T) ** 2, axis=-1) + floor)
-        return C, _robust_weights(u, loss, loss_scale)
-
     # Fixed weights still get two rounds: the restart (fresh trust region, re-centred chart)
     # takes the final Gauss-Newton steps that round-off-driven step rejections stall on.
     n_rounds = (rounds if adaptive else 2) if max_steps > 0 else 0
 
-    def run(frame):
+    def dof(w):  # the 12 parameters take 2 of the sum(w) degrees of freedom per coordinate
+        return jnp.maximum(jnp.sum(w) - 2.0, 1.0)
+
+    def paper_whitening(X, Z, w):
+        """Entry weights of ``E_i - I``; robust norms from the pooled per-coordinate scales
+        (``||[omega]x||_F^2 = 2 ||omega||^2``: the rotation block carries 6 variances)."""
+        e = _entries(loop_errors(An, Bn, X, Z))
+        vt = jnp.einsum("n,ni->", w, jnp.where(is_t[None, :], e**2, 0.0)) / (3.0 * dof(w)) + floor
+        vr = jnp.einsum("n,ni->", w, jnp.where(is_t[None, :], 0.0, e**2)) / (6.0 * dof(w)) + floor
+        scaled = e * jnp.where(is_t, jax.lax.rsqrt(vt), jax.lax.rsqrt(2.0 * vr))[None, :]
+        u = jnp.sqrt(jnp.sum(scaled**2, axis=-1) + floor)
+        return paper_weights, u, (vt, vr)
+
+    def fit(onehot):
+        """Refine with the noise in the frame ``onehot`` selects (see :func:`refine`)."""
+
+        def whitening(X, Z, w):
+            """(whitening for :func:`_residuals`, whitened norm per pose, variances)."""
+            if weighting == "paper":
+                return paper_whitening(X, Z, w)
+            AdG = adjoint(noise_frame_poses(An, Bn, X, Z, onehot))
+            r = jnp.einsum("nij,nj->ni", AdG, se3_log(loop_errors(An, Bn, X, Z)))
+            if weighting == "given":
+                vt, vr = (sigmas[0] / s) ** 2, sigmas[1] ** 2
+            else:
+                v = jnp.einsum("n,ni->i", w, r**2) / dof(w)
+                vt, vr = jnp.mean(v[:3]) + floor, jnp.mean(v[3:]) + floor
+            block = jnp.concatenate([jnp.full(3, vt), jnp.full(3, vr)])
+            u = jnp.sqrt(jnp.sum(r**2 / block[None, :], axis=-1) + floor)
+            return jax.lax.rsqrt(block)[None, :, None] * AdG, u, (vt, vr)
+
         def one_round(carry, _):
-            X, Z, w, C, steps = carry
-            if adaptive:
-                C, w = reweight(X, Z, w, C, frame)
-            X, Z, num, result = _solve_round(
-                An, Bn, X, Z, whitening(C), jnp.sqrt(w), frame, paper, max_steps
-            )
-            return (X, Z, w, C, steps + num), result
+            X, Z, w, steps = carry
+            W, u, _ = whitening(X, Z, w)
+            if loss != "squared":
+                w = _robust_weights(u, loss, loss_scale)
+            X, Z, num, result = _solve_round(An, Bn, X, Z, W, jnp.sqrt(w), max_steps)
+            return (X, Z, w, steps + num), result
 
-        init = (X0n, Z0n, jnp.ones(n, dtype), C0, jnp.zeros((), jnp.int32))
+        init = (X0n, Z0n, jnp.ones(n, dtype), jnp.zeros((), jnp.int32))
         if n_rounds == 0:  # no refinement: statistics at the initial estimate
+            X, Z, w, steps = init
             ok = optx.RESULTS.successful
-            return init, optx.RESULTS.where(jnp.asarray(True), ok, ok)
-        carry, results = jax.lax.scan(one_round, init, None, length=n_rounds)
-        return carry, jax.tree_util.tree_map(lambda x: x[-1], results)
+            result = optx.RESULTS.where(jnp.asarray(True), ok, ok)
+        else:
+            (X, Z, w, steps), results = jax.lax.scan(one_round, init, None, length=n_rounds)
+            result = jax.tree_util.tree_map(lambda x: x[-1], results)
+        W, _, (vt, vr) = whitening(X, Z, w)
+        stats = linearised_statistics(An, Bn, X, Z, W, w, model_is_exact=weighting == "given")
+        e2 = w[:, None] * _entries(loop_errors(An, Bn, X, Z)) ** 2
+        misfits = jnp.stack(
+            [jnp.sum(jnp.where(is_t[None, :], 0.0, e2)), jnp.sum(jnp.where(is_t[None, :], e2, 0.0))]
+        )
+        return (X, Z, w, steps, result, *stats, jnp.stack([vt, vr])), misfits
 
-    if residual_frame != "auto" or paper:
-        index = 0 if paper else RESIDUAL_FRAMES.index(residual_frame)
-        frame = jax.nn.one_hot(index, 4, dtype=dtype)
-        (X, Z, w, C, steps), result = run(frame)
+    if weighting == "auto" and frame is None:
+        # All four frames (vmapped); keep the fit whose rotations agree best with the data
+        # (the rotation misfit is the same quantity in every frame); among fits within
+        # FRAME_TIE of the best, the one with the smallest translation loop residual.
+        outs, misfits = jax.vmap(fit)(jnp.eye(4, dtype=dtype))
+        rot, trans = misfits[:, 0], misfits[:, 1]
+        tied = rot <= (1.0 + FRAME_TIE) * jnp.min(rot)
+        k = jnp.argmin(jnp.where(tied, trans, jnp.inf))
+        total_steps = jnp.sum(outs[3])
+        outs = jax.tree_util.tree_map(lambda x: x[k], outs)
+        outs = (*outs[:3], total_steps, *outs[4:])
     else:
-        # Refine in all four frames (vmapped) and keep the fit whose rotations agree best
-        # (the rotation residual is the same in every frame): a frame in which rotation
-        # noise is double-counted as translation pulls the rotations away from it.
-        frames = jnp.eye(4, dtype=dtype)
-        (Xs, Zs, ws, Cs, stepss), results = jax.vmap(run)(frames)
-        rot_entries = jnp.asarray([0, 1, 2, 4, 5, 6, 8, 9, 10])
-
-        def rotation_misfit(X, Z, w):
-            e = _paper_residuals(loop_errors(An, Bn, X, Z))[:, rot_entries]
-            return jnp.sum(w[:, None] * e**2)
-
-        k = jnp.argmin(jax.vmap(rotation_misfit)(Xs, Zs, ws))
-        frame = frames[k]
-        X, Z, w, C = Xs[k], Zs[k], ws[k], Cs[k]
-        steps = jnp.sum(stepss)
-        result = jax.tree_util.tree_map(lambda x: x[k], results)
-    # Noise covariance, information and covariance at the optimum (normalised units).
-    r = frame_residuals(An, Bn, X, Z, frame)
-    if weighting == "auto":
-        C = _pooled_cov(r, w, floor)
-    stats = linearised_statistics(
-        An, Bn, X, Z, whitening(C), w, frame, paper, model_is_exact=not paper
-    )
-    info, cov, objective = stats
+        outs, _ = fit(jax.nn.one_hot(frame or 0, 4, dtype=dtype))
+    X, Z, w, steps, result, info, cov, objective, variances = outs
     # Back to input length units: tangent order (rho_X, omega_X, rho_Z, omega_Z).
     Ds = jnp.concatenate([jnp.full(3, s), jnp.ones(3, dtype)])
     D = jnp.concatenate([Ds, Ds])
     info_user = info / D[:, None] / D[None, :]
     cov_user = cov * D[:, None] * D[None, :]
-    C_user = C * Ds[:, None] * Ds[None, :]
+    noise_std = jnp.sqrt(variances) * jnp.stack([s, jnp.ones((), dtype)])
     Xu, Zu = X.at[:3, 3].multiply(s), Z.at[:3, 3].multiply(s)
     D_loop = A @ _bcast(Xu, A) - _bcast(Zu, B) @ B
     E = jnp.sum(D_loop * D_loop)
-    return Xu, Zu, E, objective, w, C_user, info_user, cov_user, steps, result
+    return Xu, Zu, E, objective, w, noise_std, info_user, cov_user, steps, result
 
 
-def linearised_statistics(A, B, X, Z, W, w, frame, paper: bool, model_is_exact: bool):
+def linearised_statistics(A, B, X, Z, W, w, model_is_exact: bool):
     """``(H, Cov, objective)`` of the whitened, weighted problem linearised at ``(X, Z)``.
 
     ``H = sum_i J_i^T J_i`` over the per-pose residual Jacobians with respect to the
@@ -316,11 +305,10 @@ def linearised_statistics(A, B, X, Z, W, w, frame, paper: bool, model_is_exact: 
     (``model_is_exact``), in which case ``Cov = H^-1``. Directions with an eigenvalue of ``H``
     below ``1e-12`` of the largest are given a huge variance (they are unobservable).
     """
-    dtype = A.dtype
-    args = (A, B, X, Z, W, jnp.sqrt(w), frame)
-    y0 = jnp.zeros(12, dtype)
-    resid = _residuals(y0, args, paper)  # (n, k)
-    J = jax.jacfwd(lambda y: _residuals(y, args, paper))(y0)  # (n, k, 12)
+    args = (A, B, X, Z, W, jnp.sqrt(w))
+    y0 = jnp.zeros(12, A.dtype)
+    resid = _residuals(y0, args)  # (n, k)
+    J = jax.jacfwd(lambda y: _residuals(y, args))(y0)  # (n, k, 12)
     H = jnp.einsum("nki,nkj->ij", J, J)
     if model_is_exact:
         M = H
@@ -348,35 +336,35 @@ def refine(
     weighting: Weighting = "auto",
     rotation_sigma: float | None = None,
     translation_sigma: float | None = None,
+    noise_frame: str | None = None,
     loss: Loss = "squared",
     loss_scale: float | None = None,
     rounds: int = 4,
     max_steps: int = 100,
-    residual_frame: str = "auto",
     check: bool = True,
 ) -> Refinement:
     """Refine ``(X0, Z0)`` by Levenberg--Marquardt on SE(3) (see the module docstring).
 
-    ``weighting``: ``"paper"`` minimises the unweighted ``E = sum_i ||A_i X - Z B_i||_F^2``;
-    ``"given"`` whitens ``log((Z B_i)^-1 A_i X)`` by ``rotation_sigma`` (radians) and
-    ``translation_sigma`` (input length units); ``"auto"`` (default) estimates the 6 x 6
-    residual covariance from the residuals, ``rounds`` times. ``loss``: ``"squared"``,
-    ``"huber"`` or ``"cauchy"`` (iteratively reweighted per pose, threshold ``loss_scale``
-    on the whitened residual norm). ``residual_frame``: where the loop error is expressed
-    (:data:`RESIDUAL_FRAMES`; default ``"auto"``: refine in all four, vmapped, and keep the
-    fit with the smallest rotation misfit, which is the same quantity in every frame).
-    Runs under ``jit``/``vmap``; differentiable (optimistix's implicit adjoint) with respect
-    to ``A``, ``B``, ``X0``, ``Z0``.
+    ``weighting``: ``"auto"`` (default) whitens ``log((Z B_i)^-1 A_i X)`` by a rotation and
+    a translation noise scale estimated from the residuals, ``rounds`` times, in
+    ``noise_frame`` (default ``None``: all four :data:`NOISE_FRAMES`, keeping the best
+    rotation fit); ``"given"`` uses ``rotation_sigma`` (radians) and ``translation_sigma``
+    (input length units) per coordinate in ``noise_frame`` (default ``"X.source"``);
+    ``"paper"`` minimises the unweighted ``E = sum_i ||A_i X - Z B_i||_F^2``. ``loss``:
+    ``"squared"``, ``"huber"`` or ``"cauchy"`` (iteratively reweighted per pose, threshold
+    ``loss_scale`` on the whitened residual norm). Runs under ``jit``/``vmap``;
+    differentiable (optimistix's implicit adjoint) with respect to ``A``, ``B``, ``X0``,
+    ``Z0``.
     """
     A, B = prepare_pose_pairs(A, B, check)
     X0 = jnp.asarray(X0, A.dtype)
     Z0 = jnp.asarray(Z0, A.dtype)
     if weighting not in ("auto", "given", "paper"):
         raise ValueError(f"weighting must be 'auto', 'given' or 'paper', got {weighting!r}")
-    if residual_frame != "auto" and residual_frame not in RESIDUAL_FRAMES:
-        raise ValueError(
-            f"residual_frame must be 'auto' or one of {RESIDUAL_FRAMES}, got {residual_frame!r}"
-        )
+    if weighting == "given" and noise_frame is None:
+        noise_frame = "X.source"
+    if noise_frame is not None and noise_frame not in NOISE_FRAMES:
+        raise ValueError(f"noise_frame must be one of {NOISE_FRAMES}, got {noise_frame!r}")
     if loss not in LOSS_SCALES:
         raise ValueError(f"loss must be one of {sorted(LOSS_SCALES)}, got {loss!r}")
     if weighting == "given":
@@ -388,28 +376,20 @@ def refine(
                 f"translation_sigma={translation_sigma}"
             )
     sigmas = jnp.asarray([translation_sigma or 1.0, rotation_sigma or 1.0], dtype=A.dtype)
-    c = LOSS_SCALES[loss] if loss_scale is None else float(loss_scale)
-
-    def single(A, B, X0, Z0):
-        return _refine_single(
-            A,
-            B,
-            X0,
-            Z0,
-            sigmas,
-            weighting=weighting,
-            loss=loss,
-            loss_scale=c,
-            rounds=rounds,
-            max_steps=max_steps,
-            residual_frame=residual_frame,
-        )
-
+    single = partial(
+        _refine_single,
+        sigmas=sigmas,
+        weighting=weighting,
+        loss=loss,
+        loss_scale=LOSS_SCALES[loss] if loss_scale is None else float(loss_scale),
+        rounds=rounds,
+        max_steps=max_steps,
+        frame=None if noise_frame is None else NOISE_FRAMES.index(noise_frame),
+    )
     batch = A.shape[:-3]
     X0 = jnp.broadcast_to(X0, (*batch, 4, 4))
     Z0 = jnp.broadcast_to(Z0, (*batch, 4, 4))
     fn = single
     for _ in batch:
         fn = jax.vmap(fn)
-    out = fn(A, B, X0, Z0)
-    return Refinement(*out)
+    return Refinement(*fn(A, B, X0, Z0))

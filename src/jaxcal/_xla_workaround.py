@@ -1,0 +1,27 @@
+"""Avoid a deadlock of XLA's multi-threaded Eigen CPU thread pool.
+
+With jax 0.10.2 on CPU, the vmapped Levenberg--Marquardt of :func:`jaxcal.refine` (nested
+while loops around LAPACK custom calls) was seen to hang forever on a 2-core machine: every
+XLA worker idle, the main thread waiting in ``block_until_ready`` (native stacks taken with
+gdb). Other JAX users report the same wedge on vmap graphs, avoided by single-threaded Eigen
+(``--xla_cpu_multi_thread_eigen=false``); with it the hang did not recur here. Importing
+jaxcal therefore appends that flag to ``XLA_FLAGS``, unless the flag is already set (either
+way) or ``JAXCAL_KEEP_XLA_FLAGS=1``. It takes effect only if no JAX computation has run yet
+in the process (XLA reads its flags when the CPU backend starts), so import jaxcal first.
+"""
+
+import os
+
+FLAG = "--xla_cpu_multi_thread_eigen=false"
+
+
+def apply_workaround() -> bool:
+    """Append :data:`FLAG` to ``XLA_FLAGS`` unless opted out; ``True`` if it was added."""
+    flags = os.environ.get("XLA_FLAGS", "")
+    if "xla_cpu_multi_thread_eigen" in flags or os.environ.get("JAXCAL_KEEP_XLA_FLAGS") == "1":
+        return False
+    os.environ["XLA_FLAGS"] = f"{flags} {FLAG}".strip()
+    return True
+
+
+apply_workaround()
