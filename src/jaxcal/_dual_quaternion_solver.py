@@ -63,7 +63,9 @@ def unit_dual_quaternion_in_span(V: Float[Array, "16 2"]) -> Float[Array, " 16"]
     n1, n2 = jnp.sum(v1 * v1), jnp.sum(v2 * v2)
     ea = jnp.where(n1 >= n2, v1, v2)
     ea_n2 = jnp.maximum(n1, n2)
-    ea = jnp.where(ea_n2 > 0, ea / jnp.sqrt(jnp.where(ea_n2 > 0, ea_n2, 1.0)), jnp.asarray([1.0, 0.0], V.dtype))
+    ea = jnp.where(
+        ea_n2 > 0, ea / jnp.sqrt(jnp.where(ea_n2 > 0, ea_n2, 1.0)), jnp.asarray([1.0, 0.0], V.dtype)
+    )
     eb = jnp.stack([-ea[1], ea[0]])
     u, w = _positive_sqrt(-beta), _positive_sqrt(alpha)
     g_plus, g_minus = u * ea + w * eb, u * ea - w * eb

@@ -1,13 +1,12 @@
 """Li, Wang & Wu (2010), Kronecker-product method: one linear system for R_X, R_Z, t_X, t_Z."""
 
 import jax.numpy as jnp
-from jax.scipy.linalg import cho_factor, cho_solve
 from jaxtyping import Array, Float
 
 from ._se3 import make_pose
 from ._so3 import project_to_so3
 from ._solution import LinearSolution, solve_batched, translation_scale
-from ._translation import translations_given_rotation
+from ._translation import solve_normal_equations, translations_given_rotation
 
 
 def _unvec(v):
@@ -57,7 +56,7 @@ def _kronecker_single(A, B):
     An = A.at[:, :3, 3].divide(s)
     Bn = B.at[:, :3, 3].divide(s)
     N, b = kronecker_normal_equations(An, Bn)
-    x = cho_solve(cho_factor(N), b)
+    x = solve_normal_equations(N, b)
     R_X = project_to_so3(_unvec(x[0:9]))
     R_Z = project_to_so3(_unvec(x[9:18]))
     t_X, t_Z = translations_given_rotation(A, B, R_Z)

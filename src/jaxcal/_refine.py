@@ -30,10 +30,12 @@ and so are the norms of its rotation block and of its translation column separat
   of both real data sets, so it is not used.
 
 The reported covariance is the Gauss--Newton ``H^-1`` of the whitened problem for
-``"given"``; for ``"auto"`` and ``"paper"``, whose residual model is not exact (rotation
-noise reaches the translations through lever arms, so the entries are correlated), it is
-the sandwich ``H^-1 M H^-1`` with the pooled covariance of the residuals in ``M``
-(see :func:`linearised_statistics`).
+``"given"`` and ``"auto"`` (with the estimated scales). For ``"paper"``, whose unweighted
+residuals have no noise model, it is the sandwich ``H^-1 M H^-1`` with the pooled
+covariance of the residuals in ``M`` (see :func:`linearised_statistics`). A sandwich with a
+full 6 x 6 residual covariance estimated from ~20 poses was measured over-confident for
+``"auto"`` (mean NEES 16 instead of 12: the inverse of a sample covariance is biased), so
+it is not used there.
 
 Robust losses are iteratively reweighted: each round computes per-pose weights
 ``w_i = psi(u_i) / u_i`` from the whitened residual norm ``u_i`` (Huber or Cauchy).
@@ -63,6 +65,9 @@ LOSS_SCALES = {"huber": 3.5, "cauchy": 3.0, "squared": 1.0}
 #: right-multiplied on ``B``), ``"X.target"`` (right on ``A``), ``"Z.target"`` (left on ``A``),
 #: ``"Z.source"`` (left on ``B``).
 NOISE_FRAMES = ("X.source", "X.target", "Z.target", "Z.source")
+
+#: Median of the chi-squared distribution with 3 degrees of freedom.
+CHI2_3_MEDIAN = 2.365974
 
 #: Rotation misfits within this fraction of the best count as a tie in the frame choice.
 FRAME_TIE = 0.01
@@ -214,15 +219,23 @@ def _refine_single(
     # takes the final Gauss-Newton steps that round-off-driven step rejections stall on.
     n_rounds = (rounds if adaptive else 2) if max_steps > 0 else 0
 
-    def dof(w):  # the 12 parameters take 2 of the sum(w) degrees of freedom per coordinate
-        return jnp.maximum(jnp.sum(w) - 2.0, 1.0)
+    def variance(sq, w):
+        """Per-coordinate variance from the squared norms ``sq`` (n,) of 3-vectors.
+
+        Squared loss: ``sum_i w_i sq_i / (3 (sum_i w_i - 2))`` (the 12 parameters take 2 of
+        the degrees of freedom of each coordinate). Robust losses: ``median(sq) / 2.366``
+        (the median of chi^2_3), which gross outliers cannot inflate.
+        """
+        if loss == "squared":
+            return jnp.sum(w * sq) / (3.0 * jnp.maximum(jnp.sum(w) - 2.0, 1.0)) + floor
+        return jnp.median(sq) / CHI2_3_MEDIAN + floor
 
     def paper_whitening(X, Z, w):
         """Entry weights of ``E_i - I``; robust norms from the pooled per-coordinate scales
         (``||[omega]x||_F^2 = 2 ||omega||^2``: the rotation block carries 6 variances)."""
         e = _entries(loop_errors(An, Bn, X, Z))
-        vt = jnp.einsum("n,ni->", w, jnp.where(is_t[None, :], e**2, 0.0)) / (3.0 * dof(w)) + floor
-        vr = jnp.einsum("n,ni->", w, jnp.where(is_t[None, :], 0.0, e**2)) / (6.0 * dof(w)) + floor
+        vt = variance(jnp.sum(jnp.where(is_t[None, :], e**2, 0.0), axis=-1), w)
+        vr = variance(jnp.sum(jnp.where(is_t[None, :], 0.0, e**2), axis=-1) / 2.0, w)
         scaled = e * jnp.where(is_t, jax.lax.rsqrt(vt), jax.lax.rsqrt(2.0 * vr))[None, :]
         u = jnp.sqrt(jnp.sum(scaled**2, axis=-1) + floor)
         return paper_weights, u, (vt, vr)
@@ -239,8 +252,8 @@ def _refine_single(
             if weighting == "given":
                 vt, vr = (sigmas[0] / s) ** 2, sigmas[1] ** 2
             else:
-                v = jnp.einsum("n,ni->i", w, r**2) / dof(w)
-                vt, vr = jnp.mean(v[:3]) + floor, jnp.mean(v[3:]) + floor
+                vt = variance(jnp.sum(r[:, :3] ** 2, axis=-1), w)
+                vr = variance(jnp.sum(r[:, 3:] ** 2, axis=-1), w)
             block = jnp.concatenate([jnp.full(3, vt), jnp.full(3, vr)])
             u = jnp.sqrt(jnp.sum(r**2 / block[None, :], axis=-1) + floor)
             return jax.lax.rsqrt(block)[None, :, None] * AdG, u, (vt, vr)
@@ -262,7 +275,7 @@ def _refine_single(
             (X, Z, w, steps), results = jax.lax.scan(one_round, init, None, length=n_rounds)
             result = jax.tree_util.tree_map(lambda x: x[-1], results)
         W, _, (vt, vr) = whitening(X, Z, w)
-        stats = linearised_statistics(An, Bn, X, Z, W, w, model_is_exact=weighting == "given")
+        stats = linearised_statistics(An, Bn, X, Z, W, w, model_is_exact=weighting != "paper")
         e2 = w[:, None] * _entries(loop_errors(An, Bn, X, Z)) ** 2
         misfits = jnp.stack(
             [jnp.sum(jnp.where(is_t[None, :], 0.0, e2)), jnp.sum(jnp.where(is_t[None, :], e2, 0.0))]
@@ -302,11 +315,12 @@ def linearised_statistics(A, B, X, Z, W, w, model_is_exact: bool):
     right-multiplied tangent ``(dx, dz)``. ``Cov = H^-1 M H^-1`` with
     ``M = sum_i J_i^T S J_i`` (the sandwich form), where ``S`` is the pooled covariance of the
     residuals at the optimum, or the identity when the residual model is given
-    (``model_is_exact``), in which case ``Cov = H^-1``. Directions with an eigenvalue of ``H``
-    below ``1e-12`` of the largest are given a huge variance (they are unobservable).
+    (``model_is_exact``), in which case ``Cov = H^-1``. ``H^-1`` has a ridge of ``1e-12`` of
+    its largest diagonal entry: unobservable directions get a huge variance.
     """
+    dtype = A.dtype
     args = (A, B, X, Z, W, jnp.sqrt(w))
-    y0 = jnp.zeros(12, A.dtype)
+    y0 = jnp.zeros(12, dtype)
     resid = _residuals(y0, args)  # (n, k)
     J = jax.jacfwd(lambda y: _residuals(y, args))(y0)  # (n, k, 12)
     H = jnp.einsum("nki,nkj->ij", J, J)
@@ -316,13 +330,14 @@ def linearised_statistics(A, B, X, Z, W, w, model_is_exact: bool):
         k = resid.shape[-1]
         S = jnp.einsum("ni,nj->ij", resid, resid) / jnp.maximum(resid.shape[0] - 12.0 / k, 1.0)
         M = jnp.einsum("nki,kl,nlj->ij", J, S, J)
-    lam, V = jnp.linalg.eigh(0.5 * (H + H.T))
-    lam_max = jnp.max(lam)
-    ok = lam > 1e-12 * lam_max
-    inv_lam = jnp.where(
-        ok, 1.0 / jnp.where(ok, lam, 1.0), 1e12 / jnp.where(lam_max > 0, lam_max, 1.0)
-    )
-    H_inv = (V * inv_lam[None, :]) @ V.T
+    # Inverse by Cholesky with a ridge of 1e-12 of the largest diagonal entry: exact to that
+    # level when H is well conditioned, a huge variance along unobservable directions. (No
+    # eigendecomposition here: two batched LAPACK eigh calls running concurrently deadlocked
+    # XLA:CPU's 2-thread pool, see _xla_workaround.py.)
+    Hs = 0.5 * (H + H.T)
+    ridge = 1e-12 * jnp.max(jnp.diagonal(Hs)) + jnp.finfo(dtype).tiny
+    L = jnp.linalg.cholesky(Hs + ridge * jnp.eye(12, dtype=dtype))
+    H_inv = jax.scipy.linalg.cho_solve((L, True), jnp.eye(12, dtype=dtype))
     cov = H_inv @ M @ H_inv
     return H, 0.5 * (cov + cov.T), jnp.sum(resid**2)
 

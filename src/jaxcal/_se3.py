@@ -96,4 +96,3 @@ def random_pose(
     R = random_rotation(kr, shape, dtype)
     t = translation_scale * jax.random.normal(kt, (*shape, 3), dtype=dtype)
     return make_pose(R, t)
-

@@ -116,10 +116,14 @@ def pose_pairs_status(
         eye = jnp.broadcast_to(jnp.eye(3, dtype=T.dtype), RtR.shape)
         ortho = jnp.max(jnp.abs(RtR - eye), axis=(-2, -1))
         det = jnp.abs(jnp.linalg.det(R) - 1.0)
-        last = jnp.broadcast_to(jnp.asarray([0.0, 0.0, 0.0, 1.0], dtype=T.dtype), T[..., 3, :].shape)
+        last = jnp.broadcast_to(
+            jnp.asarray([0.0, 0.0, 0.0, 1.0], dtype=T.dtype), T[..., 3, :].shape
+        )
         row = jnp.max(jnp.abs(T[..., 3, :] - last), axis=-1)
         return jnp.any((ortho > atol) | (det > atol) | (row > atol), axis=-1)
 
-    nonfinite = ~(jnp.all(jnp.isfinite(A), axis=(-3, -2, -1)) & jnp.all(jnp.isfinite(B), axis=(-3, -2, -1)))
+    nonfinite = ~(
+        jnp.all(jnp.isfinite(A), axis=(-3, -2, -1)) & jnp.all(jnp.isfinite(B), axis=(-3, -2, -1))
+    )
     not_rigid = bad_rigid(A) | bad_rigid(B)
     return jnp.where(nonfinite, POSES_NONFINITE, jnp.where(not_rigid, POSES_NOT_RIGID, POSES_OK))

@@ -4,7 +4,10 @@ With jax 0.10.2 on CPU, the vmapped Levenberg--Marquardt of :func:`jaxcal.refine
 while loops around LAPACK custom calls) was seen to hang forever on a 2-core machine: every
 XLA worker idle, the main thread waiting in ``block_until_ready`` (native stacks taken with
 gdb). Other JAX users report the same wedge on vmap graphs, avoided by single-threaded Eigen
-(``--xla_cpu_multi_thread_eigen=false``); with it the hang did not recur here. Importing
+(``--xla_cpu_multi_thread_eigen=false``). That flag alone did not stop it here: the native
+stacks of a later hang showed two batched LAPACK ``syevd`` (``eigh``) kernels running at once,
+each blocked in ``ParallelBatchMap`` waiting for the pool they occupy. jaxcal's refinement
+therefore inverts its information matrix by Cholesky (no ``eigh`` beside another). Importing
 jaxcal therefore appends that flag to ``XLA_FLAGS``, unless the flag is already set (either
 way) or ``JAXCAL_KEEP_XLA_FLAGS=1``. It takes effect only if no JAX computation has run yet
 in the process (XLA reads its flags when the CPU backend starts), so import jaxcal first.

@@ -1,14 +1,13 @@
 """Zhuang, Roth & Sudhakar (1994): linear quaternion method, rotations then translations."""
 
 import jax.numpy as jnp
-from jax.scipy.linalg import cho_factor, cho_solve
 from jaxtyping import Array, Float
 
 from ._quaternion import quaternion_left_matrix, quaternion_right_matrix, quaternion_to_matrix
 from ._se3 import make_pose
 from ._signs import consistent_signs
 from ._solution import LinearSolution, solve_batched
-from ._translation import translations_given_rotation
+from ._translation import solve_normal_equations, translations_given_rotation
 
 
 def _zhuang_single(A, B):
@@ -21,7 +20,7 @@ def _zhuang_single(A, B):
     rhs = Rb[:, :, 0]
     N = jnp.einsum("nij,nik->jk", M, M)
     b = jnp.einsum("nij,ni->j", M, rhs)
-    u = cho_solve(cho_factor(N), b)
+    u = solve_normal_equations(N, b)
     qX = u[:4]
     qZ = jnp.concatenate([jnp.ones((1,), A.dtype), u[4:]])
     R_X, R_Z = quaternion_to_matrix(qX), quaternion_to_matrix(qZ)
