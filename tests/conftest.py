@@ -50,3 +50,12 @@ def make_problem():
 def problem():
     """One noise-free float64 problem with 5 poses and unit-scale translations."""
     return helpers.random_problem(20240611, n=5)
+
+
+@pytest.fixture(scope="module", autouse=True)
+def _free_compiled_programs():
+    """Drop JAX's compilation caches after each test module: one CI process compiles
+    hundreds of programs, and a fresh-clone run aborted inside XLA's compiler late in the
+    session (no message; memory pressure is the suspect)."""
+    yield
+    jax.clear_caches()

@@ -117,15 +117,7 @@ def cross_validate(name, ds):
 @pytest.mark.parametrize(
     "name",
     [
-        pytest.param(
-            "tabb_ds1",
-            marks=pytest.mark.xfail(
-                strict=False,
-                reason="known shortfall, open in issue 4: with these 8 folds the default's "
-                "held-out translation is 11.665 mm against OpenCV SHAH's 11.296 mm (rotation "
-                "passes); with contiguous np.array_split folds it is 11.60 vs 11.74 mm",
-            ),
-        ),
+        "tabb_ds1",
         "ali2019_kuka_1",
     ],
 )
