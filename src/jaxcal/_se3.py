@@ -1,7 +1,8 @@
 """SE(3) as 4 x 4 homogeneous matrices ``T = [[R, t], [0, 1]]``, ``x_a = R x_b + t``.
 
 Tangent vectors are ordered ``xi = (rho, omega)``, translation part first (jaxlie's order):
-``T = expm([[hat(omega), rho], [0, 0]])``. Composition is matrix product; ``T_a<-c = T_a<-b T_b<-c``.
+``T = expm([[hat(omega), rho], [0, 0]])``. Composition is matrix product:
+``T_a<-c = T_a<-b T_b<-c``.
 """
 
 import jax

@@ -68,7 +68,8 @@ def check_poses(T, name: str = "A", atol: float = RIGID_TOLERANCE) -> None:
         raise ValueError(
             f"{_where(name, idx)}: rotation block is not orthonormal "
             f"(max |R^T R - I| = {ortho[idx]:.3g} > tolerance {atol:g}); "
-            "is it a rigid transform, in the right layout (row-major, translation in the last column)?"
+            "is it a rigid transform, in the right layout "
+            "(row-major, translation in the last column)?"
         )
     det = np.linalg.det(R)
     if (np.abs(det - 1.0) > atol).any():
