@@ -6,15 +6,9 @@ array, so every test runs with ``float64`` available, with implicit rank promoti
 promotion (no silent ``float32`` + ``float64`` mixing).
 """
 
-import os
-
-# Single-threaded Eigen in XLA:CPU: the multi-threaded pool deadlocked on the vmapped LM
-# (see jaxcal/_xla_workaround.py). Set before JAX starts its CPU backend.
-if "xla_cpu_multi_thread_eigen" not in os.environ.get("XLA_FLAGS", ""):
-    os.environ["XLA_FLAGS"] = (
-        os.environ.get("XLA_FLAGS", "") + " --xla_cpu_multi_thread_eigen=false"
-    ).strip()
-
+# Importing jaxcal first sets XLA_FLAGS before JAX starts its CPU backend (single-threaded
+# Eigen, see jaxcal/_xla_workaround.py).
+import jaxcal  # noqa: F401, I001
 import jax  # noqa: E402
 
 jax.config.update("jax_enable_x64", True)

@@ -48,10 +48,12 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 import lineax as lx
+import numpy as np
 import optimistix as optx
 from jaxtyping import Array, Float, Int
 
 from ._se3 import se3_exp, se3_inverse, se3_log
+from ._so3 import hat
 from ._solution import prepare_pose_pairs, translation_scale
 
 Weighting = Literal["auto", "given", "paper"]
@@ -73,7 +75,7 @@ CHI2_3_MEDIAN = 2.365974
 FRAME_TIE = 0.01
 
 #: Entries of the top 3 x 4 of ``E_i - I``, row-major: the translation column is 3, 7, 11.
-_TRANSLATION_ENTRY = jnp.arange(12) % 4 == 3
+_TRANSLATION_ENTRY = np.arange(12) % 4 == 3  # NumPy: importing jaxcal starts no backend
 
 
 class Refinement(eqx.Module):
@@ -116,19 +118,17 @@ def _entries(E):
     return (E[..., :3, :] - eye).reshape(*E.shape[:-2], 12)
 
 
+def _block_squares(e):
+    """Per-pose squared norms ``(rotation block, translation column)`` of entries ``e`` (n, 12)."""
+    e2 = e**2
+    is_t = _TRANSLATION_ENTRY[None, :]
+    return jnp.sum(jnp.where(is_t, 0.0, e2), axis=-1), jnp.sum(jnp.where(is_t, e2, 0.0), axis=-1)
+
+
 def adjoint(T: Float[Array, "*batch 4 4"]) -> Float[Array, "*batch 6 6"]:
     """``Ad(T) = [[R, [t]x R], [0, R]]`` on ``(rho, omega)``: ``log(T e T^-1) = Ad(T) log(e)``."""
     R, t = T[..., :3, :3], T[..., :3, 3]
-    z = jnp.zeros_like(t[..., 0])
-    tx = jnp.stack(
-        [
-            jnp.stack([z, -t[..., 2], t[..., 1]], -1),
-            jnp.stack([t[..., 2], z, -t[..., 0]], -1),
-            jnp.stack([-t[..., 1], t[..., 0], z], -1),
-        ],
-        -2,
-    )
-    top = jnp.concatenate([R, tx @ R], axis=-1)
+    top = jnp.concatenate([R, hat(t) @ R], axis=-1)
     return jnp.concatenate([top, jnp.concatenate([jnp.zeros_like(R), R], axis=-1)], axis=-2)
 
 
@@ -160,8 +160,8 @@ def _tolerances(dtype):
 def _residuals(y, args):
     """Whitened, weighted residuals at ``X = Xc exp(y[:6])``, ``Z = Zc exp(y[6:])``.
 
-    ``W`` is either a (12,) weight vector for the entries of ``E_i - I`` (``"paper"``,
-    ``"auto"``) or the (n, 6, 6) per-pose whitening of ``log(E_i)`` (``"given"``).
+    ``W`` is either a (12,) weight vector for the entries of ``E_i - I`` (``"paper"``) or
+    the (n, 6, 6) per-pose whitening of ``log(E_i)`` (``"given"``, ``"auto"``).
     """
     A, B, Xc, Zc, W, sqrt_w = args
     E = loop_errors(A, B, Xc @ se3_exp(y[:6]), Zc @ se3_exp(y[6:]))
@@ -234,8 +234,8 @@ def _refine_single(
         """Entry weights of ``E_i - I``; robust norms from the pooled per-coordinate scales
         (``||[omega]x||_F^2 = 2 ||omega||^2``: the rotation block carries 6 variances)."""
         e = _entries(loop_errors(An, Bn, X, Z))
-        vt = variance(jnp.sum(jnp.where(is_t[None, :], e**2, 0.0), axis=-1), w)
-        vr = variance(jnp.sum(jnp.where(is_t[None, :], 0.0, e**2), axis=-1) / 2.0, w)
+        rot_sq, trans_sq = _block_squares(e)
+        vt, vr = variance(trans_sq, w), variance(rot_sq / 2.0, w)
         scaled = e * jnp.where(is_t, jax.lax.rsqrt(vt), jax.lax.rsqrt(2.0 * vr))[None, :]
         u = jnp.sqrt(jnp.sum(scaled**2, axis=-1) + floor)
         return paper_weights, u, (vt, vr)
@@ -276,10 +276,8 @@ def _refine_single(
             result = jax.tree_util.tree_map(lambda x: x[-1], results)
         W, _, (vt, vr) = whitening(X, Z, w)
         stats = linearised_statistics(An, Bn, X, Z, W, w, model_is_exact=weighting != "paper")
-        e2 = w[:, None] * _entries(loop_errors(An, Bn, X, Z)) ** 2
-        misfits = jnp.stack(
-            [jnp.sum(jnp.where(is_t[None, :], 0.0, e2)), jnp.sum(jnp.where(is_t[None, :], e2, 0.0))]
-        )
+        rot_sq, trans_sq = _block_squares(_entries(loop_errors(An, Bn, X, Z)))
+        misfits = jnp.stack([jnp.sum(w * rot_sq), jnp.sum(w * trans_sq)])
         return (X, Z, w, steps, result, *stats, jnp.stack([vt, vr])), misfits
 
     if weighting == "auto" and frame is None:
