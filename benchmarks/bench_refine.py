@@ -15,7 +15,6 @@ import argparse
 import time
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 
 jax.config.update("jax_enable_x64", True)
@@ -62,35 +61,94 @@ def speed(batch, n):
 
     p = jaxcal.simulate_batch(jax.random.key(99), batch, n)
     X0, Z0 = jaxcal.kronecker(p.A, p.B)
-    f = jax.jit(lambda A, B, X, Z: jaxcal.refine(A, B, X, Z, weighting="paper", check=False))
-    t = time.perf_counter()
-    jax.block_until_ready(f(p.A, p.B, X0, Z0).X)
-    compile_s = time.perf_counter() - t
-    t = time.perf_counter()
-    out = f(p.A, p.B, X0, Z0)
-    jax.block_until_ready(out.X)
-    jax_s = (time.perf_counter() - t) / batch
+
+    def one(A, B, X, Z):
+        return jaxcal.refine(A, B, X, Z, weighting="paper", check=False)
+
+    modes = {
+        "jit+vmap": jax.jit(one),
+        "jit+lax.map": jax.jit(lambda *a: jax.lax.map(lambda x: one(*x), a)),
+    }
+    timings = {}
+    for mode, f in modes.items():
+        t = time.perf_counter()
+        jax.block_until_ready(f(p.A, p.B, X0, Z0).X)
+        compile_s = time.perf_counter() - t
+        t = time.perf_counter()
+        out = f(p.A, p.B, X0, Z0)
+        jax.block_until_ready(out.X)
+        timings[mode] = ((time.perf_counter() - t) / batch, compile_s)
 
     A, B, X0n, Z0n = (np.asarray(v) for v in (p.A, p.B, X0, Z0))
 
     def se3_exp_np(xi):
-        return np.asarray(jaxcal.se3_exp(jnp.asarray(xi)))
+        """NumPy SE(3) exp of (rho, omega): SciPy's residual must not call into JAX."""
+        rho, w = xi[:3], xi[3:]
+        th = np.sqrt(w @ w)
+        K = np.array([[0.0, -w[2], w[1]], [w[2], 0.0, -w[0]], [-w[1], w[0], 0.0]])
+        if th < 1e-8:
+            a, b, c = 1.0, 0.5, 1.0 / 6.0
+        else:
+            a, b, c = np.sin(th) / th, (1 - np.cos(th)) / th**2, (th - np.sin(th)) / th**3
+        T = np.eye(4)
+        T[:3, :3] = np.eye(3) + a * K + b * K @ K
+        T[:3, 3] = (np.eye(3) + b * K + c * K @ K) @ rho
+        return T
 
     def residual(y, A, B, X0, Z0):
         X = X0 @ se3_exp_np(y[:6])
         Z = Z0 @ se3_exp_np(y[6:])
         return (A @ X - Z @ B)[:, :3, :].ravel()
 
-    m = min(batch, 50)
+    m = min(batch, 200)
+    E_scipy = np.empty(m)
     t = time.perf_counter()
     for k in range(m):
-        least_squares(residual, np.zeros(12), method="lm", args=(A[k], B[k], X0n[k], Z0n[k]))
+        sol = least_squares(residual, np.zeros(12), method="lm", args=(A[k], B[k], X0n[k], Z0n[k]))
+        E_scipy[k] = 2 * sol.cost
     scipy_s = (time.perf_counter() - t) / m
+    E_jax = np.asarray(out.E)[:m]
+    agree = np.mean(np.abs(E_jax / E_scipy - 1) < 1e-6)
+    print(f"\nRefinement speed, n = {n}, weighting='paper' (the same residual in both)")
     print(
-        f"\nRefinement speed, n = {n}: jaxcal jit+vmap batch {batch}: {jax_s * 1e3:.3f} ms/problem "
-        f"(compile {compile_s:.1f} s); scipy least_squares(lm), one by one ({m} problems): "
-        f"{scipy_s * 1e3:.2f} ms/problem; ratio {scipy_s / jax_s:.1f}x"
+        f"  scipy least_squares(method='lm'), NumPy residual, one by one ({m} problems): "
+        f"{scipy_s * 1e3:.2f} ms/problem; same E as jaxcal (1e-6 relative) on {agree:.1%}"
     )
+    for mode, (jax_s, compile_s) in timings.items():
+        print(
+            f"  jaxcal refine, {mode}, batch {batch}: {jax_s * 1e3:.3f} ms/problem "
+            f"(compile {compile_s:.1f} s); scipy / jaxcal = {scipy_s / jax_s:.1f}x"
+        )
+
+
+def compile_times(n=20):
+    """Cold compile time of each jitted entry point on one problem, then ``calibrate`` again
+    from JAX's persistent compilation cache (a fresh process that finds it warm)."""
+    import tempfile
+
+    p = jaxcal.simulate_problem(jax.random.key(5), n)
+    entry = {name: f for name, f in jaxcal.LINEAR_METHODS.items()}
+    X0, Z0 = jaxcal.kronecker(p.A, p.B)
+    entry["refine (paper)"] = lambda A, B: jaxcal.refine(A, B, X0, Z0, weighting="paper")
+    entry["refine (auto, one frame)"] = lambda A, B: jaxcal.refine(
+        A, B, X0, Z0, noise_frame="X.source"
+    )
+    entry["calibrate (default)"] = lambda A, B: jaxcal.calibrate(A, B, warn=False)
+    print(f"\nCompile time, one problem, n = {n} (jax.jit(f).lower(A, B).compile())")
+    for name, f in entry.items():
+        t = time.perf_counter()
+        jax.jit(lambda A, B, f=f: f(A, B)).lower(p.A, p.B).compile()
+        print(f"  {name:<26} {time.perf_counter() - t:6.2f} s")
+    with tempfile.TemporaryDirectory() as d:
+        jax.config.update("jax_compilation_cache_dir", d)
+        jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
+        fn = entry["calibrate (default)"]
+        for label in ("cold, writing the cache", "warm persistent cache"):
+            jax.clear_caches()
+            t = time.perf_counter()
+            jax.jit(lambda A, B: fn(A, B)).lower(p.A, p.B).compile()
+            print(f"  calibrate (default), {label}: {time.perf_counter() - t:6.2f} s")
+        jax.config.update("jax_compilation_cache_dir", None)
 
 
 def main():
@@ -103,6 +161,7 @@ def main():
     if a.quick:
         a.trials, a.n, a.speed_batch = 100, [10], 100
     print(f"jax {jax.__version__}, backend {jax.default_backend()}")
+    compile_times()
     speed(a.speed_batch, 20)
     accuracy(a.trials, a.n)
 

@@ -49,8 +49,7 @@ jax.config.update("jax_enable_x64", True)
 import numpy as np  # noqa: E402
 
 import jaxcal  # noqa: E402
-from jaxcal._montecarlo import run_study  # noqa: E402
-from jaxcal._plot import plot_figure1  # noqa: E402
+from jaxcal import plot_figure1, run_study  # noqa: E402
 
 TRIALS = int(os.environ.get("JAXCAL_NOTEBOOK_TRIALS", 200))
 N_POSES = tuple(

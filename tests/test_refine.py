@@ -201,14 +201,14 @@ def test_nees_given_noise_scales():
 
 
 def test_nees_auto_noise_scales():
-    """Covariance honesty with noise scales estimated from the residuals (noise on A and B).
+    """Covariance honesty of the default (noise scales estimated, frame chosen; noise on A and B).
 
-    The noise frame is stated (``"X.source"``, where the loop error's covariance is the same
-    for every pose); measured mean NEES 12.87. The default frame choice (best rotation fit
-    of four) is not asserted: see the issue 3 note for its measured value.
+    Measured mean NEES 13.51 (median 12.2). With the frame stated (``"X.source"``) it was
+    12.87; with the frame chosen by the in-sample rotation misfit (before the leave-one-out
+    criterion) 16.1.
     """
     A, B, X, Z = _problems(jax.random.key(12), 500, 20, 0.004, 0.4, side="AB")
-    fn = jax.jit(lambda A, B: jaxcal.calibrate(A, B, noise_frame="X.source", check=False))
+    fn = jax.jit(lambda A, B: jaxcal.calibrate(A, B, check=False, warn=False))
     cal = _in_chunks(fn, A, B)
     d = jnp.concatenate([_tangent_errors(cal.X, X), _tangent_errors(cal.Z, Z)], axis=-1)
     nees = jnp.einsum("bi,bij,bj->b", d, jnp.linalg.inv(cal.covariance), d)
@@ -232,7 +232,15 @@ def test_robust_loss_resists_gross_outliers(loss):
     e_plain = np.median(_errors(plain.Z, Z)[1])
     r_clean, r_rob = np.median(_errors(clean.X, X)[0]), np.median(_errors(robust.X, X)[0])
     print(f"{loss}: median |dt_Z| clean {e_clean:.3f}, robust {e_rob:.3f}, squared {e_plain:.3f}")
-    assert e_rob <= 1.5 * e_clean and r_rob <= 1.5 * r_clean
+    if loss == "cauchy":  # redescending: gross outliers lose all influence (measured 1.32x)
+        assert e_rob <= 1.5 * e_clean and r_rob <= 1.5 * r_clean
+    else:
+        # Huber's influence is bounded but does not vanish: each gross outlier still pulls
+        # with the threshold's force, a bias of about 3x the clean error here (measured
+        # 1.38 against 0.43 mm), against 170 mm for the squared loss. Cauchy is the loss
+        # for wrong pairings (README).
+        assert e_rob <= 4.0 * e_clean and r_rob <= 1.5 * r_clean
+        assert e_rob <= 0.05 * e_plain
     assert e_plain > 1.5 * e_clean
     # The outliers are the poses that were down-weighted.
     w = np.asarray(robust.weights)

@@ -28,7 +28,10 @@ Compilation and batching
       problem, ``map`` in groups of 1, 8 and 32: 68, 65 and 65 ms (1.5x faster); with an
       earlier, lighter refinement at ``n = 30``, 3000 problems: 58-98 s under ``vmap``,
       40-45 s in groups of 1, 38-40 s in groups of 8. ``benchmarks/bench_montecarlo.py``
-      re-measures it. (Not measured on a GPU: ``vmap`` there is a guess.)
+      re-measures it. With the current refinement (four noise frames, leave-one-out frame
+      choice), ``n = 10``, 128 problems: ``vmap`` 33.7 ms per problem, groups of 8: 38.1 ms,
+      groups of 1: 23.9 ms, so ``map_batch_size`` defaults to 1. (Not measured on a GPU:
+      ``vmap`` there is a guess.)
 
     In ``"map"`` mode a problem's result does not depend on how the trials are chunked or
     split across devices (the groups of ``map_batch_size`` always start at multiples of it):
@@ -675,7 +678,7 @@ def run_study(
     mesh: jax.sharding.Mesh | None = None,
     shard_mode: ShardMode = "auto",
     map_mode: MapMode = "auto",
-    map_batch_size: int = 8,
+    map_batch_size: int = 1,
     callback: Callable[[StudyResult], None] | None = None,
     checkpoint: str | Path | None = None,
     solve_dtype=None,

@@ -20,9 +20,13 @@ and so are the norms of its rotation block and of its translation column separat
   translation) estimated from the residuals, re-estimated for a few rounds, so that neither
   the unitless rotation part nor the metric translation part dominates. With
   ``noise_frame=None`` (default) the refinement runs in all four frames (vmapped) and keeps
-  the fit whose rotation misfit ``sum_i w_i ||R(A_i X) - R(Z B_i)||_F^2`` (the same in
-  every frame) is smallest; fits within :data:`FRAME_TIE` of it count as tied and the one
-  with the smallest translation loop residual ``sum_i w_i ||t(A_i X) - t(Z B_i)||^2`` wins.
+  the fit that predicts held-out poses best: from the leave-one-out loop errors of each fit
+  (to first order, ``r_i^(-i) = (I - J_i H^-1 J_i^T)^-1 r_i``, unwhitened to ``log(E_i)``,
+  a quantity that does not depend on the frame), the smallest rotation part
+  ``sum_i w_i |omega_i|^2`` wins; fits within :data:`FRAME_TIE` of it count as tied and the
+  smallest translation part ``sum_i w_i |rho_i|^2`` wins. (The in-sample rotation misfit,
+  used before, favours whichever frame weights rotation most and picked the left frames on
+  the paper's simulated noise, where they are 2-4x less accurate in translation.)
   In a frame far from where the noise originates (a PnP error seen from a camera a metre
   from the board) rotation noise is counted a second time as translation and pulls the
   rotations off. The maximum-likelihood choice of frame (smallest ``sigma_r sigma_t``; the
@@ -275,15 +279,24 @@ def _refine_single(
             (X, Z, w, steps), results = jax.lax.scan(one_round, init, None, length=n_rounds)
             result = jax.tree_util.tree_map(lambda x: x[-1], results)
         W, _, (vt, vr) = whitening(X, Z, w)
-        stats = linearised_statistics(An, Bn, X, Z, W, w, model_is_exact=weighting != "paper")
-        rot_sq, trans_sq = _block_squares(_entries(loop_errors(An, Bn, X, Z)))
-        misfits = jnp.stack([jnp.sum(w * rot_sq), jnp.sum(w * trans_sq)])
+        *stats, loo = linearised_statistics(An, Bn, X, Z, W, w, model_is_exact=weighting != "paper")
+        misfits = jnp.zeros(2, dtype)
+        if W.ndim == 3:
+            # Held-out loop errors log(E_i) (leave-one-out, first order), unwhitened: the
+            # same quantity whichever frame whitened the fit.
+            held_out = jnp.linalg.solve(W, loo[..., None])[..., 0]
+            omega_sq = jnp.sum(held_out[:, 3:] ** 2, axis=-1)
+            rho_sq = jnp.sum(held_out[:, :3] ** 2, axis=-1)
+            if loss == "squared":
+                misfits = jnp.stack([jnp.sum(omega_sq), jnp.sum(rho_sq)])
+            else:  # not weighted: a fit that rejects more poses must not score better
+                misfits = jnp.stack([jnp.median(omega_sq), jnp.median(rho_sq)])
         return (X, Z, w, steps, result, *stats, jnp.stack([vt, vr])), misfits
 
     if weighting == "auto" and frame is None:
-        # All four frames (vmapped); keep the fit whose rotations agree best with the data
-        # (the rotation misfit is the same quantity in every frame); among fits within
-        # FRAME_TIE of the best, the one with the smallest translation loop residual.
+        # All four frames (vmapped); keep the fit that predicts held-out rotations best
+        # (leave-one-out rotation loop errors, the same quantity in every frame); among fits
+        # within FRAME_TIE of the best, the one with the smallest held-out translation error.
         outs, misfits = jax.vmap(fit)(jnp.eye(4, dtype=dtype))
         rot, trans = misfits[:, 0], misfits[:, 1]
         tied = rot <= (1.0 + FRAME_TIE) * jnp.min(rot)
@@ -337,7 +350,14 @@ def linearised_statistics(A, B, X, Z, W, w, model_is_exact: bool):
     L = jnp.linalg.cholesky(Hs + ridge * jnp.eye(12, dtype=dtype))
     H_inv = jax.scipy.linalg.cho_solve((L, True), jnp.eye(12, dtype=dtype))
     cov = H_inv @ M @ H_inv
-    return H, 0.5 * (cov + cov.T), jnp.sum(resid**2)
+    # Leave-one-out residuals to first order: r_i / (I - J_i H^-1 J_i^T), divided by the
+    # pose weight's square root (0 for a pose of weight 0).
+    k = resid.shape[-1]
+    lev = jnp.einsum("nki,ij,nlj->nkl", J, H_inv, J)
+    loo = jnp.linalg.solve(jnp.eye(k, dtype=dtype)[None] - lev, resid[..., None])[..., 0]
+    sw = jnp.sqrt(w)[:, None]
+    loo = jnp.where(sw > 0, loo / jnp.where(sw > 0, sw, 1.0), 0.0)
+    return H, 0.5 * (cov + cov.T), jnp.sum(resid**2), loo
 
 
 def refine(
