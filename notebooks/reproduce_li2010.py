@@ -180,10 +180,13 @@ for better, worse in CLAIMS:
 #   separate least-squares step and beats the joint Kronecker solution in `σ` from n = 15.
 # * Shah's method (not in the paper) has the lowest `σ1 + σ2` for large n (3.09 at n = 30,
 #   noise on A), with rotations between Kronecker's and Zhuang's.
-# * The LM refinement (ours, `jaxcal.calibrate`'s default `weighting="auto"` at that
-#   commit) was no better than its Kronecker start in rotation (it wins 46-56% of the
-#   paired trials) and clearly worse in translation: `σ1` at n = 20 is 1.9-3.2 mm against
-#   Kronecker's 0.57-0.84 mm, and it wins only 15-19% of the paired trials in `σ1 + σ2`.
+# * The LM refinement (ours, `jaxcal.calibrate`'s default `weighting="auto"`, noise frame
+#   chosen by leave-one-out loop errors; measured at commit 3dfba83, 100 trials, same key)
+#   beats its Kronecker start in every cell and every measure: `σ1 + σ2` 5.6 vs 11.2 (n = 5)
+#   and 1.45 vs 3.09 (n = 20) with noise on A, 2.08 vs 4.01 at n = 20 with noise on both;
+#   rotation of Z 0.056 vs 0.170 degrees (n = 20, A); it wins 58-98% of the paired trials
+#   (least in `σ1`, the translation of X, at n = 20: 0.53 vs 0.57 mm with noise on B).
+#   (With the earlier in-sample frame choice it was worse than Kronecker in translation.)
 
 # %%
 for (better, worse, measure), (share, paired) in verdicts.items():
