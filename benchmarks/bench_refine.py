@@ -139,16 +139,15 @@ def compile_times(n=20):
         t = time.perf_counter()
         jax.jit(lambda A, B, f=f: f(A, B)).lower(p.A, p.B).compile()
         print(f"  {name:<26} {time.perf_counter() - t:6.2f} s")
-    with tempfile.TemporaryDirectory() as d:
-        jax.config.update("jax_compilation_cache_dir", d)
-        jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
-        fn = entry["calibrate (default)"]
-        for label in ("cold, writing the cache", "warm persistent cache"):
-            jax.clear_caches()
-            t = time.perf_counter()
-            jax.jit(lambda A, B: fn(A, B)).lower(p.A, p.B).compile()
-            print(f"  calibrate (default), {label}: {time.perf_counter() - t:6.2f} s")
-        jax.config.update("jax_compilation_cache_dir", None)
+    # Last in the run: JAX initialises the cache once per process and keeps the folder.
+    jax.config.update("jax_compilation_cache_dir", tempfile.mkdtemp(prefix="jaxcal-bench-"))
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
+    fn = entry["calibrate (default)"]
+    for label in ("cold, writing the cache", "warm persistent cache"):
+        jax.clear_caches()
+        t = time.perf_counter()
+        jax.jit(lambda A, B: fn(A, B)).lower(p.A, p.B).compile()
+        print(f"  calibrate (default), {label}: {time.perf_counter() - t:6.2f} s")
 
 
 def main():
@@ -161,9 +160,9 @@ def main():
     if a.quick:
         a.trials, a.n, a.speed_batch = 100, [10], 100
     print(f"jax {jax.__version__}, backend {jax.default_backend()}")
-    compile_times()
     speed(a.speed_batch, 20)
     accuracy(a.trials, a.n)
+    compile_times()
 
 
 if __name__ == "__main__":
