@@ -127,7 +127,7 @@ def compile_times(n=20):
     import tempfile
 
     p = jaxcal.simulate_problem(jax.random.key(5), n)
-    entry = {name: f for name, f in jaxcal.LINEAR_METHODS.items()}
+    entry = dict(jaxcal.LINEAR_METHODS)
     X0, Z0 = jaxcal.kronecker(p.A, p.B)
     entry["refine (paper)"] = lambda A, B: jaxcal.refine(A, B, X0, Z0, weighting="paper")
     entry["refine (auto, one frame)"] = lambda A, B: jaxcal.refine(

@@ -25,7 +25,7 @@ import pytest  # noqa: E402
 
 import jaxcal  # noqa: E402
 from jaxcal import _montecarlo as mc  # noqa: E402
-from jaxcal._montecarlo import METRICS, STUDY_METHODS, StudyResult, run_study  # noqa: E402
+from jaxcal._montecarlo import STUDY_METHODS, STUDY_METRICS, StudyResult, run_study  # noqa: E402
 
 KEY = 20240611
 N_POSES = (4, 12)
@@ -79,7 +79,7 @@ def study(sharded_run):
 
 def _same(a: StudyResult, b: StudyResult, atol=0.0, rtol=0.0, methods=None, n=None):
     methods = a.methods if methods is None else methods
-    for metric in METRICS:
+    for metric in STUDY_METRICS:
         for method in methods:
             for cond in a.conditions:
                 for nn in a.n_poses if n is None else n:
@@ -95,7 +95,7 @@ def test_shapes_and_fields(study):
     assert study.methods == STUDY_METHODS
     assert study.shape == (3, len(N_POSES), len(STUDY_METHODS), TRIALS)
     assert study.complete and study.trials == study.trials_requested == TRIALS
-    for metric in METRICS:
+    for metric in STUDY_METRICS:
         values = study[metric]
         assert values.shape == study.shape and values.dtype == np.float64
         assert np.all(np.isfinite(values)) and np.all(values >= 0)
@@ -108,7 +108,7 @@ def test_shapes_and_fields(study):
     assert study.info["shard_mode"] == "single"
     assert set(study.info["timings"]) == {"compile", "run", "simulate"}
     rows = study.to_table()
-    assert len(rows) == len(METRICS) * np.prod(study.shape[:3])
+    assert len(rows) == len(STUDY_METRICS) * np.prod(study.shape[:3])
     row = rows[0]
     assert {"condition", "n", "method", "metric", "median", "q25", "q75", "finite"} <= set(row)
     assert row["q25"] <= row["median"] <= row["q75"] and row["finite"] == TRIALS
@@ -188,7 +188,7 @@ def test_chunking_does_not_change_results(study):
     fours = run_study(_key(), chunk_size=4, **kw)
     assert fives.info["chunk_size"] == 5 and fours.info["chunk_size"] == 4
     _same(fives, fours, atol=1e-12, rtol=1e-12)
-    for metric in METRICS:
+    for metric in STUDY_METRICS:
         for method in methods:
             np.testing.assert_allclose(
                 fives.get(metric, "AB", 4, method)[:TRIALS],
@@ -244,7 +244,7 @@ def test_interrupt_keeps_finished_chunks(study):
         partial = run_study(_key(), callback=stop_after_first_chunk, **kw)
     assert calls == [CHUNK]
     assert not partial.complete and partial.trials == CHUNK and partial.trials_requested == TRIALS
-    for metric in METRICS:
+    for metric in STUDY_METRICS:
         for method in ("kronecker", "refined"):
             np.testing.assert_array_equal(
                 partial.get(metric, "B", 4, method), study.get(metric, "B", 4, method)[:CHUNK]

@@ -91,16 +91,14 @@ def test_same_minimum_from_linear_and_from_truth(noisy_batch):
 
 
 def test_refined_is_more_accurate_than_linear(noisy_batch):
-    """Refined vs linear (medians), Gaussian noise on both A and B (in their source frames).
+    """Refined (the default) vs linear (medians), Gaussian noise on both A and B.
 
-    With the noise frame stated (``noise_frame="X.source"``, the B side) the refinement beats
-    every linear method in t_Z and matches or beats them in R_X. The default frame choice
-    (best rotation fit over the four frames, which is what the real data sets need) is
-    measured on this batch to leave t_Z at 3.06 mm against Kronecker's 2.63 mm: that
-    trade-off is open (issue 3) and is not asserted here.
+    Measured on this batch: t_Z 1.04 mm (Kronecker 2.63, the best linear) and R_X 0.178 deg
+    (Kronecker 0.181). With the frame chosen by the in-sample rotation misfit (before the
+    leave-one-out criterion) t_Z was 3.06 mm, so the default was not asserted then.
     """
     A, B, X, Z = noisy_batch
-    cal = jaxcal.calibrate(A, B, noise_frame="X.source")
+    cal = jaxcal.calibrate(A, B)
     assert np.all(np.asarray(cal.status._value) == 0)
     t_ref = np.median(_errors(cal.Z, Z)[1])
     r_ref = np.median(_errors(cal.X, X)[0])

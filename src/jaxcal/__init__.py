@@ -29,15 +29,15 @@ from ._dual_quaternion_solver import dual_quaternion as dual_quaternion
 from ._euler import euler_zyz_to_matrix as euler_zyz_to_matrix
 from ._euler import matrix_to_euler_zyz as matrix_to_euler_zyz
 from ._kronecker import kronecker as kronecker
-from ._montecarlo import METRICS as STUDY_METRICS
 from ._montecarlo import STUDY_METHODS as STUDY_METHODS
+from ._montecarlo import STUDY_METRICS as STUDY_METRICS
 from ._montecarlo import StudyResult as StudyResult
 from ._montecarlo import pose_errors as pose_errors
 from ._montecarlo import run_study as run_study
 from ._montecarlo import study_problems as study_problems
 from ._opencv import from_opencv as from_opencv
-from ._plot import plot_figure1 as plot_figure1
 from ._opencv import to_opencv as to_opencv
+from ._plot import plot_figure1 as plot_figure1
 from ._quaternion import quaternion_conjugate as quaternion_conjugate
 from ._quaternion import quaternion_from_matrix as quaternion_from_matrix
 from ._quaternion import quaternion_multiply as quaternion_multiply

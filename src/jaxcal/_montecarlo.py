@@ -135,7 +135,7 @@ STUDY_METHODS = (*STUDY_LINEAR_METHODS, "refined")
 #: ``sigma_1 = ||X_est - X||_F``, ``sigma_2 = ||Z_est - Z||_F`` (4 x 4 Frobenius, as in the
 #: paper), ``sigma_sum`` their sum; rotation errors are geodesic angles in degrees, the
 #: translation errors ``|t_est - t|`` in the simulation's length unit (mm by default).
-METRICS = (
+STUDY_METRICS = (
     "sigma_1",
     "sigma_2",
     "sigma_sum",
@@ -162,7 +162,7 @@ class StudyResult:
     """Errors of every method on every trial: arrays ``(condition, n, method, trial)``.
 
     ``sigma_1``, ``sigma_2``, ``sigma_sum`` (the paper's errors), ``rotation_X_deg``,
-    ``rotation_Z_deg`` and ``translation_X``, ``translation_Z`` (see :data:`METRICS`), all
+    ``rotation_Z_deg`` and ``translation_X``, ``translation_Z`` (see :data:`STUDY_METRICS`), all
     ``float64``. ``complete`` is ``False`` when the study was interrupted; then ``trials``
     (the last axis) holds only the chunks that finished, out of ``trials_requested``.
     ``seconds``: wall time. ``info``: the configuration (noise, dtype, devices, the map and
@@ -194,8 +194,8 @@ class StudyResult:
         return tuple(self.sigma_1.shape)  # type: ignore[return-value]
 
     def __getitem__(self, metric: str) -> np.ndarray:
-        if metric not in METRICS:
-            raise KeyError(f"unknown metric {metric!r}; one of {METRICS}")
+        if metric not in STUDY_METRICS:
+            raise KeyError(f"unknown metric {metric!r}; one of {STUDY_METRICS}")
         return getattr(self, metric)
 
     def get(self, metric: str, condition: str, n: int, method: str) -> np.ndarray:
@@ -230,7 +230,7 @@ class StudyResult:
         percentiles, quartiles by default), ``mean``, ``finite`` (trials with a finite
         error) and ``trials``. Feed it to ``pandas.DataFrame`` if you like.
         """
-        metrics = METRICS if metrics is None else tuple(metrics)
+        metrics = STUDY_METRICS if metrics is None else tuple(metrics)
         lo, hi = bands
         rows = []
         for metric in metrics:
@@ -297,7 +297,7 @@ class StudyResult:
                 "seconds": self.seconds,
                 "info": self.info,
             }
-            arrays = {m: self[m] for m in METRICS}
+            arrays = {m: self[m] for m in STUDY_METRICS}
             with open(path, "wb") as f:
                 np.savez_compressed(f, meta=np.asarray(json.dumps(meta, default=str)), **arrays)
             return path
@@ -313,8 +313,8 @@ class StudyResult:
                 writer.writerows(rows)
                 return path
             writer = csv.writer(f)
-            writer.writerow(["condition", "n", "method", "trial", *METRICS])
-            stacked = np.stack([self[m] for m in METRICS], axis=-1)
+            writer.writerow(["condition", "n", "method", "trial", *STUDY_METRICS])
+            stacked = np.stack([self[m] for m in STUDY_METRICS], axis=-1)
             for c, cond in enumerate(self.conditions):
                 for j, n in enumerate(self.n_poses):
                     for m, method in enumerate(self.methods):
@@ -329,7 +329,7 @@ class StudyResult:
         """Read a result written by :meth:`save` to ``.npz``."""
         with np.load(Path(path), allow_pickle=False) as data:
             meta = json.loads(str(data["meta"]))
-            arrays = {m: np.array(data[m]) for m in METRICS}
+            arrays = {m: np.array(data[m]) for m in STUDY_METRICS}
         return cls(
             conditions=tuple(meta["conditions"]),
             n_poses=tuple(int(n) for n in meta["n_poses"]),

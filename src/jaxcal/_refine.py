@@ -23,10 +23,12 @@ and so are the norms of its rotation block and of its translation column separat
   the fit that predicts held-out poses best: from the leave-one-out loop errors of each fit
   (to first order, ``r_i^(-i) = (I - J_i H^-1 J_i^T)^-1 r_i``, unwhitened to ``log(E_i)``,
   a quantity that does not depend on the frame), the smallest rotation part
-  ``sum_i w_i |omega_i|^2`` wins; fits within :data:`FRAME_TIE` of it count as tied and the
-  smallest translation part ``sum_i w_i |rho_i|^2`` wins. (The in-sample rotation misfit,
-  used before, favours whichever frame weights rotation most and picked the left frames on
-  the paper's simulated noise, where they are 2-4x less accurate in translation.)
+  ``sum_i |omega_i|^2`` wins; fits within :data:`FRAME_TIE` of it count as tied and the
+  smallest translation part ``sum_i |rho_i|^2`` wins. Robust losses use the medians over the
+  poses instead of the sums (a fit that down-weights more poses must not score better). (The
+  in-sample rotation misfit, used before, favours whichever frame weights rotation most and
+  picked the left frames on the paper's simulated noise, where they are 2-4x less accurate
+  in translation.)
   In a frame far from where the noise originates (a PnP error seen from a camera a metre
   from the board) rotation noise is counted a second time as translation and pulls the
   rotations off. The maximum-likelihood choice of frame (smallest ``sigma_r sigma_t``; the
@@ -75,7 +77,7 @@ NOISE_FRAMES = ("X.source", "X.target", "Z.target", "Z.source")
 #: Median of the chi-squared distribution with 3 degrees of freedom.
 CHI2_3_MEDIAN = 2.365974
 
-#: Rotation misfits within this fraction of the best count as a tie in the frame choice.
+#: Held-out rotation errors within this fraction of the best tie in the frame choice.
 FRAME_TIE = 0.01
 
 #: Entries of the top 3 x 4 of ``E_i - I``, row-major: the translation column is 3, 7, 11.
@@ -219,6 +221,7 @@ def _refine_single(
     # input units although the data are normalised.
     paper_weights = jnp.where(is_t, s, 1.0).astype(dtype)
     adaptive = weighting == "auto" or loss != "squared"
+    choose_frame = weighting == "auto" and frame is None
     # Fixed weights still get two rounds: the restart (fresh trust region, re-centred chart)
     # takes the final Gauss-Newton steps that round-off-driven step rejections stall on.
     n_rounds = (rounds if adaptive else 2) if max_steps > 0 else 0
@@ -279,26 +282,26 @@ def _refine_single(
             (X, Z, w, steps), results = jax.lax.scan(one_round, init, None, length=n_rounds)
             result = jax.tree_util.tree_map(lambda x: x[-1], results)
         W, _, (vt, vr) = whitening(X, Z, w)
-        *stats, loo = linearised_statistics(An, Bn, X, Z, W, w, model_is_exact=weighting != "paper")
-        misfits = jnp.zeros(2, dtype)
-        if W.ndim == 3:
+        *stats, loo = linearised_statistics(
+            An, Bn, X, Z, W, w, model_is_exact=weighting != "paper", leave_one_out=choose_frame
+        )
+        held_out_errors = None
+        if choose_frame:
             # Held-out loop errors log(E_i) (leave-one-out, first order), unwhitened: the
             # same quantity whichever frame whitened the fit.
             held_out = jnp.linalg.solve(W, loo[..., None])[..., 0]
             omega_sq = jnp.sum(held_out[:, 3:] ** 2, axis=-1)
             rho_sq = jnp.sum(held_out[:, :3] ** 2, axis=-1)
-            if loss == "squared":
-                misfits = jnp.stack([jnp.sum(omega_sq), jnp.sum(rho_sq)])
-            else:  # not weighted: a fit that rejects more poses must not score better
-                misfits = jnp.stack([jnp.median(omega_sq), jnp.median(rho_sq)])
-        return (X, Z, w, steps, result, *stats, jnp.stack([vt, vr])), misfits
+            pool = jnp.sum if loss == "squared" else jnp.median
+            held_out_errors = jnp.stack([pool(omega_sq), pool(rho_sq)])
+        return (X, Z, w, steps, result, *stats, jnp.stack([vt, vr])), held_out_errors
 
-    if weighting == "auto" and frame is None:
+    if choose_frame:
         # All four frames (vmapped); keep the fit that predicts held-out rotations best
         # (leave-one-out rotation loop errors, the same quantity in every frame); among fits
         # within FRAME_TIE of the best, the one with the smallest held-out translation error.
-        outs, misfits = jax.vmap(fit)(jnp.eye(4, dtype=dtype))
-        rot, trans = misfits[:, 0], misfits[:, 1]
+        outs, held_out_errors = jax.vmap(fit)(jnp.eye(4, dtype=dtype))
+        rot, trans = held_out_errors[:, 0], held_out_errors[:, 1]
         tied = rot <= (1.0 + FRAME_TIE) * jnp.min(rot)
         k = jnp.argmin(jnp.where(tied, trans, jnp.inf))
         total_steps = jnp.sum(outs[3])
@@ -319,15 +322,18 @@ def _refine_single(
     return Xu, Zu, E, objective, w, noise_std, info_user, cov_user, steps, result
 
 
-def linearised_statistics(A, B, X, Z, W, w, model_is_exact: bool):
-    """``(H, Cov, objective)`` of the whitened, weighted problem linearised at ``(X, Z)``.
+def linearised_statistics(A, B, X, Z, W, w, model_is_exact: bool, leave_one_out: bool = False):
+    """``(H, Cov, objective, loo)`` of the whitened, weighted problem linearised at ``(X, Z)``.
 
     ``H = sum_i J_i^T J_i`` over the per-pose residual Jacobians with respect to the
     right-multiplied tangent ``(dx, dz)``. ``Cov = H^-1 M H^-1`` with
     ``M = sum_i J_i^T S J_i`` (the sandwich form), where ``S`` is the pooled covariance of the
     residuals at the optimum, or the identity when the residual model is given
     (``model_is_exact``), in which case ``Cov = H^-1``. ``H^-1`` has a ridge of ``1e-12`` of
-    its largest diagonal entry: unobservable directions get a huge variance.
+    its largest diagonal entry: unobservable directions get a huge variance. ``loo``
+    (``leave_one_out``, else ``None``): the first-order leave-one-out residuals
+    ``(I - J_i H^-1 J_i^T)^-1 r_i``, divided by the square root of the pose weight (0 for a
+    pose of weight 0).
     """
     dtype = A.dtype
     args = (A, B, X, Z, W, jnp.sqrt(w))
@@ -335,10 +341,10 @@ def linearised_statistics(A, B, X, Z, W, w, model_is_exact: bool):
     resid = _residuals(y0, args)  # (n, k)
     J = jax.jacfwd(lambda y: _residuals(y, args))(y0)  # (n, k, 12)
     H = jnp.einsum("nki,nkj->ij", J, J)
+    k = resid.shape[-1]
     if model_is_exact:
         M = H
     else:
-        k = resid.shape[-1]
         S = jnp.einsum("ni,nj->ij", resid, resid) / jnp.maximum(resid.shape[0] - 12.0 / k, 1.0)
         M = jnp.einsum("nki,kl,nlj->ij", J, S, J)
     # Inverse by Cholesky with a ridge of 1e-12 of the largest diagonal entry: exact to that
@@ -350,13 +356,12 @@ def linearised_statistics(A, B, X, Z, W, w, model_is_exact: bool):
     L = jnp.linalg.cholesky(Hs + ridge * jnp.eye(12, dtype=dtype))
     H_inv = jax.scipy.linalg.cho_solve((L, True), jnp.eye(12, dtype=dtype))
     cov = H_inv @ M @ H_inv
-    # Leave-one-out residuals to first order: r_i / (I - J_i H^-1 J_i^T), divided by the
-    # pose weight's square root (0 for a pose of weight 0).
-    k = resid.shape[-1]
-    lev = jnp.einsum("nki,ij,nlj->nkl", J, H_inv, J)
-    loo = jnp.linalg.solve(jnp.eye(k, dtype=dtype)[None] - lev, resid[..., None])[..., 0]
-    sw = jnp.sqrt(w)[:, None]
-    loo = jnp.where(sw > 0, loo / jnp.where(sw > 0, sw, 1.0), 0.0)
+    loo = None
+    if leave_one_out:
+        lev = jnp.einsum("nki,ij,nlj->nkl", J, H_inv, J)
+        loo = jnp.linalg.solve(jnp.eye(k, dtype=dtype)[None] - lev, resid[..., None])[..., 0]
+        sw = jnp.sqrt(w)[:, None]
+        loo = jnp.where(sw > 0, loo / jnp.where(sw > 0, sw, 1.0), 0.0)
     return H, 0.5 * (cov + cov.T), jnp.sum(resid**2), loo
 
 
@@ -380,9 +385,10 @@ def refine(
 
     ``weighting``: ``"auto"`` (default) whitens ``log((Z B_i)^-1 A_i X)`` by a rotation and
     a translation noise scale estimated from the residuals, ``rounds`` times, in
-    ``noise_frame`` (default ``None``: all four :data:`NOISE_FRAMES`, keeping the best
-    rotation fit); ``"given"`` uses ``rotation_sigma`` (radians) and ``translation_sigma``
-    (input length units) per coordinate in ``noise_frame`` (default ``"X.source"``);
+    ``noise_frame`` (default ``None``: all four :data:`NOISE_FRAMES`, keeping the fit with
+    the smallest held-out rotation error); ``"given"`` uses ``rotation_sigma`` (radians) and
+    ``translation_sigma`` (input length units) per coordinate in ``noise_frame`` (default
+    ``"X.source"``);
     ``"paper"`` minimises the unweighted ``E = sum_i ||A_i X - Z B_i||_F^2``. ``loss``:
     ``"squared"``, ``"huber"`` or ``"cauchy"`` (iteratively reweighted per pose, threshold
     ``loss_scale`` on the whitened residual norm). Runs under ``jit``/``vmap``;
