@@ -1,4 +1,4 @@
-"""Monte Carlo study benchmarks (jaxcal._montecarlo.run_study).
+"""Monte Carlo study benchmarks (jaxcal.run_study).
 
 Sections (``--sections``, comma-separated; default all):
 
