@@ -4,11 +4,15 @@
 
 Accuracy: medians over trials of the paper's setting (uniform noise on Z-Y-Z Euler angles
 +-0.5 deg and positions +-1 mm, noise on A and B), for each linear method and for
+``refine(weighting="paper")`` from Kronecker (the paper's unweighted E) and for
 ``calibrate`` (Kronecker + LM, auto weighting): rotation error of X (deg) and translation
 error of X and Z (mm). Convergence: the fraction of problems on which the paper's ``E``
 refined from each linear start reaches the minimum refined from the truth (1e-9 relative).
-Speed: ``refine(weighting="paper")`` of a batch under jit+vmap against
-``scipy.optimize.least_squares(method="lm")`` on the same residual, problem by problem.
+Speed: ``refine(weighting="paper")`` of a batch under jit+vmap (and jit+lax.map) against
+``scipy.optimize.least_squares(method="lm")`` problem by problem, given both the 12n
+residuals of ``A_i X - Z B_i`` and the 25-residual form jaxcal solves (same ``E``). With
+``XLA_FLAGS=--xla_force_host_platform_device_count=2`` (one CPU "device" per core) the batch
+is also split over the devices, one piece each, run concurrently.
 """
 
 import argparse
@@ -47,13 +51,66 @@ def accuracy(trials, ns):
                 f"{n:>3} {m:>16} {np.median(rx):>9.4f} {np.median(tx):>8.3f}"
                 f" {np.median(tz):>8.3f} {reached:>10.4f}"
             )
-        c = cal_fn(p.A, p.B)
-        rx, tx = _err(c.X, p.X)
-        _, tz = _err(c.Z, p.Z)
-        print(
-            f"{n:>3} {'calibrate':>16} {np.median(rx):>9.4f} {np.median(tx):>8.3f}"
-            f" {np.median(tz):>8.3f} {'':>10}"
-        )
+        X0, Z0 = jaxcal.kronecker(p.A, p.B, check=False)
+        refined = {"refine (paper E)": ref_fn(p.A, p.B, X0, Z0), "calibrate": cal_fn(p.A, p.B)}
+        for name, c in refined.items():
+            rx, tx = _err(c.X, p.X)
+            _, tz = _err(c.Z, p.Z)
+            print(
+                f"{n:>3} {name:>16} {np.median(rx):>9.4f} {np.median(tx):>8.3f}"
+                f" {np.median(tz):>8.3f} {'':>10}"
+            )
+
+
+def _se3_exp_np(xi):
+    """NumPy SE(3) exp of (rho, omega): SciPy's residual must not call into JAX."""
+    rho, w = xi[:3], xi[3:]
+    th = np.sqrt(w @ w)
+    K = np.array([[0.0, -w[2], w[1]], [w[2], 0.0, -w[0]], [-w[1], w[0], 0.0]])
+    if th < 1e-8:
+        a, b, c = 1.0, 0.5, 1.0 / 6.0
+    else:
+        a, b, c = np.sin(th) / th, (1 - np.cos(th)) / th**2, (th - np.sin(th)) / th**3
+    T = np.eye(4)
+    T[:3, :3] = np.eye(3) + a * K + b * K @ K
+    T[:3, 3] = (np.eye(3) + b * K + c * K @ K) @ rho
+    return T
+
+
+def _residual_full(y, A, B, X0, Z0):
+    """The 12 n entries of the top of ``A_i X - Z B_i``."""
+    X = X0 @ _se3_exp_np(y[:6])
+    Z = Z0 @ _se3_exp_np(y[6:])
+    return (A @ X - Z @ B)[:, :3, :].ravel()
+
+
+def _residual_25(y, R, X0, Z0):
+    """``R [x; z; 1]``: the 25 residuals whose squares sum to the same E (as jaxcal's)."""
+    X = X0 @ _se3_exp_np(y[:6])
+    Z = Z0 @ _se3_exp_np(y[6:])
+    return R @ np.concatenate([X[:3].ravel(), Z[:3].ravel(), [1.0]])
+
+
+def _system_25(A, B):
+    n = len(A)
+    MX = np.einsum("nrk,cd->nrckd", A[:, :3, :3], np.eye(4)).reshape(n, 12, 12)
+    MZ = np.einsum("rs,nkc->nrcsk", np.eye(3), B).reshape(n, 12, 12)
+    const = np.zeros((n, 3, 4))
+    const[:, :, 3] = A[:, :3, 3]
+    M = np.concatenate([MX, -MZ, const.reshape(n, 12, 1)], axis=-1).reshape(12 * n, 25)
+    return np.linalg.qr(M, mode="r")
+
+
+def _dispatch(f, devices):
+    """Run ``f`` on equal pieces of the batch, one per device, asynchronously; gather."""
+
+    def run(*arrays):
+        pieces = [np.array_split(np.asarray(a), len(devices)) for a in arrays]
+        outs = [f(*(jax.device_put(p[k], d) for p in pieces)) for k, d in enumerate(devices)]
+        jax.block_until_ready(outs)
+        return jax.tree_util.tree_map(lambda *x: np.concatenate([np.asarray(v) for v in x]), *outs)
+
+    return run
 
 
 def speed(batch, n):
@@ -65,59 +122,59 @@ def speed(batch, n):
     def one(A, B, X, Z):
         return jaxcal.refine(A, B, X, Z, weighting="paper", check=False)
 
+    vmapped = jax.jit(one)
     modes = {
-        "jit+vmap": jax.jit(one),
+        "jit+vmap": vmapped,
         "jit+lax.map": jax.jit(lambda *a: jax.lax.map(lambda x: one(*x), a)),
     }
+    devices = jax.local_devices()
+    if len(devices) > 1:
+        modes[f"jit+vmap on {len(devices)} devices"] = _dispatch(vmapped, devices)
     timings = {}
     for mode, f in modes.items():
         t = time.perf_counter()
         jax.block_until_ready(f(p.A, p.B, X0, Z0).X)
         compile_s = time.perf_counter() - t
-        t = time.perf_counter()
-        out = f(p.A, p.B, X0, Z0)
-        jax.block_until_ready(out.X)
-        timings[mode] = ((time.perf_counter() - t) / batch, compile_s)
+        best = np.inf
+        for _ in range(3):  # best of three: this machine's timings vary by ~15%
+            t = time.perf_counter()
+            out = f(p.A, p.B, X0, Z0)
+            jax.block_until_ready(out.X)
+            best = min(best, time.perf_counter() - t)
+        timings[mode] = (best / batch, compile_s, np.asarray(out.E))
 
     A, B, X0n, Z0n = (np.asarray(v) for v in (p.A, p.B, X0, Z0))
-
-    def se3_exp_np(xi):
-        """NumPy SE(3) exp of (rho, omega): SciPy's residual must not call into JAX."""
-        rho, w = xi[:3], xi[3:]
-        th = np.sqrt(w @ w)
-        K = np.array([[0.0, -w[2], w[1]], [w[2], 0.0, -w[0]], [-w[1], w[0], 0.0]])
-        if th < 1e-8:
-            a, b, c = 1.0, 0.5, 1.0 / 6.0
-        else:
-            a, b, c = np.sin(th) / th, (1 - np.cos(th)) / th**2, (th - np.sin(th)) / th**3
-        T = np.eye(4)
-        T[:3, :3] = np.eye(3) + a * K + b * K @ K
-        T[:3, 3] = (np.eye(3) + b * K + c * K @ K) @ rho
-        return T
-
-    def residual(y, A, B, X0, Z0):
-        X = X0 @ se3_exp_np(y[:6])
-        Z = Z0 @ se3_exp_np(y[6:])
-        return (A @ X - Z @ B)[:, :3, :].ravel()
-
     m = min(batch, 200)
-    E_scipy = np.empty(m)
-    t = time.perf_counter()
-    for k in range(m):
-        sol = least_squares(residual, np.zeros(12), method="lm", args=(A[k], B[k], X0n[k], Z0n[k]))
-        E_scipy[k] = 2 * sol.cost
-    scipy_s = (time.perf_counter() - t) / m
-    E_jax = np.asarray(out.E)[:m]
-    agree = np.mean(np.abs(E_jax / E_scipy - 1) < 1e-6)
-    print(f"\nRefinement speed, n = {n}, weighting='paper' (the same residual in both)")
-    print(
-        f"  scipy least_squares(method='lm'), NumPy residual, one by one ({m} problems): "
-        f"{scipy_s * 1e3:.2f} ms/problem; same E as jaxcal (1e-6 relative) on {agree:.1%}"
-    )
-    for mode, (jax_s, compile_s) in timings.items():
+    scipy = {}
+    for label, make_args, fn in (
+        ("12n residuals of A_i X - Z B_i", lambda k: (A[k], B[k]), _residual_full),
+        (
+            "25 residuals (QR of the 12n x 25 system)",
+            lambda k: (_system_25(A[k], B[k]),),
+            _residual_25,
+        ),
+    ):
+        E_scipy = np.empty(m)
+        t = time.perf_counter()
+        for k in range(m):
+            args = (*make_args(k), X0n[k], Z0n[k])
+            sol = least_squares(fn, np.zeros(12), method="lm", args=args)
+            E_scipy[k] = 2 * sol.cost
+        scipy[label] = ((time.perf_counter() - t) / m, E_scipy)
+    print(f"\nRefinement speed, n = {n}, weighting='paper' (both minimise the paper's E)")
+    backend = jax.default_backend()
+    print(f"  jaxcal solves the 25-residual form; devices here: {len(devices)} ({backend})")
+    for label, (scipy_s, E_scipy) in scipy.items():
+        agree = np.mean(np.abs(timings["jit+vmap"][2][:m] / E_scipy - 1) < 1e-6)
+        print(
+            f"  scipy least_squares(method='lm'), NumPy, {label}, one by one ({m} problems):"
+            f" {scipy_s * 1e3:.2f} ms/problem; same E as jaxcal (1e-6 relative) on {agree:.1%}"
+        )
+    scipy_best = min(v[0] for v in scipy.values())
+    for mode, (jax_s, compile_s, _) in timings.items():
         print(
             f"  jaxcal refine, {mode}, batch {batch}: {jax_s * 1e3:.3f} ms/problem "
-            f"(compile {compile_s:.1f} s); scipy / jaxcal = {scipy_s / jax_s:.1f}x"
+            f"(compile {compile_s:.1f} s); faster scipy / jaxcal = {scipy_best / jax_s:.1f}x"
         )
 
 

@@ -19,7 +19,7 @@ and so are the norms of its rotation block and of its translation column separat
 * ``weighting="auto"`` (default): the same whitening with the two noise scales (rotation,
   translation) estimated from the residuals, re-estimated for a few rounds, so that neither
   the unitless rotation part nor the metric translation part dominates. With
-  ``noise_frame=None`` (default) the refinement runs in all four frames (vmapped) and keeps
+  ``noise_frame=None`` (default) the refinement runs in all four frames (in turn) and keeps
   the fit that predicts held-out poses best: from the leave-one-out loop errors of each fit
   (to first order, ``r_i^(-i) = (I - J_i H^-1 J_i^T)^-1 r_i``, unwhitened to ``log(E_i)``,
   a quantity that does not depend on the frame), the smallest rotation part
@@ -53,12 +53,12 @@ from typing import Literal
 import equinox as eqx
 import jax
 import jax.numpy as jnp
-import lineax as lx
 import numpy as np
 import optimistix as optx
 from jaxtyping import Array, Float, Int
 
-from ._se3 import se3_exp, se3_inverse, se3_log
+from ._lm import levenberg_marquardt
+from ._se3 import se3_exp, se3_exp_minus_identity, se3_inverse, se3_log
 from ._so3 import hat
 from ._solution import prepare_pose_pairs, translation_scale
 
@@ -82,6 +82,9 @@ FRAME_TIE = 0.01
 
 #: Entries of the top 3 x 4 of ``E_i - I``, row-major: the translation column is 3, 7, 11.
 _TRANSLATION_ENTRY = np.arange(12) % 4 == 3  # NumPy: importing jaxcal starts no backend
+
+#: ``hat(e_k)`` for the unit vectors ``e_k``: ``_HATS[k] @ v = e_k x v``.
+_HATS = np.stack([np.cross(np.eye(3)[k], np.eye(3)) for k in range(3)]).transpose(0, 2, 1)
 
 
 class Refinement(eqx.Module):
@@ -131,6 +134,42 @@ def _block_squares(e):
     return jnp.sum(jnp.where(is_t, 0.0, e2), axis=-1), jnp.sum(jnp.where(is_t, e2, 0.0), axis=-1)
 
 
+def paper_jacobian(A, B, X, Z) -> Float[Array, "n 12 12"]:
+    """Jacobian of the entries of ``E_i - I`` (:func:`_entries`) with respect to ``(dx, dz)``
+    at ``dx = dz = 0``, in closed form.
+
+    ``E_i(dx, dz) = B_i^-1 exp(-dz) Z^-1 A_i X exp(dx)``, so
+    ``dE_i = E_i hat(dx) - B_i^-1 hat(dz) C_i`` with ``C_i = B_i E_i`` and, for the
+    generators, ``hat(rho, omega) = [[hat(omega), rho], [0, 0]]``.
+    """
+    E = loop_errors(A, B, X, Z)
+    C = B @ E
+    RE, RB, RC, tC = E[:, :3, :3], B[:, :3, :3], C[:, :3, :3], C[:, :3, 3]
+    hats = jnp.asarray(_HATS, A.dtype)
+    zeros = jnp.zeros_like(RE)
+    # Per tangent coordinate k: the 3 x 3 rotation block and the translation column of dE.
+    rot = jnp.concatenate(
+        [
+            jnp.broadcast_to(zeros[:, None], (A.shape[0], 3, 3, 3)),  # rho_X
+            jnp.einsum("nra,kac->nkrc", RE, hats),  # omega_X: R_E hat(e_k)
+            jnp.broadcast_to(zeros[:, None], (A.shape[0], 3, 3, 3)),  # rho_Z
+            -jnp.einsum("nar,kab,nbc->nkrc", RB, hats, RC),  # omega_Z: -R_B^T hat(e_k) R_C
+        ],
+        axis=1,
+    )
+    trans = jnp.concatenate(
+        [
+            jnp.swapaxes(RE, -1, -2),  # rho_X: R_E e_k
+            jnp.zeros_like(RE),
+            -RB,  # rho_Z: -R_B^T e_k
+            -jnp.einsum("nar,kab,nb->nkr", RB, hats, tC),  # omega_Z: -R_B^T hat(e_k) t_C
+        ],
+        axis=1,
+    )
+    dE = jnp.concatenate([rot, trans[..., None]], axis=-1)  # (n, 12 tangents, 3, 4)
+    return jnp.swapaxes(dE.reshape(A.shape[0], 12, 12), -1, -2)
+
+
 def adjoint(T: Float[Array, "*batch 4 4"]) -> Float[Array, "*batch 6 6"]:
     """``Ad(T) = [[R, [t]x R], [0, R]]`` on ``(rho, omega)``: ``log(T e T^-1) = Ad(T) log(e)``."""
     R, t = T[..., :3, :3], T[..., :3, 3]
@@ -178,19 +217,53 @@ def _residuals(y, args):
     return r * sqrt_w[:, None]
 
 
-def _solve_round(A, B, Xc, Zc, W, sqrt_w, max_steps: int):
-    """One LM solve around ``(Xc, Zc)`` with fixed whitening ``W`` and pose weights."""
-    rtol, atol = _tolerances(A.dtype)
-    solver = optx.LevenbergMarquardt(
-        rtol=rtol, atol=atol, norm=optx.rms_norm, linear_solver=lx.Normal(lx.Cholesky())
+def paper_system(A, B, entry_weights, sqrt_w) -> Float[Array, "25 25"]:
+    """Triangular ``R`` with ``||R [x; z; 1]||^2 = sum_i w_i ||D_i||^2`` for all ``X, Z``.
+
+    ``D_i`` is the top 3 x 4 of ``A_i X - Z B_i``, its translation column scaled by the
+    translation entry of ``entry_weights`` (the rotation entries must be 1); ``x``, ``z``
+    are the top 3 x 4 of ``X``, ``Z`` row-major. The residual is linear in ``(x, z, 1)``
+    (rows ``12 i + 4 r + c``), so the QR factor of its 12n x 25 matrix carries all of the
+    paper's ``E``: the LM then works on 25 residuals whatever ``n``. (``||D_i||`` equals the
+    norm of the same entries of ``E_i - I`` block by block: ``A_i X - Z B_i = Z B_i (E_i - I)``
+    with ``Z B_i`` rigid.)
+    """
+    n, dtype = A.shape[0], A.dtype
+    MX = jnp.einsum("nrk,cd->nrckd", A[:, :3, :3], jnp.eye(4, dtype=dtype))
+    MZ = jnp.einsum("rs,nkc->nrcsk", jnp.eye(3, dtype=dtype), B)
+    const = jnp.zeros((n, 3, 4), dtype).at[:, :, 3].set(A[:, :3, 3])
+    M = jnp.concatenate(
+        [MX.reshape(n, 12, 12), -MZ.reshape(n, 12, 12), const.reshape(n, 12, 1)], axis=-1
     )
+    M = M * entry_weights[None, :, None] * sqrt_w[:, None, None]
+    return jnp.linalg.qr(M.reshape(12 * n, 25), mode="r")
+
+
+def _paper_residuals(y, args):
+    """``R [x; z; 1]`` of :func:`paper_system` at ``X = Xc exp(y[:6])``, ``Z = Zc exp(y[6:])``,
+    as ``r_c + R_24 [x - x_c; z - z_c]``: the increments ``X_c (exp(y) - I)`` are exact to
+    relative precision, so loss differences between iterates carry no round-off of ``r_c``."""
+    R, r_c, Xc, Zc = args
+    dX = Xc[:3, :3] @ se3_exp_minus_identity(y[:6])[:3]
+    dZ = Zc[:3, :3] @ se3_exp_minus_identity(y[6:])[:3]
+    return r_c + R[:, :24] @ jnp.concatenate([dX.reshape(12), dZ.reshape(12)])
+
+
+def _solve_round(A, B, Xc, Zc, W, sqrt_w, max_steps: int):
+    """One LM solve around ``(Xc, Zc)`` with fixed whitening ``W`` and pose weights.
+
+    The paper's weighting (``W`` an entry-weight vector) solves the 25-residual form of
+    :func:`paper_system`; the whitened ``log(E_i)`` residuals are solved as they are.
+    """
+    solver = levenberg_marquardt(*_tolerances(A.dtype))
+    if W.ndim == 1:
+        R = paper_system(A, B, W, sqrt_w)
+        v_c = jnp.concatenate([Xc[:3].reshape(12), Zc[:3].reshape(12), jnp.ones(1, A.dtype)])
+        fn, args = _paper_residuals, (R, R @ v_c, Xc, Zc)
+    else:
+        fn, args = _residuals, (A, B, Xc, Zc, W, sqrt_w)
     sol = optx.least_squares(
-        _residuals,
-        solver,
-        jnp.zeros(12, A.dtype),
-        args=(A, B, Xc, Zc, W, sqrt_w),
-        max_steps=max_steps,
-        throw=False,
+        fn, solver, jnp.zeros(12, A.dtype), args=args, max_steps=max_steps, throw=False
     )
     y = sol.value
     return Xc @ se3_exp(y[:6]), Zc @ se3_exp(y[6:]), sol.stats["num_steps"], sol.result
@@ -222,9 +295,7 @@ def _refine_single(
     paper_weights = jnp.where(is_t, s, 1.0).astype(dtype)
     adaptive = weighting == "auto" or loss != "squared"
     choose_frame = weighting == "auto" and frame is None
-    # Fixed weights still get two rounds: the restart (fresh trust region, re-centred chart)
-    # takes the final Gauss-Newton steps that round-off-driven step rejections stall on.
-    n_rounds = (rounds if adaptive else 2) if max_steps > 0 else 0
+    n_rounds = (rounds if adaptive else 1) if max_steps > 0 else 0
 
     def variance(sq, w):
         """Per-coordinate variance from the squared norms ``sq`` (n,) of 3-vectors.
@@ -297,10 +368,12 @@ def _refine_single(
         return (X, Z, w, steps, result, *stats, jnp.stack([vt, vr])), held_out_errors
 
     if choose_frame:
-        # All four frames (vmapped); keep the fit that predicts held-out rotations best
-        # (leave-one-out rotation loop errors, the same quantity in every frame); among fits
-        # within FRAME_TIE of the best, the one with the smallest held-out translation error.
-        outs, held_out_errors = jax.vmap(fit)(jnp.eye(4, dtype=dtype))
+        # All four frames, one after the other (lax.map: vmapped, the four LM loops ran in
+        # lock-step to the slowest, 7x the cost of one frame instead of 4x); keep the fit
+        # that predicts held-out rotations best (leave-one-out rotation loop errors, the
+        # same quantity in every frame); among fits within FRAME_TIE of the best, the one
+        # with the smallest held-out translation error.
+        outs, held_out_errors = jax.lax.map(fit, jnp.eye(4, dtype=dtype))
         rot, trans = held_out_errors[:, 0], held_out_errors[:, 1]
         tied = rot <= (1.0 + FRAME_TIE) * jnp.min(rot)
         k = jnp.argmin(jnp.where(tied, trans, jnp.inf))
@@ -339,14 +412,20 @@ def linearised_statistics(A, B, X, Z, W, w, model_is_exact: bool, leave_one_out:
     args = (A, B, X, Z, W, jnp.sqrt(w))
     y0 = jnp.zeros(12, dtype)
     resid = _residuals(y0, args)  # (n, k)
-    J = jax.jacfwd(lambda y: _residuals(y, args))(y0)  # (n, k, 12)
-    H = jnp.einsum("nki,nkj->ij", J, J)
+    if W.ndim == 1:  # the paper's entries: closed form (jacfwd costs 20x the residual)
+        J = paper_jacobian(A, B, X, Z) * W[None, :, None] * jnp.sqrt(w)[:, None, None]
+    else:
+        J = jax.jacfwd(lambda y: _residuals(y, args))(y0)  # (n, k, 12)
+    # Sums over poses as one flat matmul: XLA:CPU runs a contraction over the two axes
+    # (pose, residual) of an einsum ~3x slower.
     k = resid.shape[-1]
+    J_flat = J.reshape(-1, 12)
+    H = J_flat.T @ J_flat
     if model_is_exact:
         M = H
     else:
-        S = jnp.einsum("ni,nj->ij", resid, resid) / jnp.maximum(resid.shape[0] - 12.0 / k, 1.0)
-        M = jnp.einsum("nki,kl,nlj->ij", J, S, J)
+        S = resid.T @ resid / jnp.maximum(resid.shape[0] - 12.0 / k, 1.0)
+        M = J_flat.T @ (S @ J).reshape(-1, 12)
     # Inverse by Cholesky with a ridge of 1e-12 of the largest diagonal entry: exact to that
     # level when H is well conditioned, a huge variance along unobservable directions. (No
     # eigendecomposition here: two batched LAPACK eigh calls running concurrently deadlocked
@@ -358,7 +437,7 @@ def linearised_statistics(A, B, X, Z, W, w, model_is_exact: bool, leave_one_out:
     cov = H_inv @ M @ H_inv
     loo = None
     if leave_one_out:
-        lev = jnp.einsum("nki,ij,nlj->nkl", J, H_inv, J)
+        lev = J @ H_inv @ jnp.swapaxes(J, -1, -2)
         loo = jnp.linalg.solve(jnp.eye(k, dtype=dtype)[None] - lev, resid[..., None])[..., 0]
         sw = jnp.sqrt(w)[:, None]
         loo = jnp.where(sw > 0, loo / jnp.where(sw > 0, sw, 1.0), 0.0)

@@ -73,6 +73,27 @@ def se3_exp(xi: Float[Array, "*batch 6"]) -> Float[Array, "*batch 4 4"]:
     return make_pose(so3_exp(omega), t)
 
 
+def se3_exp_minus_identity(xi: Float[Array, "*batch 6"]) -> Float[Array, "*batch 4 4"]:
+    """``exp(xi) - I`` without the cancellation of forming ``exp(xi)`` first.
+
+    ``[[a K + b K^2, V(omega) rho], [0, 0]]`` with ``K = hat(omega)``,
+    ``a = sin(theta) / theta``, ``b = (1 - cos(theta)) / theta^2``: every entry keeps its
+    relative precision for small ``xi`` (an increment of 1e-6 is not rounded to 1e-16 of 1).
+    """
+    rho, omega = xi[..., :3], xi[..., 3:]
+    theta2 = jnp.sum(omega * omega, axis=-1)
+    b, c = _left_jacobian_coefficients(theta2)
+    small, theta = _theta_from_squared(theta2)
+    a = jnp.where(small, 1.0 - theta2 / 6 + theta2**2 / 120, jnp.sin(theta) / theta)
+    K = hat(omega)
+    KK = K @ K
+    Kr = jnp.einsum("...ij,...j->...i", K, rho)
+    KKr = jnp.einsum("...ij,...j->...i", K, Kr)
+    t = rho + b[..., None] * Kr + c[..., None] * KKr
+    top = jnp.concatenate([a[..., None, None] * K + b[..., None, None] * KK, t[..., None]], -1)
+    return jnp.concatenate([top, jnp.zeros_like(top[..., :1, :])], axis=-2)
+
+
 def se3_log(T: Float[Array, "*batch 4 4"]) -> Float[Array, "*batch 6"]:
     """``xi = (rho, omega)`` with ``exp(xi) = T``, rotation angle in ``[0, pi]``."""
     omega = so3_log(rotation(T))

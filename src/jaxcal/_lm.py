@@ -1,0 +1,50 @@
+"""optimistix's Levenberg--Marquardt with a trust region that lets round-off pass.
+
+The classical trust region accepts a step when the actual reduction of the loss is at least
+a fraction of the reduction its Gauss--Newton model predicts. At the optimum both are at the
+level of the loss's round-off, their ratio is noise, and steps are rejected one after the
+other (each shrinking the step size by 4) until the step is so small that an accepted one
+meets the step-size termination: measured on the paper's setting (n = 20), E converged to
+1e-14 relative within 4 steps, then 26 more steps were rejected. Under ``vmap`` every
+problem runs until the slowest stops, so a few such problems set the cost of the batch.
+
+:class:`RoundoffTrustRegion` additionally accepts a step (keeping the step size) when the
+model predicts a reduction below :data:`ROUNDOFF` (in units of the dtype's epsilon) of the
+loss and the loss did not grow by more than that: the iterate is then stationary to working
+precision, and the accepted step meets optimistix's Cauchy termination at once.
+"""
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import lineax as lx
+import optimistix as optx
+
+#: Loss changes below this many epsilons of the loss count as round-off.
+ROUNDOFF = 64.0
+
+
+class RoundoffTrustRegion(optx.ClassicalTrustRegion):
+    """:class:`optimistix.ClassicalTrustRegion` that accepts steps that are round-off."""
+
+    def step(self, first_step, y, y_eval, f_info, f_eval_info, state):
+        step_size, accept, result, new_state = super().step(
+            first_step, y, y_eval, f_info, f_eval_info, state
+        )
+        f_min = f_info.as_min()
+        tol = ROUNDOFF * jnp.finfo(f_min.dtype).eps * jnp.abs(f_min)
+        y_diff = jax.tree_util.tree_map(lambda a, b: a - b, y_eval, y)
+        predicted = self.predict_reduction(y_diff, f_info)
+        stalled = (f_eval_info.as_min() - f_min <= tol) & (predicted >= -tol) & ~accept
+        step_size = jnp.where(stalled, state.step_size, step_size)
+        new_state = eqx.tree_at(lambda s: s.step_size, new_state, step_size)
+        return step_size, accept | stalled, result, new_state
+
+
+def levenberg_marquardt(rtol: float, atol: float) -> optx.LevenbergMarquardt:
+    """``optimistix.LevenbergMarquardt`` (RMS norm, Cholesky of the normal equations) with
+    :class:`RoundoffTrustRegion` as its search."""
+    solver = optx.LevenbergMarquardt(
+        rtol=rtol, atol=atol, norm=optx.rms_norm, linear_solver=lx.Normal(lx.Cholesky())
+    )
+    return eqx.tree_at(lambda s: s.search, solver, RoundoffTrustRegion())

@@ -1,0 +1,96 @@
+"""The fast paths of the paper-weighted refinement: the 25-residual QR form of E, the
+closed-form Jacobian of the loop errors, ``exp(xi) - I`` without cancellation, and the
+trust region that lets round-off steps pass (so that the LM stops at the optimum)."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+import jaxcal
+from jaxcal import _refine
+from jaxcal._se3 import se3_exp_minus_identity
+
+
+def _problem(seed, n=7, noise=1e-2):
+    p = jaxcal.simulate_problem(jax.random.key(seed), n)
+    X, Z = jaxcal.kronecker(p.A, p.B)
+    return p.A, p.B, X, Z, p
+
+
+@pytest.mark.parametrize(
+    "omega",
+    [
+        [0.0, 0.0, 0.0],
+        [1e-9, -2e-9, 3e-9],
+        [3e-3, 1e-3, -2e-3],
+        [0.3, -1.0, 0.2],
+        [np.pi, 0.0, 0.0],
+        [0.0, -np.pi / np.sqrt(2), np.pi / np.sqrt(2)],
+    ],
+)
+def test_exp_minus_identity(omega):
+    """``se3_exp_minus_identity(xi) = exp(xi) - I``, and for tiny ``xi`` its entries keep
+    their relative precision (``exp(xi) - I`` formed from ``exp(xi)`` does not)."""
+    xi = jnp.concatenate([jnp.asarray([0.4, -1.5, 2.0]), jnp.asarray(omega)])
+    D = se3_exp_minus_identity(xi)
+    np.testing.assert_allclose(D + jnp.eye(4), jaxcal.se3_exp(xi), rtol=0, atol=1e-15)
+    np.testing.assert_array_equal(D[3], 0.0)
+    tiny = 1e-12 * xi
+    D = se3_exp_minus_identity(tiny)
+    # First order: [[hat(omega), rho], [0, 0]].
+    first = jnp.zeros((4, 4)).at[:3, :3].set(jaxcal.hat(tiny[3:])).at[:3, 3].set(tiny[:3])
+    np.testing.assert_allclose(D, first, rtol=1e-10, atol=1e-22)  # 2nd order: 1e-24
+    g = jax.grad(lambda x: jnp.sum(se3_exp_minus_identity(x) ** 2))(xi)
+    assert np.all(np.isfinite(g))
+
+
+@given(seed=st.integers(0, 2**31 - 1), robust=st.booleans())
+@settings(max_examples=20, deadline=None)
+def test_paper_system_reproduces_E(seed, robust):
+    """``||R [x; z; 1]||^2`` equals the weighted sum of squares of ``A_i X - Z B_i`` for any
+    ``X, Z`` (not only near the solution)."""
+    A, B, _, _, _ = _problem(seed % 1000)
+    kx, kz, kw = jax.random.split(jax.random.key(seed), 3)
+    X = jaxcal.random_pose(kx, (), 100.0)
+    Z = jaxcal.random_pose(kz, (), 1000.0)
+    w = jax.random.uniform(kw, (A.shape[0],)) if robust else jnp.ones(A.shape[0])
+    entry_w = jnp.where(jnp.arange(12) % 4 == 3, 3.0, 1.0)
+    R = _refine.paper_system(A, B, entry_w, jnp.sqrt(w))
+    v = jnp.concatenate([X[:3].reshape(12), Z[:3].reshape(12), jnp.ones(1)])
+    D = (A @ X - Z @ B)[:, :3, :] * entry_w.reshape(1, 3, 4)
+    expected = jnp.sum(w * jnp.sum(D**2, axis=(-2, -1)))
+    np.testing.assert_allclose(jnp.sum((R @ v) ** 2), expected, rtol=1e-11)
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_paper_jacobian_matches_autodiff(seed):
+    """The closed-form Jacobian of the entries of ``E_i - I`` equals ``jax.jacfwd``, at the
+    linear solution and at a pose rotated by 180 degrees."""
+    A, B, X, Z, _ = _problem(seed)
+    flip = jaxcal.make_pose(jnp.diag(jnp.array([1.0, -1.0, -1.0])), jnp.zeros(3))
+    for XX, ZZ in ((X, Z), (X @ flip, flip @ Z)):
+        args = (A, B, XX, ZZ, jnp.ones(12), jnp.ones(A.shape[0]))
+        J_auto = jax.jacfwd(lambda y, a=args: _refine._residuals(y, a))(jnp.zeros(12))
+        J = _refine.paper_jacobian(A, B, XX, ZZ)
+        np.testing.assert_allclose(J, J_auto, rtol=0, atol=1e-12 * float(jnp.max(jnp.abs(J))))
+
+
+def test_roundoff_trust_region_stops_at_the_optimum():
+    """At the optimum the LM terminates within a few steps instead of shrinking its trust
+    region through dozens of round-off rejections, and reaches the minimum refined from the
+    truth."""
+    p = jaxcal.simulate_batch(jax.random.key(99), 200, 20)
+    X0, Z0 = jaxcal.kronecker(p.A, p.B)
+    fn = jax.jit(jax.vmap(lambda *a: jaxcal.refine(*a, weighting="paper", check=False)))
+    r = fn(p.A, p.B, X0, Z0)
+    r_truth = fn(p.A, p.B, p.X, p.Z)
+    # Measured: 5-6 steps on all 200 problems (before: median 14, up to 58).
+    assert int(jnp.max(r.num_steps)) <= 10
+    np.testing.assert_allclose(r.E, r_truth.E, rtol=1e-10)
+    # Restarting at the optimum: one accepted round-off step, then the Cauchy termination.
+    again = fn(p.A, p.B, r.X, r.Z)
+    assert int(jnp.max(again.num_steps)) <= 3
+    np.testing.assert_allclose(again.E, r.E, rtol=1e-12)
