@@ -12,7 +12,8 @@ Speed: ``refine(weighting="paper")`` of a batch under jit+vmap (and jit+lax.map)
 ``scipy.optimize.least_squares(method="lm")`` problem by problem, given both the 12n
 residuals of ``A_i X - Z B_i`` and the 25-residual form jaxcal solves (same ``E``). With
 ``XLA_FLAGS=--xla_force_host_platform_device_count=2`` (one CPU "device" per core) the batch
-is also split over the devices, one piece each, run concurrently.
+is also split over the devices, one piece each, run concurrently (lax.map inside: the
+vmapped LM hung when two such devices ran it at once).
 """
 
 import argparse
@@ -122,14 +123,13 @@ def speed(batch, n):
     def one(A, B, X, Z):
         return jaxcal.refine(A, B, X, Z, weighting="paper", check=False)
 
-    vmapped = jax.jit(one)
-    modes = {
-        "jit+vmap": vmapped,
-        "jit+lax.map": jax.jit(lambda *a: jax.lax.map(lambda x: one(*x), a)),
-    }
+    mapped = jax.jit(lambda *a: jax.lax.map(lambda x: one(*x), a))
+    modes = {"jit+vmap": jax.jit(one), "jit+lax.map": mapped}
     devices = jax.local_devices()
     if len(devices) > 1:
-        modes[f"jit+vmap on {len(devices)} devices"] = _dispatch(vmapped, devices)
+        # lax.map only: the vmapped LM, launched on two fake CPU devices at once, hung on
+        # its second call here (every thread idle), as reported for this XLA:CPU.
+        modes[f"jit+lax.map on {len(devices)} devices"] = _dispatch(mapped, devices)
     timings = {}
     for mode, f in modes.items():
         t = time.perf_counter()

@@ -26,15 +26,18 @@
 #
 # **Table 1**: `E = Σ_i ||A_i X − Z B_i||_F²` on real data.
 #
-# We add the Levenberg–Marquardt refinement of the Kronecker estimate (`jaxcal.calibrate`,
-# labelled *refined*), which is not in the paper.
+# We add two Levenberg–Marquardt refinements of the Kronecker estimate, which are not in the
+# paper: `jaxcal.calibrate` with its default weighting (labelled *refined*: whitened loop
+# errors, noise scales estimated, noise frame chosen by leave-one-out errors) and with
+# `weighting="paper"` (*refined_paper*: the paper's own `E` minimised).
 #
 # Budget: `TRIALS` trials per (condition, `n`) come from `$JAXCAL_NOTEBOOK_TRIALS`
 # (default 200), the numbers of poses from `$JAXCAL_NOTEBOOK_N_POSES` (comma-separated)
 # and the real data sets of Table 1 from `$JAXCAL_NOTEBOOK_DATASETS` (comma-separated, of
-# `tabb_ds1`, `ali2019_kuka`), so CI can run the notebook small. The default size takes long
-# on a small CPU: the refinement costs ~50 ms (n = 5) to ~280 ms (n = 30) per problem there,
-# and XLA needs ~50 s to compile it for each `n`.
+# `tabb_ds1`, `ali2019_kuka`), so CI can run the notebook small. The default size takes a
+# while on a small CPU: on the 2-core development machine the default refinement costs
+# ~11 ms per problem at n = 20 (the paper-weighted one ~0.3 ms), and XLA compiles each
+# method once per `n` (~8 s for the default refinement, 1-4 s for the others).
 #
 # Every method solves the very same simulated problems (common random numbers), so the
 # comparisons below are paired.
@@ -57,7 +60,7 @@ N_POSES = tuple(
 )
 DATASETS = tuple(os.environ.get("JAXCAL_NOTEBOOK_DATASETS", "tabb_ds1,ali2019_kuka").split(","))
 CONDITIONS = ("A", "B", "AB")
-METHODS = ("dual_quaternion", "kronecker", "zhuang", "refined")
+METHODS = ("dual_quaternion", "kronecker", "zhuang", "refined", "refined_paper")
 print(f"TRIALS = {TRIALS}, N_POSES = {N_POSES}, devices = {jax.devices()}")
 
 # %% [markdown]
@@ -121,6 +124,8 @@ CLAIMS = [
     ("dual_quaternion", "zhuang"),
     ("kronecker", "zhuang"),
     ("refined", "kronecker"),
+    ("refined_paper", "kronecker"),
+    ("refined_paper", "refined"),
 ]
 MEASURES = ("sigma_sum", "sigma_1", "sigma_2", "rotation_X_deg", "rotation_Z_deg")
 

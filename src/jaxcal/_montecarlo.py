@@ -21,7 +21,7 @@ Compilation and batching
       the refinement runs every problem of the batch until the slowest one has converged.
     * ``"map"``: :func:`jax.lax.map` with ``batch_size=map_batch_size`` (a sequential loop
       over small vmapped groups), so each group stops when its own problems have converged.
-    * ``"auto"`` (default): ``"map"`` for the (iterative) ``"refined"`` method on CPU,
+    * ``"auto"`` (default): ``"map"`` for the (iterative) refined methods on CPU,
       ``"vmap"`` otherwise (the linear solvers have no loop; accelerators want wide
       batches). Measured on the 2-core development machine (CPU, float64, shared with
       other jobs, so +-30%), refinement at ``n = 10``, 96 problems: ``vmap`` 97 ms per
@@ -121,7 +121,8 @@ from ._zhuang import zhuang
 MapMode = Literal["auto", "vmap", "map"]
 ShardMode = Literal["auto", "dispatch", "spmd"]
 
-#: The linear solvers a study can run, by name ("refined" is ``calibrate`` after Kronecker).
+#: The linear solvers a study can run, by name ("refined" is ``calibrate`` after Kronecker,
+#: "refined_paper" the same with ``weighting="paper"``).
 STUDY_LINEAR_METHODS = {
     "dual_quaternion": dual_quaternion,
     "kronecker": kronecker,
@@ -129,7 +130,7 @@ STUDY_LINEAR_METHODS = {
     "shah": shah,
 }
 #: Every method name :func:`run_study` understands.
-STUDY_METHODS = (*STUDY_LINEAR_METHODS, "refined")
+STUDY_METHODS = (*STUDY_LINEAR_METHODS, "refined", "refined_paper")
 
 #: The recorded error measures, in the order of the arrays of :class:`StudyResult`.
 #: ``sigma_1 = ||X_est - X||_F``, ``sigma_2 = ||Z_est - Z||_F`` (4 x 4 Frobenius, as in the
@@ -350,8 +351,9 @@ def _cell(q) -> str:
 
 
 def _solve(method: str, A, B):
-    if method == "refined":
-        cal = calibrate(A, B, method="kronecker", check=False, warn=False)
+    if method in ("refined", "refined_paper"):
+        weighting = "paper" if method == "refined_paper" else "auto"
+        cal = calibrate(A, B, method="kronecker", weighting=weighting, check=False, warn=False)
         return cal.X, cal.Z
     X, Z = STUDY_LINEAR_METHODS[method](A, B, check=False)
     return X, Z
@@ -643,7 +645,7 @@ class _Executor:
 
 def _resolve_map_mode(map_mode: str, method: str, platform: str) -> str:
     if map_mode == "auto":
-        return "map" if (method == "refined" and platform == "cpu") else "vmap"
+        return "map" if (method.startswith("refined") and platform == "cpu") else "vmap"
     if map_mode not in ("vmap", "map"):
         raise ValueError(f"map_mode must be 'auto', 'vmap' or 'map', got {map_mode!r}")
     return map_mode
@@ -692,7 +694,9 @@ def run_study(
     ``noise`` (default: the paper's, :data:`jaxcal.PAPER_NOISE`; ``noise.condition`` is not
     used). ``methods``: names from :data:`STUDY_METHODS`: the four linear solvers and
     ``"refined"`` (:func:`jaxcal.calibrate` with ``method="kronecker"``: Kronecker, then
-    LM refinement). ``sim_kwargs`` go to :func:`jaxcal.simulate_problem`
+    LM refinement) and ``"refined_paper"`` (the same minimising the paper's unweighted
+    ``E``, ``weighting="paper"``: on the paper's noise the more accurate of the two, and
+    ~40x cheaper). ``sim_kwargs`` go to :func:`jaxcal.simulate_problem`
     (``rotation_spread``, ``translation_scale``, ``hand_eye_translation``,
     ``robot_world_translation``, ``dtype``). ``solve_dtype`` (e.g. ``jnp.float32``): solve the
     same simulated problems in this precision (the errors are measured in the simulation's).

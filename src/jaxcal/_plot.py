@@ -16,6 +16,7 @@ METHOD_LABELS = {
     "zhuang": "Quaternion (Zhuang et al.)",
     "shah": "Kronecker (Shah)",
     "refined": "Kronecker + LM refinement",
+    "refined_paper": "Kronecker + LM on the paper's E",
 }
 #: Axis labels of the study's metrics.
 METRIC_LABELS = {
@@ -34,6 +35,7 @@ _STYLES = {
     "zhuang": ("tab:green", "^", "-"),
     "shah": ("tab:purple", "v", ":"),
     "refined": ("tab:red", "D", "--"),
+    "refined_paper": ("tab:brown", "P", "--"),
 }
 
 

@@ -9,7 +9,10 @@ perfect fit). Because ``Z B_i`` is rigid, ``||A_i X - Z B_i||_F = ||E_i - I||_F`
 and so are the norms of its rotation block and of its translation column separately.
 
 * ``weighting="paper"``: the 12 entries of the top of ``E_i - I``; minimises the paper's
-  ``E = sum_i ||A_i X - Z B_i||_F^2`` itself.
+  ``E = sum_i ||A_i X - Z B_i||_F^2`` itself. ``A_i X - Z B_i`` is linear in the entries of
+  ``X`` and ``Z``, so the LM solves the equivalent 25-residual form of :func:`paper_system`
+  (``E`` exactly, whatever ``n``); on the paper's simulated noise (uniform on Euler angles
+  and positions) this is also the most accurate weighting (``benchmarks/bench_refine.py``).
 * ``weighting="given"``: the 6-vector ``log(E_i)``, whitened for Gaussian noise of
   ``rotation_sigma`` (rad) and ``translation_sigma`` per coordinate in one of the four
   frames the loop passes through (:data:`NOISE_FRAMES`; default ``"X.source"``, noise
