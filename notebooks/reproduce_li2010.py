@@ -192,6 +192,13 @@ for better, worse in CLAIMS:
 #   rotation of Z 0.056 vs 0.170 degrees (n = 20, A); it wins 58-98% of the paired trials
 #   (least in `σ1`, the translation of X, at n = 20: 0.53 vs 0.57 mm with noise on B).
 #   (With the earlier in-sample frame choice it was worse than Kronecker in translation.)
+# * The refinement of the paper's own `E` (`refined_paper`, `weighting="paper"`; measured at
+#   commit db3fa39, 100 trials, same key, n = 5 and 20) also beats its Kronecker start in
+#   every cell and measure (it wins 60-99% of the paired trials: `σ1 + σ2` 4.74 vs 11.2 at
+#   n = 5 and 1.62 vs 3.09 at n = 20, noise on A). Against the default refinement it is
+#   mixed: better with noise on B (`σ1 + σ2` 3.87 vs 5.61 at n = 5, 1.34 vs 1.49 at n = 20),
+#   worse with noise on A at n = 20 (1.62 vs 1.45; it wins 32% of the paired trials there).
+#   It costs ~1 ms per problem in the study against ~20 ms for the default refinement.
 
 # %%
 for (better, worse, measure), (share, paired) in verdicts.items():
