@@ -30,8 +30,11 @@ Compilation and batching
       40-45 s in groups of 1, 38-40 s in groups of 8. ``benchmarks/bench_montecarlo.py``
       re-measures it. With the current refinement (four noise frames, leave-one-out frame
       choice), ``n = 10``, 128 problems: ``vmap`` 33.7 ms per problem, groups of 8: 38.1 ms,
-      groups of 1: 23.9 ms, so ``map_batch_size`` defaults to 1. (Not measured on a GPU:
-      ``vmap`` there is a guess.)
+      groups of 1: 23.9 ms, so ``map_batch_size`` defaults to 1. Groups of 1 are now a plain
+      ``lax.map`` (``batch_size=1`` vmapped each group, turning the LM's ``cond`` into
+      ``select``); with the LM that stops at round-off (``jaxcal._lm``) and the frames fitted
+      in turn, ``n = 20``, 64 problems: 8.5 ms per problem, against 21.5 in groups of 8;
+      ``refined_paper`` 0.25 ms. (Not measured on a GPU: ``vmap`` there is a guess.)
 
     In ``"map"`` mode a problem's result does not depend on how the trials are chunked or
     split across devices (the groups of ``map_batch_size`` always start at multiples of it):
@@ -413,8 +416,13 @@ def study_function(
     if map_mode != "map":
         raise ValueError(f"map_mode must be 'vmap' or 'map' here, got {map_mode!r}")
 
+    # Groups of 1 as a plain lax.map: lax.map(batch_size=1) vmaps each (size-1) group, and
+    # under vmap the LM's lax.cond become selects that evaluate both branches (measured:
+    # the default refinement at n = 20, 8 ms per problem unbatched against 20 in groups of 1).
+    batch_size = None if map_batch_size == 1 else map_batch_size
+
     def mapped(A, B, X, Z):
-        return jax.lax.map(lambda args: single(*args), (A, B, X, Z), batch_size=map_batch_size)
+        return jax.lax.map(lambda args: single(*args), (A, B, X, Z), batch_size=batch_size)
 
     if groups == 1:
         return mapped

@@ -62,15 +62,18 @@ def _inverse_left_jacobian_coefficient(theta2):
     return jnp.where(small, 1.0 / 12 + theta2 / 720 + theta2**2 / 30240, d_big)
 
 
+def _left_jacobian_times(K, b, c, rho):
+    """``V(omega) rho = rho + b K rho + c K^2 rho`` with ``K = hat(omega)``."""
+    Kr = jnp.einsum("...ij,...j->...i", K, rho)
+    KKr = jnp.einsum("...ij,...j->...i", K, Kr)
+    return rho + b[..., None] * Kr + c[..., None] * KKr
+
+
 def se3_exp(xi: Float[Array, "*batch 6"]) -> Float[Array, "*batch 4 4"]:
     """``T = exp(xi)`` for ``xi = (rho, omega)``: ``R = exp(omega)``, ``t = V(omega) rho``."""
     rho, omega = xi[..., :3], xi[..., 3:]
     b, c = _left_jacobian_coefficients(jnp.sum(omega * omega, axis=-1))
-    K = hat(omega)
-    Kr = jnp.einsum("...ij,...j->...i", K, rho)
-    KKr = jnp.einsum("...ij,...j->...i", K, Kr)
-    t = rho + b[..., None] * Kr + c[..., None] * KKr
-    return make_pose(so3_exp(omega), t)
+    return make_pose(so3_exp(omega), _left_jacobian_times(hat(omega), b, c, rho))
 
 
 def se3_exp_minus_identity(xi: Float[Array, "*batch 6"]) -> Float[Array, "*batch 4 4"]:
@@ -86,11 +89,8 @@ def se3_exp_minus_identity(xi: Float[Array, "*batch 6"]) -> Float[Array, "*batch
     small, theta = _theta_from_squared(theta2)
     a = jnp.where(small, 1.0 - theta2 / 6 + theta2**2 / 120, jnp.sin(theta) / theta)
     K = hat(omega)
-    KK = K @ K
-    Kr = jnp.einsum("...ij,...j->...i", K, rho)
-    KKr = jnp.einsum("...ij,...j->...i", K, Kr)
-    t = rho + b[..., None] * Kr + c[..., None] * KKr
-    top = jnp.concatenate([a[..., None, None] * K + b[..., None, None] * KK, t[..., None]], -1)
+    t = _left_jacobian_times(K, b, c, rho)
+    top = jnp.concatenate([a[..., None, None] * K + b[..., None, None] * (K @ K), t[..., None]], -1)
     return jnp.concatenate([top, jnp.zeros_like(top[..., :1, :])], axis=-2)
 
 
