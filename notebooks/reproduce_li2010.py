@@ -36,8 +36,8 @@
 # and the real data sets of Table 1 from `$JAXCAL_NOTEBOOK_DATASETS` (comma-separated, of
 # `tabb_ds1`, `ali2019_kuka`), so CI can run the notebook small. The default size takes a
 # while on a small CPU: on the 2-core development machine the default refinement costs
-# ~11 ms per problem at n = 20 (the paper-weighted one ~0.3 ms), and XLA compiles each
-# method once per `n` (~8 s for the default refinement, 1-4 s for the others).
+# ~7 ms (n = 3) to ~15 ms (n = 30) per problem (the paper-weighted one ~0.3 ms), and XLA
+# compiles each method once per `n` (~10 s for the default refinement, 1-4 s for the others).
 #
 # Every method solves the very same simulated problems (common random numbers), so the
 # comparisons below are paired.
