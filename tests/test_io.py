@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 
 import jaxcal.io
+from helpers import se3_inverse_np as inverse
 from jaxcal import io
 from jaxcal.io import PoseFileError
 
@@ -26,15 +27,6 @@ def random_poses(n, seed=0, scale=500.0):
     T[:, :3, 3] = scale * rng.normal(size=(n, 3))
     T[:, 3, 3] = 1.0
     return T
-
-
-def inverse(T):
-    Rt = np.swapaxes(T[..., :3, :3], -1, -2)
-    out = np.zeros_like(T)
-    out[..., :3, :3] = Rt
-    out[..., :3, 3] = -np.einsum("...ij,...j->...i", Rt, T[..., :3, 3])
-    out[..., 3, 3] = 1.0
-    return out
 
 
 def quat_wxyz(R):

@@ -87,7 +87,7 @@ def test_roundoff_trust_region_stops_at_the_optimum():
     fn = jax.jit(jax.vmap(lambda *a: jaxcal.refine(*a, weighting="paper", check=False)))
     r = fn(p.A, p.B, X0, Z0)
     r_truth = fn(p.A, p.B, p.X, p.Z)
-    # Measured: 5-6 steps on all 200 problems (before: median 14, up to 58).
+    # Measured on a batch of 1000 such problems: 5-6 steps each (before: median 14, up to 58).
     assert int(jnp.max(r.num_steps)) <= 10
     np.testing.assert_allclose(r.E, r_truth.E, rtol=1e-10)
     # Restarting at the optimum: one accepted round-off step, then the Cauchy termination.

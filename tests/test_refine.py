@@ -181,6 +181,12 @@ def _in_chunks(fn, A, B, size=100):
     return jax.tree_util.tree_map(lambda *x: jnp.concatenate(x), *parts)
 
 
+def _mean_nees(cal, X, Z):
+    """Mean over the batch of ``d^T Cov^-1 d`` for the 12-D tangent error ``d`` of (X, Z)."""
+    d = jnp.concatenate([_tangent_errors(cal.X, X), _tangent_errors(cal.Z, Z)], axis=-1)
+    return float(jnp.mean(jnp.einsum("bi,bij,bj->b", d, jnp.linalg.inv(cal.covariance), d)))
+
+
 def test_nees_given_noise_scales():
     """Covariance honesty: mean NEES over 500 trials within 20% of 12 (given sigmas)."""
     sr, st = 0.004, 0.4
@@ -190,10 +196,7 @@ def test_nees_given_noise_scales():
             A, B, weighting="given", rotation_sigma=sr, translation_sigma=st, check=False
         )
     )
-    cal = _in_chunks(fn, A, B)
-    d = jnp.concatenate([_tangent_errors(cal.X, X), _tangent_errors(cal.Z, Z)], axis=-1)
-    nees = jnp.einsum("bi,bij,bj->b", d, jnp.linalg.inv(cal.covariance), d)
-    mean = float(jnp.mean(nees))
+    mean = _mean_nees(_in_chunks(fn, A, B), X, Z)
     print(f"NEES mean (given sigmas, 500 trials): {mean:.2f} (expected 12)")
     assert abs(mean - 12.0) < 0.2 * 12.0
 
@@ -207,10 +210,7 @@ def test_nees_auto_noise_scales():
     """
     A, B, X, Z = _problems(jax.random.key(12), 500, 20, 0.004, 0.4, side="AB")
     fn = jax.jit(lambda A, B: jaxcal.calibrate(A, B, check=False, warn=False))
-    cal = _in_chunks(fn, A, B)
-    d = jnp.concatenate([_tangent_errors(cal.X, X), _tangent_errors(cal.Z, Z)], axis=-1)
-    nees = jnp.einsum("bi,bij,bj->b", d, jnp.linalg.inv(cal.covariance), d)
-    mean = float(jnp.mean(nees))
+    mean = _mean_nees(_in_chunks(fn, A, B), X, Z)
     print(f"NEES mean (auto weighting, noise on A and B, 500 trials): {mean:.2f} (expected 12)")
     assert abs(mean - 12.0) < 0.2 * 12.0
 
