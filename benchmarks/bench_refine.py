@@ -78,21 +78,25 @@ def _se3_exp_np(xi):
     return T
 
 
+def _increment(y, X0, Z0):
+    """``X = X0 exp(y[:6])``, ``Z = Z0 exp(y[6:])`` (as jaxcal's refinement)."""
+    return X0 @ _se3_exp_np(y[:6]), Z0 @ _se3_exp_np(y[6:])
+
+
 def _residual_full(y, A, B, X0, Z0):
     """The 12 n entries of the top of ``A_i X - Z B_i``."""
-    X = X0 @ _se3_exp_np(y[:6])
-    Z = Z0 @ _se3_exp_np(y[6:])
+    X, Z = _increment(y, X0, Z0)
     return (A @ X - Z @ B)[:, :3, :].ravel()
 
 
 def _residual_25(y, R, X0, Z0):
     """``R [x; z; 1]``: the 25 residuals whose squares sum to the same E (as jaxcal's)."""
-    X = X0 @ _se3_exp_np(y[:6])
-    Z = Z0 @ _se3_exp_np(y[6:])
+    X, Z = _increment(y, X0, Z0)
     return R @ np.concatenate([X[:3].ravel(), Z[:3].ravel(), [1.0]])
 
 
 def _system_25(A, B):
+    """NumPy twin of ``jaxcal._refine.paper_system`` (unit weights): SciPy must not call JAX."""
     n = len(A)
     MX = np.einsum("nrk,cd->nrckd", A[:, :3, :3], np.eye(4)).reshape(n, 12, 12)
     MZ = np.einsum("rs,nkc->nrcsk", np.eye(3), B).reshape(n, 12, 12)

@@ -124,16 +124,17 @@ from ._zhuang import zhuang
 MapMode = Literal["auto", "vmap", "map"]
 ShardMode = Literal["auto", "dispatch", "spmd"]
 
-#: The linear solvers a study can run, by name ("refined" is ``calibrate`` after Kronecker,
-#: "refined_paper" the same with ``weighting="paper"``).
+#: The linear solvers a study can run, by name.
 STUDY_LINEAR_METHODS = {
     "dual_quaternion": dual_quaternion,
     "kronecker": kronecker,
     "zhuang": zhuang,
     "shah": shah,
 }
+#: The refined methods: ``calibrate`` after Kronecker, with this ``weighting``.
+STUDY_REFINED_METHODS = {"refined": "auto", "refined_paper": "paper"}
 #: Every method name :func:`run_study` understands.
-STUDY_METHODS = (*STUDY_LINEAR_METHODS, "refined", "refined_paper")
+STUDY_METHODS = (*STUDY_LINEAR_METHODS, *STUDY_REFINED_METHODS)
 
 #: The recorded error measures, in the order of the arrays of :class:`StudyResult`.
 #: ``sigma_1 = ||X_est - X||_F``, ``sigma_2 = ||Z_est - Z||_F`` (4 x 4 Frobenius, as in the
@@ -354,8 +355,8 @@ def _cell(q) -> str:
 
 
 def _solve(method: str, A, B):
-    if method in ("refined", "refined_paper"):
-        weighting = "paper" if method == "refined_paper" else "auto"
+    if method in STUDY_REFINED_METHODS:
+        weighting = STUDY_REFINED_METHODS[method]
         cal = calibrate(A, B, method="kronecker", weighting=weighting, check=False, warn=False)
         return cal.X, cal.Z
     X, Z = STUDY_LINEAR_METHODS[method](A, B, check=False)
@@ -653,7 +654,7 @@ class _Executor:
 
 def _resolve_map_mode(map_mode: str, method: str, platform: str) -> str:
     if map_mode == "auto":
-        return "map" if (method.startswith("refined") and platform == "cpu") else "vmap"
+        return "map" if (method in STUDY_REFINED_METHODS and platform == "cpu") else "vmap"
     if map_mode not in ("vmap", "map"):
         raise ValueError(f"map_mode must be 'auto', 'vmap' or 'map', got {map_mode!r}")
     return map_mode

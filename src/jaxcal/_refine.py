@@ -86,9 +86,6 @@ FRAME_TIE = 0.01
 #: Entries of the top 3 x 4 of ``E_i - I``, row-major: the translation column is 3, 7, 11.
 _TRANSLATION_ENTRY = np.arange(12) % 4 == 3  # NumPy: importing jaxcal starts no backend
 
-#: ``hat(e_k)`` for the unit vectors ``e_k``: ``_HATS[k] @ v = e_k x v``.
-_HATS = np.stack([np.cross(np.eye(3)[k], np.eye(3)) for k in range(3)]).transpose(0, 2, 1)
-
 
 class Refinement(eqx.Module):
     """Result of :func:`refine` (batch dimensions lead every field).
@@ -148,7 +145,7 @@ def paper_jacobian(A, B, X, Z) -> Float[Array, "n 12 12"]:
     E = loop_errors(A, B, X, Z)
     C = B @ E
     RE, RB, RC, tC = E[:, :3, :3], B[:, :3, :3], C[:, :3, :3], C[:, :3, 3]
-    hats = jnp.asarray(_HATS, A.dtype)
+    hats = hat(jnp.eye(3, dtype=A.dtype))  # hats[k] = hat(e_k)
     zeros = jnp.zeros_like(RE)
     # Per tangent coordinate k: the 3 x 3 rotation block and the translation column of dE.
     rot = jnp.concatenate(
