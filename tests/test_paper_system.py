@@ -2,6 +2,8 @@
 closed-form Jacobian of the loop errors, ``exp(xi) - I`` without cancellation, and the
 trust region that lets round-off steps pass (so that the LM stops at the optimum)."""
 
+from functools import partial
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -10,7 +12,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 import jaxcal
-from jaxcal import _refine
+from jaxcal import _lm, _refine
 from jaxcal._se3 import se3_exp_minus_identity
 
 
@@ -62,7 +64,28 @@ def test_paper_system_reproduces_E(seed, robust):
     v = jnp.concatenate([X[:3].reshape(12), Z[:3].reshape(12), jnp.ones(1)])
     D = (A @ X - Z @ B)[:, :3, :] * entry_w.reshape(1, 3, 4)
     expected = jnp.sum(w * jnp.sum(D**2, axis=(-2, -1)))
+    # The documented ridge of the float64 Cholesky form: 1e-13 tr(M^T M) |v|^2.
+    M = _refine._paper_matrix(A, B, entry_w, jnp.sqrt(w))
+    expected += 1e-13 * jnp.sum(M**2) * jnp.sum(v**2)
     np.testing.assert_allclose(jnp.sum((R @ v) ** 2), expected, rtol=1e-11)
+    np.testing.assert_array_equal(jnp.tril(R, -1), 0.0)
+    # The Gram matrix summed pose by pose is M^T M.
+    G = _refine.paper_gram(A, B, entry_w, jnp.sqrt(w))
+    np.testing.assert_allclose(G, M.T @ M, rtol=0, atol=1e-13 * float(jnp.max(jnp.abs(G))))
+
+
+def test_paper_system_float32_uses_qr():
+    """float32 takes the QR factor of M (the Gram form would square its condition number):
+    ``R^T R = M^T M`` to float32 precision."""
+    A, B, X, Z, p = _problem(3)
+    A32, B32 = A.astype(jnp.float32), B.astype(jnp.float32)
+    entry_w = jnp.ones(12, jnp.float32)
+    R = _refine.paper_system(A32, B32, entry_w, jnp.ones(A.shape[0], jnp.float32))
+    assert R.dtype == jnp.float32
+    M = _refine._paper_matrix(A, B, jnp.ones(12), jnp.ones(A.shape[0]))
+    G = M.T @ M
+    R64 = R.astype(jnp.float64)
+    np.testing.assert_allclose(R64.T @ R64, G, atol=1e-5 * float(jnp.max(G)))
 
 
 @pytest.mark.parametrize("seed", [0, 1, 2])
@@ -94,3 +117,44 @@ def test_roundoff_trust_region_stops_at_the_optimum():
     again = fn(p.A, p.B, r.X, r.Z)
     assert int(jnp.max(again.num_steps)) <= 3
     np.testing.assert_allclose(again.E, r.E, rtol=1e-12)
+
+
+@pytest.mark.parametrize("residual", ["paper", "log"])
+def test_dense_jacobian_matches_autodiff(residual):
+    """``dense_jacobian`` changes how the LM's linearisation is computed, not its value:
+    JVPs in ``y``, in the data and in both, the gradient and Hessian of the loss, and
+    the Jacobian under ``vmap`` equal those of the plain residual."""
+    A, B, X, Z, _ = _problem(4)
+    n = A.shape[0]
+    if residual == "paper":
+        R = _refine.paper_system(A, B, jnp.ones(12), jnp.ones(n))
+        v = jnp.concatenate([X[:3].reshape(12), Z[:3].reshape(12), jnp.ones(1)])
+        fn, args = _refine._paper_residuals, (R, R @ v, X, Z)
+    else:
+        W = jnp.broadcast_to(jnp.eye(6), (n, 6, 6)) * 3.0
+        fn, args = _refine._residuals, (A, B, X, Z, W, jnp.linspace(0.5, 1.0, n))
+    dense = _lm.dense_jacobian(fn)
+    keys = iter(jax.random.split(jax.random.key(5), 20))
+    y = 1e-2 * jax.random.normal(next(keys), (12,))
+    dy = jax.random.normal(next(keys), (12,))
+    dargs = jax.tree_util.tree_map(lambda a: jax.random.normal(next(keys), a.shape), args)
+    zeros = jax.tree_util.tree_map(jnp.zeros_like, args)
+    for tangents in ((dy, zeros), (jnp.zeros(12), dargs), (dy, dargs)):
+        out0, t0 = jax.jit(partial(jax.jvp, fn))((y, args), tangents)
+        out1, t1 = jax.jit(partial(jax.jvp, dense))((y, args), tangents)
+        np.testing.assert_allclose(out1, out0, rtol=0, atol=1e-14)
+        np.testing.assert_allclose(t1, t0, rtol=1e-12, atol=1e-12 * float(jnp.max(jnp.abs(t0))))
+
+    def loss(f):
+        return lambda y, a: 0.5 * jnp.sum(f(y, a) ** 2)
+
+    g0 = jax.jit(jax.grad(loss(fn), (0, 1)))(y, args)
+    g1 = jax.jit(jax.grad(loss(dense), (0, 1)))(y, args)
+    for a, b in zip(jax.tree_util.tree_leaves(g1), jax.tree_util.tree_leaves(g0), strict=True):
+        np.testing.assert_allclose(a, b, rtol=1e-10, atol=1e-10 * float(jnp.max(jnp.abs(b))))
+    H0, H1 = jax.jit(jax.hessian(loss(fn)))(y, args), jax.jit(jax.hessian(loss(dense)))(y, args)
+    np.testing.assert_allclose(H1, H0, rtol=1e-10, atol=1e-10 * float(jnp.max(jnp.abs(H0))))
+    ys = y[None, :] + 1e-3 * jax.random.normal(next(keys), (3, 12))
+    J0 = jax.jit(jax.vmap(jax.jacfwd(fn), (0, None)))(ys, args)
+    J1 = jax.jit(jax.vmap(jax.jacfwd(dense), (0, None)))(ys, args)
+    np.testing.assert_allclose(J1, J0, rtol=1e-12, atol=1e-12 * float(jnp.max(jnp.abs(J0))))

@@ -19,6 +19,7 @@ import jax
 import jax.numpy as jnp
 import lineax as lx
 import optimistix as optx
+from jax.custom_derivatives import SymbolicZero
 
 #: Loss changes below this many epsilons of the loss count as round-off.
 ROUNDOFF = 64.0
@@ -48,3 +49,42 @@ def levenberg_marquardt(rtol: float, atol: float) -> optx.LevenbergMarquardt:
         rtol=rtol, atol=atol, norm=optx.rms_norm, linear_solver=lx.Normal(lx.Cholesky())
     )
     return eqx.tree_at(lambda s: s.search, solver, RoundoffTrustRegion())
+
+
+def _is_zero(t) -> bool:
+    return isinstance(t, SymbolicZero)
+
+
+def dense_jacobian(fn):
+    """``fn(y, args)`` whose JVP in ``y`` is a product with its Jacobian, formed once.
+
+    optimistix linearises the residual at every step and lineax's ``Normal(Cholesky())``
+    then materialises ``J^T J`` by pushing each of the 12 basis vectors through the
+    linearised residual and its transpose. With this wrapper the linearisation computes
+    ``J = jacfwd(fn)(y, args)`` once and the linearised map is ``J dy``: the same numbers
+    (a JVP is linear), one small matmul per basis vector. Tangents of ``args`` (the
+    implicit-function gradients with respect to the data) go through ``fn``'s own JVP;
+    higher derivatives differentiate ``jacfwd(fn)``, so they stay exact.
+    """
+
+    @jax.custom_jvp
+    def wrapped(y, args):
+        return fn(y, args)
+
+    def jvp(primals, tangents):
+        y, args = primals
+        dy, dargs = tangents
+        out = fn(y, args)
+        tangent = jnp.zeros_like(out)
+        if not _is_zero(dy):
+            tangent = tangent + jax.jacfwd(fn)(y, args) @ dy
+        leaves = jax.tree_util.tree_leaves(dargs, is_leaf=_is_zero)
+        if not all(_is_zero(t) for t in leaves):
+            dargs = jax.tree_util.tree_map(
+                lambda t, a: jnp.zeros_like(a) if _is_zero(t) else t, dargs, args, is_leaf=_is_zero
+            )
+            tangent = tangent + jax.jvp(lambda a: fn(y, a), (args,), (dargs,))[1]
+        return out, tangent
+
+    wrapped.defjvp(jvp, symbolic_zeros=True)
+    return wrapped

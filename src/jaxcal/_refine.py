@@ -60,7 +60,7 @@ import numpy as np
 import optimistix as optx
 from jaxtyping import Array, Float, Int
 
-from ._lm import levenberg_marquardt
+from ._lm import dense_jacobian, levenberg_marquardt
 from ._se3 import se3_exp, se3_exp_minus_identity, se3_inverse, se3_log
 from ._so3 import hat
 from ._solution import prepare_pose_pairs, translation_scale
@@ -223,11 +223,27 @@ def paper_system(A, B, entry_weights, sqrt_w) -> Float[Array, "25 25"]:
     ``D_i`` is the top 3 x 4 of ``A_i X - Z B_i``, its translation column scaled by the
     translation entry of ``entry_weights`` (the rotation entries must be 1); ``x``, ``z``
     are the top 3 x 4 of ``X``, ``Z`` row-major. The residual is linear in ``(x, z, 1)``
-    (rows ``12 i + 4 r + c``), so the QR factor of its 12n x 25 matrix carries all of the
-    paper's ``E``: the LM then works on 25 residuals whatever ``n``. (``||D_i||`` equals the
-    norm of the same entries of ``E_i - I`` block by block: ``A_i X - Z B_i = Z B_i (E_i - I)``
-    with ``Z B_i`` rigid.)
+    (rows ``12 i + 4 r + c`` of a 12n x 25 matrix ``M``), so a 25 x 25 factor of ``M^T M``
+    carries all of the paper's ``E``: the LM then works on 25 residuals whatever ``n``.
+    (``||D_i||`` equals the norm of the same entries of ``E_i - I`` block by block:
+    ``A_i X - Z B_i = Z B_i (E_i - I)`` with ``Z B_i`` rigid.)
+
+    float64: Cholesky of ``M^T M`` summed pose by pose (:func:`paper_gram`, 8x faster than
+    the QR of ``M`` on CPU), with a ridge of ``1e-13`` of its trace so that an exactly
+    consistent (noise-free) system, whose ``M^T M`` is singular, stays factorable; the
+    ridge adds ``1e-13 tr(M^T M) (|t_X|^2 + |t_Z|^2 + 7)`` to the objective. float32: the QR
+    of ``M`` (forming ``M^T M`` squares the condition number, which float32 cannot spare).
     """
+    if A.dtype == jnp.float64:
+        G = paper_gram(A, B, entry_weights, sqrt_w)
+        ridge = 1e-13 * jnp.trace(G) + jnp.finfo(A.dtype).tiny
+        L = jnp.linalg.cholesky(G + ridge * jnp.eye(25, dtype=A.dtype))
+        return jnp.swapaxes(L, -1, -2)
+    return jnp.linalg.qr(_paper_matrix(A, B, entry_weights, sqrt_w), mode="r")
+
+
+def _paper_matrix(A, B, entry_weights, sqrt_w) -> Float[Array, "12n 25"]:
+    """The 12n x 25 matrix ``M`` of :func:`paper_system`, weights applied to its rows."""
     n, dtype = A.shape[0], A.dtype
     MX = jnp.einsum("nrk,cd->nrckd", A[:, :3, :3], jnp.eye(4, dtype=dtype))
     MZ = jnp.einsum("rs,nkc->nrcsk", jnp.eye(3, dtype=dtype), B)
@@ -236,7 +252,41 @@ def paper_system(A, B, entry_weights, sqrt_w) -> Float[Array, "25 25"]:
         [MX.reshape(n, 12, 12), -MZ.reshape(n, 12, 12), const.reshape(n, 12, 1)], axis=-1
     )
     M = M * entry_weights[None, :, None] * sqrt_w[:, None, None]
-    return jnp.linalg.qr(M.reshape(12 * n, 25), mode="r")
+    return M.reshape(12 * n, 25)
+
+
+def paper_gram(A, B, entry_weights, sqrt_w) -> Float[Array, "25 25"]:
+    """``M^T M`` of :func:`_paper_matrix` from sums over poses, block by block.
+
+    With row weights ``w_i om_c^2`` (``om_c``: entry weight of column ``c`` of the 3 x 4
+    block) and ``R_i, t_i`` the rotation and translation of ``A_i``:
+    ``XX = (sum_i w_i) I_3 (x) diag(om^2)`` (``R_i^T R_i = I``),
+    ``ZZ = I_3 (x) sum_i w_i B_i diag(om^2) B_i^T``,
+    ``XZ[(k, d), (s, q)] = -sum_i w_i R_i[s, k] om_d^2 B_i[q, d]``,
+    ``Xc[(k, 3)] = om_3^2 sum_i w_i (R_i^T t_i)_k``, ``Zc[(s, q)] = -om_3^2 sum_i w_i t_i[s]
+    B_i[q, 3]``, ``cc = om_3^2 sum_i w_i |t_i|^2``.
+    """
+    dtype = A.dtype
+    w = sqrt_w**2
+    om2 = entry_weights[:4] ** 2  # the three rows of the 3 x 4 block share column weights
+    R, t = A[:, :3, :3] * w[:, None, None], A[:, :3, 3]
+    eye3 = jnp.eye(3, dtype=dtype)
+    Bw = B * om2[None, None, :]
+    XX = jnp.sum(w) * jnp.kron(eye3, jnp.diag(om2))
+    ZZ = jnp.kron(eye3, jnp.einsum("nkc,nqc->kq", Bw * w[:, None, None], B))
+    XZ = -jnp.einsum("nsk,nqd->kdsq", R, Bw).reshape(12, 12)
+    Xc = jnp.zeros((3, 4), dtype).at[:, 3].set(om2[3] * jnp.einsum("nrk,nr->k", R, t))
+    Zc = -om2[3] * jnp.einsum("ns,nq->sq", t * w[:, None], B[:, :, 3])
+    cc = om2[3] * jnp.sum(w * jnp.sum(t * t, axis=-1))
+    Xc, Zc = Xc.reshape(12), Zc.reshape(12)
+    return jnp.concatenate(
+        [
+            jnp.concatenate([XX, XZ, Xc[:, None]], axis=1),
+            jnp.concatenate([XZ.T, ZZ, Zc[:, None]], axis=1),
+            jnp.concatenate([Xc, Zc, cc[None]])[None],
+        ],
+        axis=0,
+    )
 
 
 def _paper_residuals(y, args):
@@ -249,6 +299,11 @@ def _paper_residuals(y, args):
     return r_c + R[:, :24] @ jnp.concatenate([dX.reshape(12), dZ.reshape(12)])
 
 
+# The LM's residuals, linearised by one jacfwd per step (see dense_jacobian).
+_dense_residuals = dense_jacobian(_residuals)
+_dense_paper_residuals = dense_jacobian(_paper_residuals)
+
+
 def _solve_round(A, B, Xc, Zc, W, sqrt_w, max_steps: int):
     """One LM solve around ``(Xc, Zc)`` with fixed whitening ``W`` and pose weights.
 
@@ -259,9 +314,9 @@ def _solve_round(A, B, Xc, Zc, W, sqrt_w, max_steps: int):
     if W.ndim == 1:
         R = paper_system(A, B, W, sqrt_w)
         v_c = jnp.concatenate([Xc[:3].reshape(12), Zc[:3].reshape(12), jnp.ones(1, A.dtype)])
-        fn, args = _paper_residuals, (R, R @ v_c, Xc, Zc)
+        fn, args = _dense_paper_residuals, (R, R @ v_c, Xc, Zc)
     else:
-        fn, args = _residuals, (A, B, Xc, Zc, W, sqrt_w)
+        fn, args = _dense_residuals, (A, B, Xc, Zc, W, sqrt_w)
     sol = optx.least_squares(
         fn, solver, jnp.zeros(12, A.dtype), args=args, max_steps=max_steps, throw=False
     )
