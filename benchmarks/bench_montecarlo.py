@@ -33,6 +33,7 @@ import numpy as np  # noqa: E402
 
 from jaxcal._montecarlo import (  # noqa: E402
     STUDY_METHODS,
+    STUDY_REFINED_METHODS,
     run_study,
     study_function,
     study_problems,
@@ -137,25 +138,26 @@ def bench_figure1(n_poses, trials, methods):
 
 
 def bench_modes(n_poses, trials, groups=(1, 8, 32)):
-    print(f"== vmap vs lax.map for the refinement ({len(CONDITIONS)} x {trials} problems per n)")
+    print(f"== vmap vs lax.map for the refinements ({len(CONDITIONS)} x {trials} problems per n)")
     rows = []
-    for n in n_poses:
-        args = _problems(n, trials)
-        L = args[0].shape[0]
-        base = None
-        for mode, b in [("vmap", None), *(("map", g) for g in groups)]:
-            if mode == "map" and L % b:
-                continue
-            fn = study_function("refined", mode, b or 1)
-            exe, compile_s = _timed_compile(fn, args)
-            run_s = _time_run(exe, args, repeat=1)
-            base = run_s if base is None else base
-            label = "vmap" if mode == "vmap" else f"map, groups of {b}"
-            rows.append((n, label, compile_s, run_s, 1e3 * run_s / L, base / run_s))
+    for method in STUDY_REFINED_METHODS:
+        for n in n_poses:
+            args = _problems(n, trials)
+            L = args[0].shape[0]
+            base = None
+            for mode, b in [("vmap", None), *(("map", g) for g in groups)]:
+                if mode == "map" and L % b:
+                    continue
+                fn = study_function(method, mode, b or 1)
+                exe, compile_s = _timed_compile(fn, args)
+                run_s = _time_run(exe, args, repeat=1)
+                base = run_s if base is None else base
+                label = "vmap" if mode == "vmap" else f"map, groups of {b}"
+                rows.append((method, n, label, compile_s, run_s, 1e3 * run_s / L, base / run_s))
     _table(
-        ["n", "mode", "compile s", "run s", "ms/problem", "speed-up vs vmap"],
+        ["method", "n", "mode", "compile s", "run s", "ms/problem", "speed-up vs vmap"],
         rows,
-        ["{}", "{}", "{:.1f}", "{:.2f}", "{:.2f}", "{:.2f}x"],
+        ["{}", "{}", "{}", "{:.1f}", "{:.2f}", "{:.2f}", "{:.2f}x"],
     )
 
 

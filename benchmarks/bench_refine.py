@@ -214,7 +214,7 @@ def compile_times(n=20):
 def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--trials", type=int, default=1000)
-    ap.add_argument("--n", type=int, nargs="+", default=[5, 10, 20, 50])
+    ap.add_argument("--n", type=int, nargs="+", default=[3, 5, 10, 20, 50])
     ap.add_argument("--speed-batch", type=int, default=1000)
     ap.add_argument("--quick", action="store_true", help="100 trials, n = 10, batch 100")
     a = ap.parse_args()

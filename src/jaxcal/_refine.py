@@ -228,18 +228,33 @@ def paper_system(A, B, entry_weights, sqrt_w) -> Float[Array, "25 25"]:
     (``||D_i||`` equals the norm of the same entries of ``E_i - I`` block by block:
     ``A_i X - Z B_i = Z B_i (E_i - I)`` with ``Z B_i`` rigid.)
 
-    float64: Cholesky of ``M^T M`` summed pose by pose (:func:`paper_gram`, 8x faster than
-    the QR of ``M`` on CPU), with a ridge of ``1e-13`` of its trace so that an exactly
-    consistent (noise-free) system, whose ``M^T M`` is singular, stays factorable; the
-    ridge adds ``1e-13 tr(M^T M) (|t_X|^2 + |t_Z|^2 + 7)`` to the objective. float32: the QR
-    of ``M`` (forming ``M^T M`` squares the condition number, which float32 cannot spare).
+    float64: Cholesky of ``M^T M`` summed pose by pose (:func:`paper_gram`; with
+    :func:`_upper_cholesky` 2x faster than the QR of ``M`` on CPU, vmapped), with a ridge
+    of ``1e-13`` of its trace so that an exactly consistent (noise-free) system, whose
+    ``M^T M`` is singular, stays factorable; the ridge adds
+    ``1e-13 tr(M^T M) (|t_X|^2 + |t_Z|^2 + 7)`` to the objective. float32: the QR of ``M``
+    (forming ``M^T M`` squares the condition number, which float32 cannot spare).
     """
     if A.dtype == jnp.float64:
         G = paper_gram(A, B, entry_weights, sqrt_w)
         ridge = 1e-13 * jnp.trace(G) + jnp.finfo(A.dtype).tiny
-        L = jnp.linalg.cholesky(G + ridge * jnp.eye(25, dtype=A.dtype))
-        return jnp.swapaxes(L, -1, -2)
+        return _upper_cholesky(G + ridge * jnp.eye(25, dtype=A.dtype))
     return jnp.linalg.qr(_paper_matrix(A, B, entry_weights, sqrt_w), mode="r")
+
+
+def _upper_cholesky(G: Float[Array, "k k"]) -> Float[Array, "k k"]:
+    """Upper-triangular ``R`` with ``R^T R = G`` (positive definite), row by row in plain
+    array operations: a batched LAPACK Cholesky here, beside the initialiser's, deadlocked
+    XLA:CPU under ``vmap`` (two batched LAPACK kernels at once, see _xla_workaround.py)."""
+    k = G.shape[-1]
+    idx = jnp.arange(k)
+
+    def row(j, R):
+        v = G[j] - R[:, j] @ R  # G[j, :] minus the rows already done (zero rows beyond)
+        pivot = jnp.sqrt(v[j])
+        return R.at[j].set(jnp.where(idx >= j, v / pivot, 0.0))
+
+    return jax.lax.fori_loop(0, k, row, jnp.zeros_like(G))
 
 
 def _paper_matrix(A, B, entry_weights, sqrt_w) -> Float[Array, "12n 25"]:
