@@ -1,7 +1,11 @@
-"""The fast paths of the paper-weighted refinement: the 25-residual QR form of E, the
-closed-form Jacobian of the loop errors, ``exp(xi) - I`` without cancellation, and the
-trust region that lets round-off steps pass (so that the LM stops at the optimum)."""
+"""The fast paths of the paper-weighted refinement: the 25-residual form of E (Cholesky of
+the pose-summed normal matrix; QR in float32), the closed-form Jacobian of the loop errors,
+``exp(xi) - I`` without cancellation, the LM's dense linearisation, the trust region that
+lets round-off steps pass (so that the LM stops at the optimum), and a vmapped calibrate
+that once deadlocked XLA:CPU."""
 
+import subprocess
+import sys
 from functools import partial
 
 import jax
@@ -158,3 +162,33 @@ def test_dense_jacobian_matches_autodiff(residual):
     J0 = jax.jit(jax.vmap(jax.jacfwd(fn), (0, None)))(ys, args)
     J1 = jax.jit(jax.vmap(jax.jacfwd(dense), (0, None)))(ys, args)
     np.testing.assert_allclose(J1, J0, rtol=1e-12, atol=1e-12 * float(jnp.max(jnp.abs(J0))))
+
+
+_VMAPPED_CALIBRATE = """
+import jax
+jax.config.update("jax_enable_x64", True)
+import jaxcal, numpy as np
+p = jaxcal.simulate_batch(jax.random.key(0), 64, 5)
+fn = jax.jit(lambda A, B: jaxcal.calibrate(A, B, weighting="paper", check=False, warn=False).E)
+for _ in range(10):
+    E = np.asarray(jax.block_until_ready(fn(p.A, p.B)))
+print(bool(np.all(np.isfinite(E))))
+"""
+
+
+def test_vmapped_paper_calibrate_does_not_hang():
+    """SUBPROCESS with a hard timeout: a batched LAPACK Cholesky of the paper system, beside
+    the initialiser's, deadlocked XLA:CPU on its first or second run of a vmapped
+    ``calibrate(weighting="paper")``; the system's factor is now plain array operations."""
+    try:
+        proc = subprocess.run(
+            [sys.executable, "-c", _VMAPPED_CALIBRATE],
+            capture_output=True,
+            text=True,
+            timeout=300,
+            check=False,
+        )
+    except subprocess.TimeoutExpired:
+        pytest.fail("vmapped calibrate(weighting='paper') did not finish in 300 s (hang?)")
+    assert proc.returncode == 0, proc.stderr[-4000:]
+    assert proc.stdout.strip().splitlines()[-1] == "True"
