@@ -72,20 +72,28 @@ def _time_run(exe, args, repeat=2):
 
 
 def _problems(n, trials, key=0):
+    """``(A, B, X, Z, w)`` of all conditions, flattened, with all pose weights 1."""
     A, B, X, Z = study_problems(jax.random.key(key), n, trials=trials, conditions=CONDITIONS)
-    return [x.reshape(-1, *x.shape[2:]) for x in (A, B, X, Z)]
+    A, B, X, Z = [x.reshape(-1, *x.shape[2:]) for x in (A, B, X, Z)]
+    return [A, B, X, Z, jnp.ones(A.shape[:2], A.dtype)]
 
 
 # ----------------------------------------------------------------------------- figure 1
 
 
-def bench_figure1(n_poses, trials, methods):
+def bench_figure1(n_poses, trials, methods, pad=True):
     print(
         f"== Figure 1 study: {len(CONDITIONS)} conditions x {len(n_poses)} n "
-        f"({n_poses[0]}..{n_poses[-1]}) x {len(methods)} methods x {trials} trials"
+        f"({n_poses[0]}..{n_poses[-1]}) x {len(methods)} methods x {trials} trials, "
+        + ("padded to n = max (one program per method)" if pad else "one program per (n, method)")
     )
     result = run_study(
-        jax.random.key(2010), n_poses=n_poses, trials=trials, methods=methods, progress=False
+        jax.random.key(2010),
+        n_poses=n_poses,
+        trials=trials,
+        methods=methods,
+        progress=False,
+        pad_poses=pad,
     )
     timings = result.info["timings"]
     compile_s = sum(timings["compile"].values())
@@ -101,7 +109,7 @@ def bench_figure1(n_poses, trials, methods):
     per_problem = {}
     per_compile = {}
     for m in methods:
-        c = [timings["compile"][f"n={n}/{m}"] for n in n_poses]
+        c = [timings["compile"].get(f"n={n}/{m}", 0.0) for n in n_poses]
         r = [timings["run"][f"n={n}/{m}"] for n in n_poses]
         per_problem[m] = np.asarray(r) / problems
         per_compile[m] = float(np.mean(c))
@@ -118,13 +126,22 @@ def bench_figure1(n_poses, trials, methods):
     full = (tuple(n_poses) == FULL_N) and trials >= FULL_TRIALS
     if not full:
         sim_per_n = sim_s / len(n_poses)
-        est_compile = sum(per_compile[m] for m in methods) * len(FULL_N) + sim_per_n * len(FULL_N)
-        est_run = 0.0
-        for m in methods:
-            t = np.interp(FULL_N, n_poses, per_problem[m]) if len(n_poses) > 1 else (
-                np.full(len(FULL_N), per_problem[m][0])
-            )  # fmt: skip
-            est_run += float(np.sum(t)) * len(CONDITIONS) * FULL_TRIALS
+        if pad:  # one compile per method; every n costs what n_max costs
+            est_compile = compile_s
+            est_run = sum(
+                float(np.mean(per_problem[m])) * len(FULL_N) * len(CONDITIONS) * FULL_TRIALS
+                for m in methods
+            )
+            est_run += sim_s * FULL_TRIALS / trials
+        else:
+            est_compile = sum(per_compile[m] for m in methods) * len(FULL_N)
+            est_compile += sim_per_n * len(FULL_N)
+            est_run = 0.0
+            for m in methods:
+                t = np.interp(FULL_N, n_poses, per_problem[m]) if len(n_poses) > 1 else (
+                    np.full(len(FULL_N), per_problem[m][0])
+                )  # fmt: skip
+                est_run += float(np.sum(t)) * len(CONDITIONS) * FULL_TRIALS
         print(
             f"EXTRAPOLATED (not measured) full study, n = 3..30 x {FULL_TRIALS} trials: "
             f"compile ~{est_compile / 60:.1f} min (incl. simulation), solve ~{est_run / 60:.1f} "
@@ -237,6 +254,11 @@ def main(argv=None):
         "--sections", type=str, default="figure1,modes,scaling,precision", help="what to run"
     )
     p.add_argument("--methods", type=str, default=",".join(STUDY_METHODS))
+    p.add_argument(
+        "--no-pad",
+        action="store_true",
+        help="figure1: one program per (n, method) instead of padding every n to the largest",
+    )
     args = p.parse_args(argv)
     methods = tuple(args.methods.split(","))
     n_arg = tuple(int(v) for v in args.n_poses.split(",")) if args.n_poses else None
@@ -245,7 +267,9 @@ def main(argv=None):
     print()
     if "figure1" in sections:
         n = n_arg or ((5, 10, 30) if args.quick else FULL_N)
-        bench_figure1(n, args.trials or (20 if args.quick else FULL_TRIALS), methods)
+        bench_figure1(
+            n, args.trials or (20 if args.quick else FULL_TRIALS), methods, pad=not args.no_pad
+        )
     if "modes" in sections:
         bench_modes(
             n_arg or ((10,) if args.quick else (5, 30)), args.trials or (32 if args.quick else 200)

@@ -162,6 +162,16 @@ def test_all_methods_solve_the_same_problems(study):
         )
 
 
+def test_padded_study_equals_the_unpadded_one(study):
+    """``pad_poses``: every n solved as the first n poses of max(n_poses), the rest weighted
+    0, one program per method: the same problems and the same errors."""
+    padded = run_study(_key(), pad_poses=True, **BASE)
+    assert padded.info["pad_poses"] == max(N_POSES)
+    linear = [m for m in STUDY_METHODS if m not in mc.STUDY_REFINED_METHODS]
+    _same(study, padded, atol=1e-9, rtol=1e-9, methods=linear)
+    _same(study, padded, atol=1e-7, rtol=1e-6, methods=list(mc.STUDY_REFINED_METHODS))
+
+
 def test_errors_vanish_without_noise():
     exact = run_study(_key(), n_poses=(4,), trials=CHUNK, noise=jaxcal.NO_NOISE, progress=False)
     for method in exact.methods:

@@ -12,7 +12,13 @@ from jaxtyping import Array, Bool, Float, Int
 from ._refine import Loss, Weighting, refine
 from ._residuals import pose_residuals
 from ._solution import prepare_pose_pairs, translation_scale
-from ._validate import POSES_NONFINITE, POSES_NOT_RIGID, is_traced, pose_pairs_status
+from ._validate import (
+    POSES_NONFINITE,
+    POSES_NOT_RIGID,
+    as_pose_weights,
+    is_traced,
+    pose_pairs_status,
+)
 
 
 class RESULTS(optx.RESULTS):  # pyright: ignore[reportGeneralTypeIssues]
@@ -135,6 +141,7 @@ def calibrate(
     rounds: int = 4,
     max_steps: int = 100,
     noise_frame: str | None = None,
+    weights: Float[Array, "*batch n"] | None = None,
     check: bool = True,
     warn: bool = True,
 ) -> Calibration:
@@ -143,7 +150,10 @@ def calibrate(
     ``method``: ``"kronecker"``, ``"dual_quaternion"``, ``"zhuang"`` or ``"shah"``.
     ``refine_solution``: run :func:`jaxcal.refine` (with ``weighting``, ``loss`` and the other
     keywords, see there); without it the covariance is that of the linearised problem at the
-    linear solution. Outside ``jit`` the poses are validated (``ValueError`` naming the pose)
+    linear solution. ``weights`` (``(..., n)``): relative per-pose weights for both the
+    linear solver and the refinement; a pose of weight 0 is left out of the fit but still
+    gets its residuals (a held-out pose). Outside ``jit`` the poses are validated
+    (``ValueError`` naming the pose)
     and a degenerate configuration triggers a warning naming the unobservable coordinates;
     inside ``jit`` read ``status``.
     """
@@ -152,7 +162,8 @@ def calibrate(
     if method not in LINEAR_METHODS:
         raise ValueError(f"method must be one of {sorted(LINEAR_METHODS)}, got {method!r}")
     A, B = prepare_pose_pairs(A, B, check)
-    X0, Z0 = LINEAR_METHODS[method](A, B, check=False)
+    pose_weights = as_pose_weights(weights, A, check)
+    X0, Z0 = LINEAR_METHODS[method](A, B, weights=pose_weights, check=False)
     ref = refine(
         A,
         B,
@@ -166,10 +177,11 @@ def calibrate(
         rounds=rounds if refine_solution else 0,
         max_steps=max_steps if refine_solution else 0,
         noise_frame=noise_frame,
+        weights=pose_weights,
         check=False,
     )
     res = pose_residuals(A, B, ref.X, ref.Z)
-    s = jnp.vectorize(translation_scale, signature="(n,4,4),(n,4,4)->()")(A, B)
+    s = jnp.vectorize(translation_scale, signature="(n,4,4),(n,4,4),(n)->()")(A, B, pose_weights)
     rel, mask, degenerate = _unobservable(ref.information, s)
     rX, tX, rZ, tZ = _std_from_cov(ref.covariance, ref.X, ref.Z)
     pstatus = pose_pairs_status(A, B)

@@ -15,16 +15,20 @@ def _positive_sqrt(x):
     return jnp.where(ok, jnp.sqrt(jnp.where(ok, x, 1.0)), 0.0)
 
 
-def dual_quaternion_system(A: Float[Array, "n 4 4"], B: Float[Array, "n 4 4"]):
+def dual_quaternion_system(
+    A: Float[Array, "n 4 4"], B: Float[Array, "n 4 4"], w: Float[Array, " n"] | None = None
+):
     """Per-pose 8 x 16 blocks ``T_i`` of ``T_i (r_X, d_X, r_Z, d_Z) = 0``.
 
     ``q_A q_X = q_Z q_B`` in dual quaternions, real and dual parts:
     ``L(r_A) r_X - R(r_B) r_Z = 0`` and
     ``L(d_A) r_X + L(r_A) d_X - R(d_B) r_Z - R(r_B) d_Z = 0``,
     with ``L``/``R`` the left/right quaternion multiplication matrices and each ``q_B_i``
-    sign-aligned to its ``q_A_i`` (:mod:`jaxcal._signs`).
+    sign-aligned to its ``q_A_i`` (:mod:`jaxcal._signs`, with the pose weights ``w``).
     """
-    _, _, s = consistent_signs(A, B)
+    if w is None:
+        w = jnp.ones(A.shape[0], A.dtype)
+    _, _, s = consistent_signs(A, B, w)
     qA = dual_quaternion_from_se3(A)
     qB = dual_quaternion_from_se3(B) * s[:, None]
     LrA, LdA = quaternion_left_matrix(qA[:, :4]), quaternion_left_matrix(qA[:, 4:])
@@ -76,12 +80,12 @@ def unit_dual_quaternion_in_span(V: Float[Array, "16 2"]) -> Float[Array, " 16"]
     return V @ g
 
 
-def _dual_quaternion_single(A, B):
-    s = translation_scale(A, B)
+def _dual_quaternion_single(A, B, w):
+    s = translation_scale(A, B, w)
     An = A.at[:, :3, 3].divide(s)
     Bn = B.at[:, :3, 3].divide(s)
-    T = dual_quaternion_system(An, Bn)
-    G = jnp.einsum("nij,nik->jk", T, T)
+    T = dual_quaternion_system(An, Bn, w)
+    G = jnp.einsum("nij,nik->jk", T * w[:, None, None], T)
     _, V = eigh_extreme(G, 2, False)
     v = unit_dual_quaternion_in_span(V)
     X = dual_quaternion_to_se3(v[:8])
@@ -90,7 +94,11 @@ def _dual_quaternion_single(A, B):
 
 
 def dual_quaternion(
-    A: Float[Array, "*batch n 4 4"], B: Float[Array, "*batch n 4 4"], *, check: bool = True
+    A: Float[Array, "*batch n 4 4"],
+    B: Float[Array, "*batch n 4 4"],
+    *,
+    weights: Float[Array, "*batch n"] | None = None,
+    check: bool = True,
 ) -> LinearSolution:
     """Li et al.'s dual-quaternion solution of ``A_i X = Z B_i``.
 
@@ -99,6 +107,8 @@ def dual_quaternion(
     of the 16 x 16 Gram matrix, i.e. the last right singular vectors), and fixes the two
     coefficients by the unit-dual-quaternion constraints
     (:func:`unit_dual_quaternion_in_span`). Translations are normalised by their RMS length
-    first, so the result is unit-equivariant. Same call conventions as :func:`kronecker`.
+    first, so the result is unit-equivariant. Pose ``i``'s 8 rows are weighted by
+    ``weights[i]`` (the Gram matrix is ``sum_i w_i T_i^T T_i``). Same call conventions as
+    :func:`kronecker`.
     """
-    return solve_batched(_dual_quaternion_single, A, B, check)
+    return solve_batched(_dual_quaternion_single, A, B, check, weights)

@@ -354,12 +354,14 @@ def _cell(q) -> str:
 # ----------------------------------------------------------------------------- per problem
 
 
-def _solve(method: str, A, B):
+def _solve(method: str, A, B, w):
     if method in STUDY_REFINED_METHODS:
         weighting = STUDY_REFINED_METHODS[method]
-        cal = calibrate(A, B, method="kronecker", weighting=weighting, check=False, warn=False)
+        cal = calibrate(
+            A, B, method="kronecker", weighting=weighting, weights=w, check=False, warn=False
+        )
         return cal.X, cal.Z
-    X, Z = STUDY_LINEAR_METHODS[method](A, B, check=False)
+    X, Z = STUDY_LINEAR_METHODS[method](A, B, weights=w, check=False)
     return X, Z
 
 
@@ -387,10 +389,10 @@ def pose_errors(X, Z, X_true, Z_true):
     return jnp.stack([s1, s2, r1, r2, t1, t2], axis=-1)
 
 
-def _single_errors(method: str, solve_dtype, A, B, X_true, Z_true):
+def _single_errors(method: str, solve_dtype, A, B, X_true, Z_true, w):
     if solve_dtype is not None:
-        A, B = A.astype(solve_dtype), B.astype(solve_dtype)
-    X, Z = _solve(method, A, B)
+        A, B, w = A.astype(solve_dtype), B.astype(solve_dtype), w.astype(solve_dtype)
+    X, Z = _solve(method, A, B, w)
     return pose_errors(X.astype(X_true.dtype), Z.astype(Z_true.dtype), X_true, Z_true)
 
 
@@ -401,10 +403,11 @@ def study_function(
     groups: int = 1,
     solve_dtype=None,
 ):
-    """The (un-jitted) batched error function of ``method``: ``(A, B, X, Z) -> (L, 6)``.
+    """The (un-jitted) batched error function of ``method``: ``(A, B, X, Z, w) -> (L, 6)``.
 
-    ``A``, ``B``: ``(L, n, 4, 4)``; ``X``, ``Z``: the truth ``(L, 4, 4)``; the 6 columns are
-    those of :func:`pose_errors`. ``map_mode="vmap"`` or ``"map"`` (``lax.map`` in groups of
+    ``A``, ``B``: ``(L, n, 4, 4)``; ``X``, ``Z``: the truth ``(L, 4, 4)``; ``w``: pose
+    weights ``(L, n)`` (0 for the padding of a padded study); the 6 columns are those of
+    :func:`pose_errors`. ``map_mode="vmap"`` or ``"map"`` (``lax.map`` in groups of
     ``map_batch_size``; ``L`` must be a multiple of it). ``groups > 1`` (SPMD map mode):
     ``L`` is reshaped to ``(groups, L / groups)`` and the ``groups`` axis vmapped.
     ``solve_dtype``: cast ``A``, ``B`` to it before solving (errors in the truth's dtype).
@@ -422,14 +425,14 @@ def study_function(
     # the default refinement at n = 20, 8 ms per problem unbatched against 20 in groups of 1).
     batch_size = None if map_batch_size == 1 else map_batch_size
 
-    def mapped(A, B, X, Z):
-        return jax.lax.map(lambda args: single(*args), (A, B, X, Z), batch_size=batch_size)
+    def mapped(*args):
+        return jax.lax.map(lambda a: single(*a), args, batch_size=batch_size)
 
     if groups == 1:
         return mapped
 
-    def grouped(A, B, X, Z):
-        split = [x.reshape(groups, x.shape[0] // groups, *x.shape[1:]) for x in (A, B, X, Z)]
+    def grouped(*args):
+        split = [x.reshape(groups, x.shape[0] // groups, *x.shape[1:]) for x in args]
         out = jax.vmap(mapped)(*split)
         return out.reshape(-1, out.shape[-1])
 
@@ -593,7 +596,7 @@ class _Executor:
         return exe
 
     def run(self, method, map_mode, map_batch_size, args, tag) -> np.ndarray:
-        """Errors ``(L, 6)`` (NumPy) of ``method`` on problems ``args = (A, B, X, Z)``."""
+        """Errors ``(L, 6)`` (NumPy) of ``method`` on problems ``args = (A, B, X, Z, w)``."""
         L = args[0].shape[0]
         Lp = math.ceil(L / self.quantum(map_mode, map_batch_size)) * self.quantum(
             map_mode, map_batch_size
@@ -693,6 +696,7 @@ def run_study(
     callback: Callable[[StudyResult], None] | None = None,
     checkpoint: str | Path | None = None,
     solve_dtype=None,
+    pad_poses: bool = False,
     **sim_kwargs,
 ) -> StudyResult:
     """Monte Carlo study of ``methods`` over ``conditions`` x ``n_poses`` x ``trials``.
@@ -709,6 +713,13 @@ def run_study(
     (``rotation_spread``, ``translation_scale``, ``hand_eye_translation``,
     ``robot_world_translation``, ``dtype``). ``solve_dtype`` (e.g. ``jnp.float32``): solve the
     same simulated problems in this precision (the errors are measured in the simulation's).
+    ``pad_poses``: simulate every trial once with ``max(n_poses)`` poses and solve the
+    problem with ``n`` poses as its first ``n`` poses, the others given pose weight 0
+    (``weights=`` of the solvers): one compiled program per method instead of one per
+    ``(n, method)``, at the price of solving every ``n`` at the cost of the largest. With
+    JAX's default (partitionable) threefry the first ``n`` poses drawn for ``max(n_poses)``
+    are the poses drawn for ``n``, so the problems are those of the unpadded study (tested:
+    same errors to round-off).
 
     Execution: ``chunk_size`` trials at a time (default ``min(trials, 256)``), ``progress``
     bar, ``map_mode`` (``"auto"``, ``"vmap"``, ``"map"`` with ``map_batch_size``),
@@ -737,6 +748,7 @@ def run_study(
     if map_batch_size < 1:
         raise ValueError(f"map_batch_size must be >= 1, got {map_batch_size}")
     options = _options(sim_kwargs)
+    n_max = max(n_poses)
 
     chunk_size = min(trials, DEFAULT_CHUNK_SIZE) if chunk_size is None else int(chunk_size)
     if chunk_size < 1:
@@ -762,6 +774,7 @@ def run_study(
         "chunk_size": chunk_len,
         "map_mode": modes,
         "map_batch_size": map_batch_size,
+        "pad_poses": n_max if pad_poses else None,
         **executor.describe(),
     }
 
@@ -793,11 +806,24 @@ def run_study(
             start = chunk * chunk_len
             stop = min(start + chunk_len, trials)
             keys = trial_keys(key, start, start + chunk_len)  # padded with extra trials
-            for j, n in enumerate(n_poses):
+
+            def simulate(n, tag, keys=keys):
                 ts = time.perf_counter()
-                problems = _simulate_chunk(keys, noise, n=n, conditions=conditions, options=options)
-                problems = jax.block_until_ready(problems)
-                sim_seconds[f"n={n}"] = sim_seconds.get(f"n={n}", 0.0) + time.perf_counter() - ts
+                out = _simulate_chunk(keys, noise, n=n, conditions=conditions, options=options)
+                out = jax.block_until_ready(out)
+                sim_seconds[tag] = sim_seconds.get(tag, 0.0) + time.perf_counter() - ts
+                return out
+
+            if pad_poses:
+                padded = simulate(n_max, f"n={n_max} (padded)")
+            for j, n in enumerate(n_poses):
+                if pad_poses:
+                    A = padded[0]
+                    used = (jnp.arange(n_max) < n).astype(A.dtype)
+                    problems = (*padded, jnp.broadcast_to(used, A.shape[:2]))
+                else:
+                    A, B, X, Z = simulate(n, f"n={n}")
+                    problems = (A, B, X, Z, jnp.ones(A.shape[:2], A.dtype))
                 for m, method in enumerate(methods):
                     tag = f"n={n}/{method}"
                     if bar is not None:

@@ -64,6 +64,7 @@ from ._lm import dense_jacobian, levenberg_marquardt
 from ._se3 import se3_exp, se3_exp_minus_identity, se3_inverse, se3_log
 from ._so3 import hat
 from ._solution import prepare_pose_pairs, translation_scale
+from ._validate import as_pose_weights
 
 Weighting = Literal["auto", "given", "paper"]
 Loss = Literal["squared", "huber", "cauchy"]
@@ -90,9 +91,10 @@ _TRANSLATION_ENTRY = np.arange(12) % 4 == 3  # NumPy: importing jaxcal starts no
 class Refinement(eqx.Module):
     """Result of :func:`refine` (batch dimensions lead every field).
 
-    ``X``, ``Z``: refined transforms. ``E``: the paper's unweighted
-    ``sum_i ||A_i X - Z B_i||_F^2`` at them. ``objective``: the minimised weighted sum of
-    squares. ``weights``: final robust weight of each pose (1 for the squared loss).
+    ``X``, ``Z``: refined transforms. ``E``: the paper's ``sum_i w_i ||A_i X - Z B_i||_F^2``
+    at them (``w_i`` the pose weights given to :func:`refine`, default 1). ``objective``: the
+    minimised weighted sum of squares. ``weights``: final robust weight of each pose (1 for
+    the squared loss; computed for poses of pose weight 0 too, which the fit ignores).
     ``noise_std``: (translation, rotation) noise scales of the loop error per coordinate
     (input length units, radians): estimated (``"auto"``), given (``"given"``), or the RMS
     of the residuals (``"paper"``). ``information``: ``J^T J`` of the whitened problem,
@@ -194,6 +196,18 @@ def _robust_weights(u, loss: Loss, c):
     if loss == "huber":
         return jnp.where(u > c, c / jnp.where(u > c, u, 1.0), 1.0)
     return 1.0 / (1.0 + (u / c) ** 2)
+
+
+def weighted_median(x: Float[Array, " n"], p: Float[Array, " n"]) -> Float[Array, ""]:
+    """Median of ``x`` with weights ``p >= 0``: the mean of the lower and upper weighted
+    medians, so that 0/1 weights give ``jnp.median`` of the selected entries exactly."""
+    order = jnp.argsort(x)
+    xs, cs = x[order], jnp.cumsum(p[order])
+    half = 0.5 * cs[-1]
+    last = x.shape[0] - 1
+    lo = jnp.minimum(jnp.searchsorted(cs, half, side="left"), last)
+    hi = jnp.minimum(jnp.searchsorted(cs, half, side="right"), last)
+    return 0.5 * (xs[lo] + xs[hi])
 
 
 def _tolerances(dtype):
@@ -344,6 +358,7 @@ def _refine_single(
     B,
     X0,
     Z0,
+    pose_weights,
     sigmas,
     *,
     weighting: Weighting,
@@ -354,7 +369,13 @@ def _refine_single(
     frame: int | None,
 ):
     dtype = A.dtype
-    s = translation_scale(A, B)
+    # Relative pose weights, scaled to mean 1 over the poses in use: the noise scales'
+    # degrees of freedom count poses (0/1 weights fit exactly the selected subset).
+    used = pose_weights > 0
+    n_eff = jnp.sum(used.astype(dtype))
+    total = jnp.sum(pose_weights)
+    p = pose_weights * (n_eff / jnp.where(total > 0, total, 1.0))
+    s = translation_scale(A, B, p)
     An, Bn = A.at[:, :3, 3].divide(s), B.at[:, :3, 3].divide(s)
     X0n, Z0n = X0.at[:3, 3].divide(s), Z0.at[:3, 3].divide(s)
     n = A.shape[0]
@@ -376,7 +397,7 @@ def _refine_single(
         """
         if loss == "squared":
             return jnp.sum(w * sq) / (3.0 * jnp.maximum(jnp.sum(w) - 2.0, 1.0)) + floor
-        return jnp.median(sq) / CHI2_3_MEDIAN + floor
+        return weighted_median(sq, p) / CHI2_3_MEDIAN + floor
 
     def paper_whitening(X, Z, w):
         """Entry weights of ``E_i - I``; robust norms from the pooled per-coordinate scales
@@ -407,24 +428,33 @@ def _refine_single(
             return jax.lax.rsqrt(block)[None, :, None] * AdG, u, (vt, vr)
 
         def one_round(carry, _):
-            X, Z, w, steps = carry
-            W, u, _ = whitening(X, Z, w)
+            X, Z, robust, steps = carry  # robust: the robust loss's weights (1: squared)
+            W, u, _ = whitening(X, Z, p * robust)
             if loss != "squared":
-                w = _robust_weights(u, loss, loss_scale)
+                robust = _robust_weights(u, loss, loss_scale)
+            w = p * robust
             X, Z, num, result = _solve_round(An, Bn, X, Z, W, jnp.sqrt(w), max_steps)
-            return (X, Z, w, steps + num), result
+            return (X, Z, robust, steps + num), result
 
         init = (X0n, Z0n, jnp.ones(n, dtype), jnp.zeros((), jnp.int32))
         if n_rounds == 0:  # no refinement: statistics at the initial estimate
-            X, Z, w, steps = init
+            X, Z, robust, steps = init
             ok = optx.RESULTS.successful
             result = optx.RESULTS.where(jnp.asarray(True), ok, ok)
         else:
-            (X, Z, w, steps), results = jax.lax.scan(one_round, init, None, length=n_rounds)
+            (X, Z, robust, steps), results = jax.lax.scan(one_round, init, None, length=n_rounds)
             result = jax.tree_util.tree_map(lambda x: x[-1], results)
-        W, _, (vt, vr) = whitening(X, Z, w)
+        W, _, (vt, vr) = whitening(X, Z, p * robust)
         *stats, loo = linearised_statistics(
-            An, Bn, X, Z, W, w, model_is_exact=weighting != "paper", leave_one_out=choose_frame
+            An,
+            Bn,
+            X,
+            Z,
+            W,
+            p * robust,
+            model_is_exact=weighting != "paper",
+            leave_one_out=choose_frame,
+            n_eff=n_eff,
         )
         held_out_errors = None
         if choose_frame:
@@ -433,9 +463,12 @@ def _refine_single(
             held_out = jnp.linalg.solve(W, loo[..., None])[..., 0]
             omega_sq = jnp.sum(held_out[:, 3:] ** 2, axis=-1)
             rho_sq = jnp.sum(held_out[:, :3] ** 2, axis=-1)
-            pool = jnp.sum if loss == "squared" else jnp.median
-            held_out_errors = jnp.stack([pool(omega_sq), pool(rho_sq)])
-        return (X, Z, w, steps, result, *stats, jnp.stack([vt, vr])), held_out_errors
+            if loss == "squared":  # loo is 0 for poses of weight 0
+                held_out_errors = jnp.stack([jnp.sum(omega_sq), jnp.sum(rho_sq)])
+            else:
+                pooled = [weighted_median(e, used.astype(dtype)) for e in (omega_sq, rho_sq)]
+                held_out_errors = jnp.stack(pooled)
+        return (X, Z, robust, steps, result, *stats, jnp.stack([vt, vr])), held_out_errors
 
     if choose_frame:
         # All four frames, one after the other (lax.map: vmapped, the four LM loops ran in
@@ -461,11 +494,13 @@ def _refine_single(
     noise_std = jnp.sqrt(variances) * jnp.stack([s, jnp.ones((), dtype)])
     Xu, Zu = X.at[:3, 3].multiply(s), Z.at[:3, 3].multiply(s)
     D_loop = A @ _bcast(Xu, A) - _bcast(Zu, B) @ B
-    E = jnp.sum(D_loop * D_loop)
+    E = jnp.sum(pose_weights * jnp.sum(D_loop * D_loop, axis=(-2, -1)))
     return Xu, Zu, E, objective, w, noise_std, info_user, cov_user, steps, result
 
 
-def linearised_statistics(A, B, X, Z, W, w, model_is_exact: bool, leave_one_out: bool = False):
+def linearised_statistics(
+    A, B, X, Z, W, w, model_is_exact: bool, leave_one_out: bool = False, n_eff=None
+):
     """``(H, Cov, objective, loo)`` of the whitened, weighted problem linearised at ``(X, Z)``.
 
     ``H = sum_i J_i^T J_i`` over the per-pose residual Jacobians with respect to the
@@ -473,7 +508,8 @@ def linearised_statistics(A, B, X, Z, W, w, model_is_exact: bool, leave_one_out:
     ``M = sum_i J_i^T S J_i`` (the sandwich form), where ``S`` is the pooled covariance of the
     residuals at the optimum, or the identity when the residual model is given
     (``model_is_exact``), in which case ``Cov = H^-1``. ``H^-1`` has a ridge of ``1e-12`` of
-    its largest diagonal entry: unobservable directions get a huge variance. ``loo``
+    its largest diagonal entry: unobservable directions get a huge variance. ``n_eff``: the
+    number of poses the fit uses (default all; ``S``'s degrees of freedom). ``loo``
     (``leave_one_out``, else ``None``): the first-order leave-one-out residuals
     ``(I - J_i H^-1 J_i^T)^-1 r_i``, divided by the square root of the pose weight (0 for a
     pose of weight 0).
@@ -494,7 +530,8 @@ def linearised_statistics(A, B, X, Z, W, w, model_is_exact: bool, leave_one_out:
     if model_is_exact:
         M = H
     else:
-        S = resid.T @ resid / jnp.maximum(resid.shape[0] - 12.0 / k, 1.0)
+        n_used = resid.shape[0] if n_eff is None else n_eff
+        S = resid.T @ resid / jnp.maximum(n_used - 12.0 / k, 1.0)
         M = J_flat.T @ (S @ J).reshape(-1, 12)
     # Inverse by Cholesky with a ridge of 1e-12 of the largest diagonal entry: exact to that
     # level when H is well conditioned, a huge variance along unobservable directions. (No
@@ -528,6 +565,7 @@ def refine(
     loss_scale: float | None = None,
     rounds: int = 4,
     max_steps: int = 100,
+    weights: Float[Array, "*batch n"] | None = None,
     check: bool = True,
 ) -> Refinement:
     """Refine ``(X0, Z0)`` by Levenberg--Marquardt on SE(3) (see the module docstring).
@@ -542,9 +580,12 @@ def refine(
     ``"squared"``, ``"huber"`` or ``"cauchy"`` (iteratively reweighted per pose, threshold
     ``loss_scale`` on the whitened residual norm). Runs under ``jit``/``vmap``;
     differentiable (optimistix's implicit adjoint) with respect to ``A``, ``B``, ``X0``,
-    ``Z0``.
+    ``Z0``. ``weights`` (``(..., n)``, default all 1): relative per-pose weights of the
+    squared residuals; a pose of weight 0 is left out of the fit (the noise scales and the
+    covariance count the poses of positive weight).
     """
     A, B = prepare_pose_pairs(A, B, check)
+    pose_weights = as_pose_weights(weights, A, check)
     X0 = jnp.asarray(X0, A.dtype)
     Z0 = jnp.asarray(Z0, A.dtype)
     if weighting not in ("auto", "given", "paper"):
@@ -580,4 +621,4 @@ def refine(
     fn = single
     for _ in batch:
         fn = jax.vmap(fn)
-    return Refinement(*fn(A, B, X0, Z0))
+    return Refinement(*fn(A, B, X0, Z0, pose_weights))

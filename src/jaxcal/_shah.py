@@ -12,36 +12,41 @@ from ._translation import translations_given_rotation
 
 
 def shah_rotations(
-    A: Float[Array, "n 4 4"], B: Float[Array, "n 4 4"]
+    A: Float[Array, "n 4 4"], B: Float[Array, "n 4 4"], w: Float[Array, " n"]
 ) -> tuple[Float[Array, "3 3"], Float[Array, "3 3"]]:
-    """``(R_X, R_Z)`` from ``K = sum_i R_B_i (x) R_A_i``.
+    """``(R_X, R_Z)`` from ``K = sum_i w_i R_B_i (x) R_A_i``.
 
     ``R_A R_X = R_Z R_B`` gives ``vec R_Z = (R_B (x) R_A) vec R_X`` (column-major vec), so
-    ``K vec R_X = n vec R_Z`` and ``vec R_X``, ``vec R_Z`` are the top right and left singular
-    vectors of ``K``. The right one is the top eigenvector of ``K^T K`` (differentiated
-    through its gap only), the left one ``K v / |K v|``; each is projected onto SO(3) after
-    fixing its determinant sign, as OpenCV does.
+    ``K vec R_X = (sum_i w_i) vec R_Z`` and ``vec R_X``, ``vec R_Z`` are the top right and
+    left singular vectors of ``K``. The right one is the top eigenvector of ``K^T K``
+    (differentiated through its gap only), the left one ``K v / |K v|``; each is projected
+    onto SO(3) after fixing its determinant sign, as OpenCV does.
     """
-    K = jnp.einsum("nab,ncd->acbd", B[:, :3, :3], A[:, :3, :3]).reshape(9, 9)
+    wRA = A[:, :3, :3] * w[:, None, None]
+    K = jnp.einsum("nab,ncd->acbd", B[:, :3, :3], wRA).reshape(9, 9)
     _, v = eigh_extreme(K.T @ K, 1, True)
     v = v[:, 0]
     u = K @ v
     return project_to_so3(_unvec(v)), project_to_so3(_unvec(u))
 
 
-def _shah_single(A, B):
-    R_X, R_Z = shah_rotations(A, B)
-    t_X, t_Z = translations_given_rotation(A, B, R_Z)
+def _shah_single(A, B, w):
+    R_X, R_Z = shah_rotations(A, B, w)
+    t_X, t_Z = translations_given_rotation(A, B, R_Z, w)
     return make_pose(R_X, t_X), make_pose(R_Z, t_Z)
 
 
 def shah(
-    A: Float[Array, "*batch n 4 4"], B: Float[Array, "*batch n 4 4"], *, check: bool = True
+    A: Float[Array, "*batch n 4 4"],
+    B: Float[Array, "*batch n 4 4"],
+    *,
+    weights: Float[Array, "*batch n"] | None = None,
+    check: bool = True,
 ) -> LinearSolution:
     """Shah's Kronecker-product solution of ``A_i X = Z B_i`` (OpenCV's default method).
 
     Rotations from the top singular pair of the 9 x 9 matrix ``sum_i R_B_i (x) R_A_i``, then
-    ``t_X, t_Z`` by linear least squares with ``R_Z`` fixed. Same call conventions as
-    :func:`kronecker`.
+    ``t_X, t_Z`` by linear least squares with ``R_Z`` fixed (pose ``i`` weighted by
+    ``weights[i]`` in both). Same call conventions as :func:`kronecker`.
     """
-    return solve_batched(_shah_single, A, B, check)
+    return solve_batched(_shah_single, A, B, check, weights)

@@ -19,10 +19,11 @@ from ._shah import shah_rotations
 
 
 def consistent_signs(
-    A: Float[Array, "n 4 4"], B: Float[Array, "n 4 4"]
+    A: Float[Array, "n 4 4"], B: Float[Array, "n 4 4"], w: Float[Array, " n"]
 ) -> tuple[Float[Array, "n 4"], Float[Array, "n 4"], Float[Array, " n"]]:
-    """``(q_A, q_B, s)``: rotation quaternions of the poses and the sign ``s_i`` for ``q_B_i``."""
-    R_X0, R_Z0 = shah_rotations(A, B)
+    """``(q_A, q_B, s)``: rotation quaternions of the poses and the sign ``s_i`` for ``q_B_i``
+    (the first estimate weighted by the pose weights ``w``)."""
+    R_X0, R_Z0 = shah_rotations(A, B, w)
     qA = quaternion_from_matrix(A[:, :3, :3])
     qB = quaternion_from_matrix(B[:, :3, :3])
     qX0 = jnp.broadcast_to(quaternion_from_matrix(R_X0), qA.shape)

@@ -6,7 +6,7 @@ import equinox as eqx
 import jax.numpy as jnp
 from jaxtyping import Array, Float
 
-from ._validate import as_pose_array, check_pose_pairs
+from ._validate import as_pose_array, as_pose_weights, check_pose_pairs
 
 
 class LinearSolution(eqx.Module):
@@ -32,20 +32,29 @@ def prepare_pose_pairs(A, B, check: bool) -> tuple[Array, Array]:
     return A.astype(dtype), B.astype(dtype)
 
 
-def solve_batched(single: Callable, A, B, check: bool) -> LinearSolution:
-    """Apply a single-problem solver ``(n,4,4),(n,4,4) -> (4,4),(4,4)`` over batch dims."""
+def solve_batched(single: Callable, A, B, check: bool, weights=None) -> LinearSolution:
+    """Apply a single-problem solver ``(n,4,4),(n,4,4),(n) -> (4,4),(4,4)`` over batch dims
+    (the last argument: per-pose weights, see :func:`jaxcal._validate.as_pose_weights`)."""
     A, B = prepare_pose_pairs(A, B, check)
-    X, Z = jnp.vectorize(single, signature="(n,4,4),(n,4,4)->(4,4),(4,4)")(A, B)
+    w = as_pose_weights(weights, A, check)
+    X, Z = jnp.vectorize(single, signature="(n,4,4),(n,4,4),(n)->(4,4),(4,4)")(A, B, w)
     return LinearSolution(X, Z)
 
 
-def translation_scale(A: Float[Array, "n 4 4"], B: Float[Array, "n 4 4"]) -> Float[Array, ""]:
-    """RMS length of all translations of ``A`` and ``B`` (1 if they are all zero).
+def translation_scale(
+    A: Float[Array, "n 4 4"], B: Float[Array, "n 4 4"], w: Float[Array, " n"] | None = None
+) -> Float[Array, ""]:
+    """Weighted RMS length of all translations of ``A`` and ``B`` (1 if they are all zero).
 
     Dividing every translation by it makes a solver's output independent of the length
     unit: scaling all translations by ``s`` scales this by ``s`` and leaves the normalised
-    problem unchanged.
+    problem unchanged. Poses of weight ``w_i = 0`` do not count.
     """
-    ms = 0.5 * jnp.mean(jnp.sum(A[:, :3, 3] ** 2, axis=-1) + jnp.sum(B[:, :3, 3] ** 2, axis=-1))
+    sq = jnp.sum(A[:, :3, 3] ** 2, axis=-1) + jnp.sum(B[:, :3, 3] ** 2, axis=-1)
+    if w is None:
+        ms = 0.5 * jnp.mean(sq)
+    else:
+        total = jnp.sum(w)
+        ms = 0.5 * jnp.sum(w * sq) / jnp.where(total > 0, total, 1.0)
     positive = ms > 0
     return jnp.where(positive, jnp.sqrt(jnp.where(positive, ms, 1.0)), 1.0)

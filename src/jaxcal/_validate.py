@@ -104,6 +104,47 @@ def check_pose_pairs(A, B, atol: float = RIGID_TOLERANCE, min_poses: int = 3) ->
     check_poses(B, "B", atol)
 
 
+def as_pose_weights(weights, A: Array, check: bool = True) -> Array:
+    """Per-pose weights of shape ``A.shape[:-2]`` (``(..., n)``), ones when ``weights`` is None.
+
+    Weights are relative (scaling them all changes no estimate); a weight of 0 drops the
+    pose from the fit. Outside ``jit`` (with ``check``) a ``ValueError`` names the first
+    weight that is negative or non-finite and any problem with fewer than 3 positive weights.
+    """
+    shape = A.shape[:-2]
+    if weights is None:
+        return jnp.ones(shape, A.dtype)
+    w = jnp.asarray(weights)
+    if w.ndim == 0 or w.shape[-1] != shape[-1]:
+        raise ValueError(
+            f"weights must have one entry per pose, shape (..., {shape[-1]}) broadcastable to "
+            f"{shape}; got shape {tuple(w.shape)}"
+        )
+    try:
+        w = jnp.broadcast_to(w, shape).astype(A.dtype)
+    except ValueError:
+        raise ValueError(
+            f"weights of shape {tuple(w.shape)} do not broadcast to the poses' {shape}"
+        ) from None
+    if check and not is_traced(w):
+        wn = np.asarray(w, dtype=np.float64)
+        bad = ~np.isfinite(wn) | (wn < 0)
+        if bad.any():
+            idx = tuple(int(i) for i in np.argwhere(bad)[0])
+            raise ValueError(
+                f"{_where('weights', idx)} is {wn[idx]!r}; pose weights must be finite and >= 0"
+            )
+        positive = (wn > 0).sum(axis=-1)
+        if (positive < 3).any():
+            idx = tuple(int(i) for i in np.argwhere(positive < 3)[0])
+            where = f" of problem {idx}" if idx else ""
+            raise ValueError(
+                f"only {int(positive[idx])} poses{where} have a positive weight; "
+                "at least 3 are needed to solve A_i X = Z B_i"
+            )
+    return w
+
+
 def pose_pairs_status(
     A: Float[Array, "*batch n 4 4"],
     B: Float[Array, "*batch n 4 4"],

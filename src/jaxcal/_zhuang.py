@@ -10,26 +10,31 @@ from ._solution import LinearSolution, solve_batched
 from ._translation import solve_normal_equations, translations_given_rotation
 
 
-def _zhuang_single(A, B):
-    qA, qB, s = consistent_signs(A, B)
+def _zhuang_single(A, B, w):
+    qA, qB, s = consistent_signs(A, B, w)
     qB = qB * s[:, None]
     L = quaternion_left_matrix(qA)  # (n, 4, 4)
     Rb = quaternion_right_matrix(qB)
     # L(q_A) q_X - R(q_B) q_Z = 0 with q_Z = (1, z1, z2, z3): unknowns (q_X, z1, z2, z3).
     M = jnp.concatenate([L, -Rb[:, :, 1:]], axis=-1)  # (n, 4, 7)
     rhs = Rb[:, :, 0]
-    N = jnp.einsum("nij,nik->jk", M, M)
-    b = jnp.einsum("nij,ni->j", M, rhs)
+    wM = M * w[:, None, None]
+    N = jnp.einsum("nij,nik->jk", wM, M)
+    b = jnp.einsum("nij,ni->j", wM, rhs)
     u = solve_normal_equations(N, b)
     qX = u[:4]
     qZ = jnp.concatenate([jnp.ones((1,), A.dtype), u[4:]])
     R_X, R_Z = quaternion_to_matrix(qX), quaternion_to_matrix(qZ)
-    t_X, t_Z = translations_given_rotation(A, B, R_Z)
+    t_X, t_Z = translations_given_rotation(A, B, R_Z, w)
     return make_pose(R_X, t_X), make_pose(R_Z, t_Z)
 
 
 def zhuang(
-    A: Float[Array, "*batch n 4 4"], B: Float[Array, "*batch n 4 4"], *, check: bool = True
+    A: Float[Array, "*batch n 4 4"],
+    B: Float[Array, "*batch n 4 4"],
+    *,
+    weights: Float[Array, "*batch n"] | None = None,
+    check: bool = True,
 ) -> LinearSolution:
     """Zhuang et al.'s linear quaternion solution of ``A_i X = Z B_i``.
 
@@ -40,6 +45,7 @@ def zhuang(
 
     Degenerate angles: the normalisation ``w(q_Z) = 1`` excludes rotations ``R_Z`` by 180
     degrees (``w(q_Z) = 0``), and the problem is ill-conditioned near them. The other
-    solvers have no such exclusion. Same call conventions as :func:`kronecker`.
+    solvers have no such exclusion. Pose ``i``'s rows are weighted by ``weights[i]``. Same
+    call conventions as :func:`kronecker`.
     """
-    return solve_batched(_zhuang_single, A, B, check)
+    return solve_batched(_zhuang_single, A, B, check, weights)
