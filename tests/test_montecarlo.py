@@ -102,9 +102,10 @@ def test_shapes_and_fields(study):
     np.testing.assert_array_equal(study.sigma_sum, study.sigma_1 + study.sigma_2)
     # Frobenius norm of the 4x4 difference >= the translation error (same unit, mm).
     assert np.all(study.sigma_1 >= study.translation_X * (1 - 1e-12))
-    assert (
-        study.info["map_mode"]["refined"] == "map" and study.info["map_mode"]["kronecker"] == "vmap"
-    )
+    assert study.info["map_mode"] == {
+        **{m: "vmap" for m in STUDY_METHODS},
+        "refined": "map",  # the default refinement: lax.map on CPU (faster)
+    }
     assert study.info["shard_mode"] == "single"
     assert set(study.info["timings"]) == {"compile", "run", "simulate"}
     rows = study.to_table()
@@ -383,7 +384,7 @@ def test_plot_without_matplotlib(study, monkeypatch):
 # ----------------------------------------------------------------------------- devices
 
 #: Seconds the multi-device subprocess may take from its start (then it is killed).
-SHARDED_TIMEOUT = 300
+SHARDED_TIMEOUT = 420
 
 _SHARDED_SCRIPT = textwrap.dedent(
     """
@@ -398,6 +399,13 @@ _SHARDED_SCRIPT = textwrap.dedent(
     kw = dict(n_poses=(4,), trials={trials}, chunk_size={chunk}, progress=False)
     dispatch = run_study(jax.random.key({key}), methods=("kronecker", "refined"), **kw)
     spmd = run_study(jax.random.key({key}), methods=("kronecker",), shard_mode="spmd", **kw)
+    # Large vmapped batches of LAPACK-using solvers on both devices (3000 problems per n):
+    # launched on the two devices at once they deadlocked XLA:CPU; dispatch now runs
+    # vmapped programs one device after the other.
+    big = run_study(jax.random.key(1), methods=("kronecker", "dual_quaternion"),
+                    n_poses=(3, 30), trials=1000, pad_poses=True, progress=False)
+    import numpy as np
+    assert np.all(np.isfinite(big.sigma_sum)), "non-finite errors in the large study"
     dispatch.save(sys.argv[1] + "/dispatch.npz")
     spmd.save(sys.argv[1] + "/spmd.npz")
     modes = [dispatch.info["shard_mode"], dispatch.info["devices"], spmd.info["shard_mode"]]
@@ -410,7 +418,9 @@ def test_sharded_two_cpu_devices_subprocess(study, sharded_run):
     """MULTI-DEVICE (subprocess, 2 fake CPU devices, hard timeout: a hang fails the test).
 
     Per-device dispatch (the CPU default) must reproduce the single-device study exactly,
-    the refinement included; SPMD sharding over a Mesh is checked on a linear solver.
+    the refinement included, and must finish a large vmapped study (3000 problems per n)
+    of two LAPACK-using solvers; SPMD sharding over a Mesh is checked on a linear solver
+    (small batches: large vmapped ones hung under SPMD on 2 fake CPU devices).
     Skipped with ``JAXCAL_SKIP_MULTIDEVICE=1``.
     """
     if sharded_run is None:

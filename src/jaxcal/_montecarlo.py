@@ -21,20 +21,23 @@ Compilation and batching
       the refinement runs every problem of the batch until the slowest one has converged.
     * ``"map"``: :func:`jax.lax.map` with ``batch_size=map_batch_size`` (a sequential loop
       over small vmapped groups), so each group stops when its own problems have converged.
-    * ``"auto"`` (default): ``"map"`` for the (iterative) refined methods on CPU,
-      ``"vmap"`` otherwise (the linear solvers have no loop; accelerators want wide
-      batches). Measured on the 2-core development machine (CPU, float64, shared with
-      other jobs, so +-30%), refinement at ``n = 10``, 96 problems: ``vmap`` 97 ms per
-      problem, ``map`` in groups of 1, 8 and 32: 68, 65 and 65 ms (1.5x faster); with an
-      earlier, lighter refinement at ``n = 30``, 3000 problems: 58-98 s under ``vmap``,
-      40-45 s in groups of 1, 38-40 s in groups of 8. ``benchmarks/bench_montecarlo.py``
-      re-measures it. With the current refinement (four noise frames, leave-one-out frame
-      choice), ``n = 10``, 128 problems: ``vmap`` 33.7 ms per problem, groups of 8: 38.1 ms,
-      groups of 1: 23.9 ms, so ``map_batch_size`` defaults to 1. Groups of 1 are now a plain
-      ``lax.map`` (``batch_size=1`` vmapped each group, turning the LM's ``cond`` into
-      ``select``); with the LM that stops at round-off (``jaxcal._lm``) and the frames fitted
-      in turn, ``n = 20``, 64 problems: 8.5 ms per problem, against 21.5 in groups of 8;
-      ``refined_paper`` 0.25 ms. (Not measured on a GPU: ``vmap`` there is a guess.)
+    * ``"auto"`` (default): ``"map"`` for the default refinement (``"refined"``) on CPU (and for
+      ``"refined_paper"`` on several CPU devices), ``"vmap"`` otherwise (the linear solvers have no
+      loop; accelerators want wide batches). Measured on the 2-core development machine (CPU,
+      float64, shared with other jobs, so +-30%), refinement at ``n = 10``, 96 problems: ``vmap`` 97
+      ms per problem, ``map`` in groups of 1, 8 and 32: 68, 65 and 65 ms (1.5x faster); with an
+      earlier, lighter refinement at ``n = 30``, 3000 problems: 58-98 s under ``vmap``, 40-45 s in
+      groups of 1, 38-40 s in groups of 8. ``benchmarks/bench_montecarlo.py`` re-measures it. With
+      the current refinement (four noise frames, leave-one-out frame choice), ``n = 10``, 128
+      problems: ``vmap`` 33.7 ms per problem, groups of 8: 38.1 ms, groups of 1: 23.9 ms, so
+      ``map_batch_size`` defaults to 1. Groups of 1 are now a plain ``lax.map`` (``batch_size=1``
+      vmapped each group, turning the LM's ``cond`` into ``select``); with the LM that stops at
+      round-off (``jaxcal._lm``) and the frames fitted in turn, ``n = 20``, 64 problems: 8.5 ms per
+      problem, against 21.5 in groups of 8; ``refined_paper`` 0.25 ms. Since the paper system's LM
+      got its dense linearisation, ``refined_paper`` is faster vmapped: padded study, n = 3..30, 30
+      000 problems, one process: ``vmap`` 5.5 s, ``map`` 10.0 s (2-core CPU), so ``"auto"`` vmaps it
+      on a single CPU device (and maps it on several: the vmapped LM on two fake CPU devices at once
+      has hung). (Not measured on a GPU: ``vmap`` there is a guess.)
 
     In ``"map"`` mode a problem's result does not depend on how the trials are chunked or
     split across devices (the groups of ``map_batch_size`` always start at multiples of it):
@@ -51,7 +54,12 @@ Devices and sharding
       asynchronously; the pieces are gathered at the end. Every device runs exactly the
       single-device program: no collective anywhere, and in ``"map"`` mode results equal a
       single-device run bit for bit. Cost: XLA compiles the program once per device (the
-      executable is bound to its device).
+      executable is bound to its device). On CPU, ``"vmap"``-mode programs run one device
+      after the other (measured: a vmapped Kronecker or dual-quaternion study of 3000
+      problems per ``n`` on 2 fake CPU devices hung on its first chunk when both devices
+      ran at once, two batched LAPACK kernels waiting on one thread pool, see
+      ``_xla_workaround.py``); ``"map"``-mode programs (unbatched kernels) run at once, so
+      on CPU the devices pay off for the map-mode refinement only.
     * ``"spmd"`` (the default on GPU/TPU): the problems are placed with
       ``NamedSharding(mesh, PartitionSpec("trials"))`` on
       ``Mesh(np.array(devices), ("trials",), axis_types=(AxisType.Auto,))`` and one program
@@ -72,8 +80,11 @@ Devices and sharding
     guess at the mechanism (not reproduced): a device blocked in the per-iteration
     all-reduce while the other cannot be scheduled. Dispatch has no collective to block in.
     (The refinement now uses ``lineax.Normal(lineax.Cholesky())``, and with it SPMD also
-    ran for us on 2 fake CPU devices, in both map modes. But dispatch needs no such luck,
-    and it is the one that reproduces a single-device run exactly.)
+    ran for us on 2 fake CPU devices, in both map modes, on small batches. But a vmapped
+    Kronecker study of 3000 problems per ``n`` hung under SPMD on 2 fake CPU devices (the
+    batched-LAPACK wedge above), so :func:`run_study` warns when SPMD is asked for on
+    several CPU devices; dispatch needs no such luck, and it is the one that reproduces a
+    single-device run exactly.)
     ``jax.shard_map`` (and ``jax.pmap``, which is built on it in this JAX) would be the
     natural single-compile, collective-free choice, but it fails inside optimistix/lineax:
     with ``check_vma=True`` JAX rejects the solve's mix of varying and non-varying operands,
@@ -553,6 +564,14 @@ class _Executor:
         self.multiprocess = multiprocess
         if len(devices) == 1 and not multiprocess:
             shard_mode = "single"
+        elif shard_mode == "spmd" and platform == "cpu":
+            warnings.warn(
+                "shard_mode='spmd' on several CPU devices: large vmapped batches of the "
+                "LAPACK-using solvers have deadlocked XLA:CPU this way (jax 0.10.2); "
+                "shard_mode='dispatch' (the CPU default) avoids it",
+                RuntimeWarning,
+                stacklevel=3,
+            )
         self.mode = shard_mode
         self.mesh = None
         if shard_mode == "spmd":
@@ -640,13 +659,19 @@ class _Executor:
         mine = [h[p * per_process : (p + 1) * per_process] for h in host]
         per_device = per_process // self.n_devices
         fn = jitted(1)
+        # Vmapped programs on CPU run one device after the other: two batched LAPACK kernels
+        # running at once on two CPU devices of one process deadlock XLA:CPU (jax 0.10.2:
+        # a vmapped Kronecker study of 3000 problems on 2 fake devices hung on its first
+        # chunk; see _xla_workaround.py). lax.map programs (unbatched kernels) run at once.
+        serial = self.platform == "cpu" and map_mode == "vmap"
         outs = []
         for i, device in enumerate(self.devices):
             piece = [jax.device_put(h[i * per_device : (i + 1) * per_device], device) for h in mine]
             key = (*sig, "dispatch", device.id)
             if key not in self._compiled:
                 self._compiled[key] = self._compile(tag, fn, piece)
-            outs.append(self._compiled[key](*piece))  # asynchronous: the next device starts
+            out = self._compiled[key](*piece)  # asynchronous: the next device starts
+            outs.append(jax.block_until_ready(out) if serial else out)
         local = np.concatenate([np.asarray(o) for o in outs])
         if P > 1:
             from jax.experimental import multihost_utils
@@ -655,9 +680,13 @@ class _Executor:
         return local[:L]
 
 
-def _resolve_map_mode(map_mode: str, method: str, platform: str) -> str:
+def _resolve_map_mode(map_mode: str, method: str, platform: str, n_devices: int = 1) -> str:
     if map_mode == "auto":
-        return "map" if (method in STUDY_REFINED_METHODS and platform == "cpu") else "vmap"
+        if platform != "cpu" or method not in STUDY_REFINED_METHODS:
+            return "vmap"
+        # refined_paper: vmap is ~2x faster on one CPU device, but a vmapped LM launched on
+        # two (fake) CPU devices at once has hung (see the module docstring).
+        return "vmap" if (method == "refined_paper" and n_devices == 1) else "map"
     if map_mode not in ("vmap", "map"):
         raise ValueError(f"map_mode must be 'auto', 'vmap' or 'map', got {map_mode!r}")
     return map_mode
@@ -758,7 +787,9 @@ def run_study(
 
     solve_dtype = None if solve_dtype is None else jnp.dtype(solve_dtype)
     executor = _Executor(devices, mesh, shard_mode, solve_dtype)
-    modes = {m: _resolve_map_mode(map_mode, m, executor.platform) for m in methods}
+    modes = {
+        m: _resolve_map_mode(map_mode, m, executor.platform, executor.n_devices) for m in methods
+    }
     C, N, M = len(conditions), len(n_poses), len(methods)
     buffer = np.full((C, N, M, trials, len(_COMPUTED)), np.nan)
     run_seconds: dict[str, float] = {}
