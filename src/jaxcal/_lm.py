@@ -71,13 +71,19 @@ def dense_jacobian(fn):
     def wrapped(y, args):
         return fn(y, args)
 
+    def with_primal(y, args):
+        out = fn(y, args)
+        return out, out
+
     def jvp(primals, tangents):
         y, args = primals
         dy, dargs = tangents
-        out = fn(y, args)
-        tangent = jnp.zeros_like(out)
-        if not _is_zero(dy):
-            tangent = tangent + jax.jacfwd(fn)(y, args) @ dy
+        if _is_zero(dy):
+            out = fn(y, args)
+            tangent = jnp.zeros_like(out)
+        else:  # the primal rides along as jacfwd's aux: fn is traced once
+            J, out = jax.jacfwd(with_primal, has_aux=True)(y, args)
+            tangent = J @ dy
         leaves = jax.tree_util.tree_leaves(dargs, is_leaf=_is_zero)
         if not all(_is_zero(t) for t in leaves):
             dargs = jax.tree_util.tree_map(
