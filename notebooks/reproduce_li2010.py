@@ -36,8 +36,9 @@
 # and the real data sets of Table 1 from `$JAXCAL_NOTEBOOK_DATASETS` (comma-separated, of
 # `tabb_ds1`, `ali2019_kuka`), so CI can run the notebook small. The default size takes a
 # while on a small CPU: on the 2-core development machine the default refinement costs
-# ~7 ms (n = 3) to ~15 ms (n = 30) per problem (the paper-weighted one ~0.3 ms), and XLA
-# compiles each method once per `n` (~10 s for the default refinement, 1-4 s for the others).
+# ~10-18 ms per problem (every `n` padded to the largest, see below; the paper-weighted one
+# ~0.1-1 ms), and XLA compiles each method once (~8 s for the default refinement, 1-5 s
+# for the others).
 #
 # Every method solves the very same simulated problems (common random numbers), so the
 # comparisons below are paired.
@@ -66,9 +67,12 @@ print(f"TRIALS = {TRIALS}, N_POSES = {N_POSES}, devices = {jax.devices()}")
 # %% [markdown]
 # ## The Monte Carlo study
 #
-# One compiled program per `(n, method)`, vmapped (or `lax.map`ped, for the refinement on
-# CPU) over all trials of all three conditions. Most of the wall time of a small run is XLA
-# compilation, mostly of the refinement.
+# `pad_poses=True`: every trial is simulated once with the largest `n`, and the problem
+# with `n` poses is its first `n` poses, the others given pose weight 0 (`weights=`), so
+# there is one compiled program per method, vmapped (or `lax.map`ped, for the default
+# refinement on CPU) over all trials of all three conditions. (With JAX's partitionable
+# random numbers the first `n` poses are exactly the poses drawn for `n`: the same problems
+# as without padding.)
 
 # %%
 result = run_study(
@@ -77,6 +81,7 @@ result = run_study(
     n_poses=N_POSES,
     methods=METHODS,
     trials=TRIALS,
+    pad_poses=True,
 )
 timings = result.info["timings"]
 print(

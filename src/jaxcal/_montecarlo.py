@@ -22,22 +22,23 @@ Compilation and batching
     * ``"map"``: :func:`jax.lax.map` with ``batch_size=map_batch_size`` (a sequential loop
       over small vmapped groups), so each group stops when its own problems have converged.
     * ``"auto"`` (default): ``"map"`` for the default refinement (``"refined"``) on CPU (and for
-      ``"refined_paper"`` on several CPU devices), ``"vmap"`` otherwise (the linear solvers have no
-      loop; accelerators want wide batches). Measured on the 2-core development machine (CPU,
-      float64, shared with other jobs, so +-30%), refinement at ``n = 10``, 96 problems: ``vmap`` 97
-      ms per problem, ``map`` in groups of 1, 8 and 32: 68, 65 and 65 ms (1.5x faster); with an
-      earlier, lighter refinement at ``n = 30``, 3000 problems: 58-98 s under ``vmap``, 40-45 s in
-      groups of 1, 38-40 s in groups of 8. ``benchmarks/bench_montecarlo.py`` re-measures it. With
-      the current refinement (four noise frames, leave-one-out frame choice), ``n = 10``, 128
-      problems: ``vmap`` 33.7 ms per problem, groups of 8: 38.1 ms, groups of 1: 23.9 ms, so
-      ``map_batch_size`` defaults to 1. Groups of 1 are now a plain ``lax.map`` (``batch_size=1``
-      vmapped each group, turning the LM's ``cond`` into ``select``); with the LM that stops at
-      round-off (``jaxcal._lm``) and the frames fitted in turn, ``n = 20``, 64 problems: 8.5 ms per
-      problem, against 21.5 in groups of 8; ``refined_paper`` 0.25 ms. Since the paper system's LM
-      got its dense linearisation, ``refined_paper`` is faster vmapped: padded study, n = 3..30, 30
-      000 problems, one process: ``vmap`` 5.5 s, ``map`` 10.0 s (2-core CPU), so ``"auto"`` vmaps it
-      on a single CPU device (and maps it on several: the vmapped LM on two fake CPU devices at once
-      has hung). (Not measured on a GPU: ``vmap`` there is a guess.)
+      ``"refined_paper"`` on several CPU devices), ``"vmap"`` otherwise (the linear solvers have
+      no loop; accelerators want wide batches). Measured on the 2-core development machine (CPU,
+      float64, shared with other jobs, so +-30%), refinement at ``n = 10``, 96 problems:
+      ``vmap`` 97 ms per problem, ``map`` in groups of 1, 8 and 32: 68, 65 and 65 ms (1.5x
+      faster); with an earlier, lighter refinement at ``n = 30``, 3000 problems: 58-98 s under
+      ``vmap``, 40-45 s in groups of 1, 38-40 s in groups of 8.
+      ``benchmarks/bench_montecarlo.py`` re-measures it. With the current refinement (four noise
+      frames, leave-one-out frame choice), ``n = 10``, 128 problems: ``vmap`` 33.7 ms per
+      problem, groups of 8: 38.1 ms, groups of 1: 23.9 ms, so ``map_batch_size`` defaults to 1.
+      Groups of 1 are now a plain ``lax.map`` (``batch_size=1`` vmapped each group, turning the
+      LM's ``cond`` into ``select``); with the LM that stops at round-off (``jaxcal._lm``) and
+      the frames fitted in turn, ``n = 20``, 64 problems: 8.5 ms per problem, against 21.5 in
+      groups of 8; ``refined_paper`` 0.25 ms. Since the paper system's LM got its dense
+      linearisation, ``refined_paper`` is faster vmapped: padded study, n = 3..30, 30,000
+      problems, one process: ``vmap`` 5.5 s, ``map`` 10.0 s (2-core CPU), so ``"auto"`` vmaps it
+      on a single CPU device (and maps it on several: the vmapped LM on two fake CPU devices at
+      once has hung). (Not measured on a GPU: ``vmap`` there is a guess.)
 
     In ``"map"`` mode a problem's result does not depend on how the trials are chunked or
     split across devices (the groups of ``map_batch_size`` always start at multiples of it):
