@@ -44,11 +44,14 @@ def datasets():
 
 
 def residuals(A, B, X, Z):
-    """Per-pose rotation (deg) and translation residual of A_i X = Z B_i (NumPy)."""
-    AX, ZB = A @ X, Z @ B
-    dR = np.swapaxes(AX[:, :3, :3], 1, 2) @ ZB[:, :3, :3]
-    c = np.clip((np.trace(dR, axis1=1, axis2=2) - 1) / 2, -1.0, 1.0)
-    return np.degrees(np.arccos(c)), np.linalg.norm(AX[:, :3, 3] - ZB[:, :3, 3], axis=1)
+    """Per-pose rotation (deg) and translation residual of A_i X = Z B_i.
+
+    ``jaxcal.pose_residuals`` (rotation angle by atan2), the same metric for every method:
+    ``arccos((tr dR - 1) / 2)`` reads the data's rounding (rotation blocks ~1e-6 off
+    orthonormal) as ~0.01 deg at residuals of ~0.3 deg, as much as the methods differ.
+    """
+    res = jaxcal.pose_residuals(*(jnp.asarray(x) for x in (A, B, X, Z)))
+    return np.asarray(res.rotation_deg), np.asarray(res.translation)
 
 
 def opencv_shah(name, A, B):

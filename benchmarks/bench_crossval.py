@@ -1,0 +1,158 @@
+"""Cross-validation on the real data sets in ``../shared/datasets`` (printed tables).
+
+    python benchmarks/bench_crossval.py [--folds 8 5] [--loo]
+
+For each data set and method: fit on all poses but one fold, measure the loop residuals
+``A_i X = Z B_i`` (rotation in degrees, translation in the data set's unit) of the held-out
+poses, pool them over the folds and print the medians (and the ratio to the linear
+initialiser of ``calibrate``, Kronecker). The folds are pose weights: every fold is the
+same problem with its test poses weighted 0 (``weights=``), so each method compiles once per
+data set and the folds run as one ``lax.map`` (``calibrate`` returns the residuals of
+every pose, the held-out ones included). ``--loo``: leave-one-out as well (one fold per
+pose). OpenCV's ``calibrateRobotWorldHandEye`` (SHAH, LI) is added when ``cv2`` imports.
+"""
+
+import argparse
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+jax.config.update("jax_enable_x64", True)
+
+import jaxcal  # noqa: E402
+from jaxcal._conventions import _inv  # noqa: E402
+
+LINEAR = ("kronecker", "dual_quaternion", "zhuang", "shah")
+REFINED = {
+    "calibrate (default)": dict(),
+    "calibrate (paper E)": dict(weighting="paper"),
+    "calibrate (cauchy)": dict(loss="cauchy"),
+}
+INITIALISER = "kronecker"
+
+
+def _residuals(A, B, X, Z):
+    """Per-pose (rotation deg, translation) of ``A_i X = Z B_i`` by ``jaxcal.pose_residuals``
+    (the rotation angle from atan2: an ``arccos`` of the trace reads the data's rounding,
+    1e-6 off orthonormal, as ~0.01 deg at these residuals of ~0.3 deg)."""
+    res = jaxcal.pose_residuals(jnp.asarray(A), jnp.asarray(B), jnp.asarray(X), jnp.asarray(Z))
+    return np.asarray(res.rotation_deg), np.asarray(res.translation)
+
+
+def _opencv(name, A, B, method):
+    """OpenCV in its own convention (see tests/test_real_data.py), as the data set's (X, Z)."""
+    import cv2
+
+    cam, grip = (_inv(B), _inv(A)) if name == "ali2019_kuka_1" else (A, B)
+    R_b2w, t_b2w, R_g2c, t_g2c = cv2.calibrateRobotWorldHandEye(
+        list(cam[:, :3, :3]),
+        list(cam[:, :3, 3:4]),
+        list(grip[:, :3, :3]),
+        list(grip[:, :3, 3:4]),
+        method=method,
+    )
+    Xcv, Zcv = np.eye(4), np.eye(4)
+    Xcv[:3, :3], Xcv[:3, 3] = R_b2w, t_b2w.ravel()
+    Zcv[:3, :3], Zcv[:3, 3] = R_g2c, t_g2c.ravel()
+    if name == "ali2019_kuka_1":
+        return _inv(Zcv), _inv(Xcv)
+    return Xcv, Zcv
+
+
+def fold_masks(n: int, k: int, seed: int = 0) -> np.ndarray:
+    """``(k, n)`` training weights: fold ``j``'s test poses 0, the others 1."""
+    order = np.random.default_rng(seed).permutation(n)
+    masks = np.ones((k, n))
+    for j, test in enumerate(np.array_split(order, k)):
+        masks[j, test] = 0.0
+    return masks
+
+
+def cross_validate(name, A, B, masks):
+    """``{method: (median rot, median trans, seconds)}`` over the held-out poses."""
+    Aj, Bj, W = jnp.asarray(A), jnp.asarray(B), jnp.asarray(masks)
+    held_out = masks == 0
+    table = {}
+
+    def pooled(X, Z):  # X, Z: (k, 4, 4) per fold
+        k = X.shape[0]
+        rot, tr = _residuals(
+            np.broadcast_to(A, (k, *A.shape)), np.broadcast_to(B, (k, *B.shape)), X, Z
+        )
+        return float(np.median(rot[held_out])), float(np.median(tr[held_out]))
+
+    for method in LINEAR:
+        solve = jaxcal.LINEAR_METHODS[method]
+        t0 = time.perf_counter()
+        fn = jax.jit(lambda w, solve=solve: solve(Aj, Bj, weights=w, check=False))
+        X, Z = jax.vmap(fn)(W)
+        X = jax.block_until_ready(X)
+        table[method] = (*pooled(X, Z), time.perf_counter() - t0)
+    for label, kw in REFINED.items():
+        t0 = time.perf_counter()
+
+        def one(w, kw=kw):
+            cal = jaxcal.calibrate(Aj, Bj, weights=w, check=False, warn=False, **kw)
+            return cal.X, cal.Z, cal.rotation_residuals_deg, cal.translation_residuals
+
+        X, Z, rot, tr = jax.block_until_ready(jax.jit(lambda W: jax.lax.map(one, W))(W))
+        medians = pooled(X, Z)
+        # calibrate's own residuals of the held-out poses agree with the NumPy ones
+        rot, tr = np.asarray(rot)[held_out], np.asarray(tr)[held_out]
+        assert np.allclose(medians, (np.median(rot), np.median(tr)), rtol=1e-9)
+        table[label] = (*medians, time.perf_counter() - t0)
+    try:
+        import cv2
+
+        for label, method in [
+            ("OpenCV SHAH", cv2.CALIB_ROBOT_WORLD_HAND_EYE_SHAH),
+            ("OpenCV LI", cv2.CALIB_ROBOT_WORLD_HAND_EYE_LI),
+        ]:
+            t0 = time.perf_counter()
+            fits = [_opencv(name, A[m > 0], B[m > 0], method) for m in masks]
+            X, Z = np.stack([f[0] for f in fits]), np.stack([f[1] for f in fits])
+            table[label] = (*pooled(X, Z), time.perf_counter() - t0)
+    except ImportError:
+        print("(cv2 not installed: no OpenCV rows)")
+    return table
+
+
+def print_table(name, units, k, n, table):
+    print(f"== {name}: {k}-fold cross-validation ({n} poses), median held-out loop residuals")
+    r0, t0, _ = table[INITIALISER]
+    header = (
+        f"{'method':<24}{'rot (deg)':>11}{'trans (' + units + ')':>12}"
+        f"{'rot / kron':>11}{'trans / kron':>13}{'s':>7}"
+    )
+    print(header)
+    print("-" * len(header))
+    for m, (r, t, s) in table.items():
+        print(f"{m:<24}{r:>11.5f}{t:>12.5g}{r / r0:>11.3f}{t / t0:>13.3f}{s:>7.1f}")
+    print()
+
+
+def main(argv=None):
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
+    p.add_argument("--folds", type=int, nargs=2, default=(8, 5), help="K for tabb_ds1, ali2019")
+    p.add_argument("--loo", action="store_true", help="leave-one-out as well")
+    args = p.parse_args(argv)
+    data = jaxcal.find_datasets_dir()
+    if data is None:
+        print("no ../shared/datasets folder (set $JAXCAL_DATASETS): nothing to cross-validate")
+        return
+    sets = {
+        "tabb_ds1": (jaxcal.load_tabb_ds1(data), args.folds[0]),
+        "ali2019_kuka_1": (jaxcal.load_ali2019_kuka(data), args.folds[1]),
+    }
+    print(f"jax {jax.__version__}, devices {jax.devices()}, float64\n")
+    for name, (ds, k) in sets.items():
+        A, B = np.asarray(ds.A), np.asarray(ds.B)
+        n = A.shape[0]
+        for kk in (k, n) if args.loo else (k,):
+            print_table(name, ds.units, kk, n, cross_validate(name, A, B, fold_masks(n, kk)))
+
+
+if __name__ == "__main__":
+    main()
