@@ -89,6 +89,48 @@ def test_calibrate_writes_result(files, scene, tmp_path, capsys):
     assert len(result["rotation_residuals_deg"]) == N
 
 
+def test_exclude_leaves_poses_out_and_reports_them_held_out(files, scene, tmp_path, capsys):
+    """A station with a wrong camera pose: flagged by the plain run, left out by --exclude."""
+    robot, camera = files
+    cam = io.load_poses(camera)
+    cam[5] = cam[12]  # the board pose of another station: a gross outlier
+    bad = tmp_path / "camera_bad.npy"
+    np.save(bad, cam)
+    args = ["calibrate", str(robot), str(bad), *UNITS]
+    assert main([*args, "-o", str(tmp_path / "plain.json")]) in (0, 3)
+    plain = capsys.readouterr().out
+    assert any(ln.split()[:1] == ["5"] and "OUTLIER" in ln for ln in plain.splitlines())
+    out = tmp_path / "excluded.json"
+    code = main([*args, "--exclude", "5", "-o", str(out)])
+    captured = capsys.readouterr()
+    assert code == 0, captured.err
+    report = captured.out
+    assert "19 fitted + 1 excluded" in report and "Held out (excluded)" in report
+    row = next(ln for ln in report.splitlines() if ln.split()[:1] == ["5"])
+    assert "EXCLUDED (held out)" in row
+    assert "OUTLIER" not in report.replace("No outliers", "")
+    result = io.load_result(out)
+    assert result["excluded_poses"] == [5] and result["outliers"] == []
+    errs = solution_errors(result["X"], result["Z"], scene.X, scene.Z)
+    assert errs["rot_X_deg"] < 1.0 and errs["trans_X"] < 10.0
+    assert errs["rot_Z_deg"] < 1.0 and errs["trans_Z"] < 10.0
+    # the held-out station's residual is that of the wrong pose: far above the others
+    held_out = result["translation_residuals"][5]
+    assert held_out > 10 * np.median(np.delete(result["translation_residuals"], 5))
+
+
+@pytest.mark.parametrize(
+    "value, message",
+    [("25", "no pose '25'"), ("3,3", "named twice"), (",".join(map(str, range(18))), "leaves 2")],
+)
+def test_exclude_bad_values(files, tmp_path, capsys, value, message):
+    robot, camera = files
+    out = tmp_path / "result.json"
+    code = main(["calibrate", str(robot), str(camera), *UNITS, "--exclude", value, "-o", str(out)])
+    msg = one_line_error(capsys.readouterr().err)
+    assert code != 0 and message in msg and not out.exists()
+
+
 def test_wrong_direction_is_detected(files, tmp_path, capsys, scene):
     robot, camera = files
     inverted = tmp_path / "robot_inv.txt"

@@ -62,8 +62,10 @@ def calibrate_jitted(method: str, refine_solution: bool, loss: str):
 
     from ._calibrate import calibrate
 
-    def run(A, B):
-        return calibrate(A, B, method, refine_solution, loss=loss, check=False, warn=False)
+    def run(A, B, weights=None):
+        return calibrate(
+            A, B, method, refine_solution, loss=loss, weights=weights, check=False, warn=False
+        )
 
     return eqx.filter_jit(run)
 
@@ -244,6 +246,13 @@ def build_parser() -> argparse.ArgumentParser:
         default="squared",
         help="loss of the refinement; huber/cauchy down-weight outlier poses "
         "(default: %(default)s)",
+    )
+    g.add_argument(
+        "--exclude",
+        metavar="POSES",
+        help="comma-separated poses to leave out of the fit, as the report's pose column "
+        "names them (0-based station index, or the robot index with --pair-column); they "
+        "are still reported, as held-out poses",
     )
     g = p.add_argument_group("output")
     g.add_argument(
@@ -516,10 +525,14 @@ def _calibrate_poses(
 
     A, B = pose_pairs(robot_poses, camera_poses, args.setup, rd, cd)
     check_pose_pairs(A, B)
+    excluded = _excluded(getattr(args, "exclude", None), labels, n)
     refine = not args.no_refine
     with io._float64():
+        weights = None
+        if excluded:
+            weights = jnp.ones(n, jnp.float64).at[jnp.asarray(excluded)].set(0.0)
         cal = calibrate_jitted(args.method, refine, args.loss)(
-            jnp.asarray(A, jnp.float64), jnp.asarray(B, jnp.float64)
+            jnp.asarray(A, jnp.float64), jnp.asarray(B, jnp.float64), weights
         )
         cal = _to_numpy(cal)
     frames = FRAMES[args.setup]
@@ -531,17 +544,21 @@ def _calibrate_poses(
         refined=refine,
         loss=args.loss if refine else None,
         pose_labels=labels,
+        excluded=excluded,
     )
     if note:
         report = note + "\n\n" + report
     if not args.quiet:
         print(report)
     name = status_name(cal.status)
+    used = np.setdiff1d(np.arange(n), excluded)
     rot = np.asarray(cal.rotation_residuals_deg)
     tr = np.asarray(cal.translation_residuals)
     print(
-        f"jaxcal calibrate: {name}; {n} poses, median loop residual {np.median(rot):.3g} deg, "
-        f"{np.median(tr):.3g} {units or 'input units'}"
+        f"jaxcal calibrate: {name}; {used.size} poses"
+        + (f" ({len(excluded)} excluded)" if excluded else "")
+        + f", median loop residual {np.median(rot[used]):.3g} deg, "
+        f"{np.median(tr[used]):.3g} {units or 'input units'}"
         + (f"; wrote {args.output}" if args.output else "")
     )
     if not (np.isfinite(cal.X).all() and np.isfinite(cal.Z).all()):
@@ -576,11 +593,35 @@ def _calibrate_poses(
             camera_units=camera_units,
             n_poses=int(n),
             pose_labels=labels,
+            excluded_poses=excluded,
             unobservable_names=cal.unobservable_names(),
-            outliers=sorted(outliers(rot, tr, np.asarray(cal.weights))),
+            outliers=sorted(
+                int(used[i]) for i in outliers(rot[used], tr[used], np.asarray(cal.weights)[used])
+            ),
             convention_check=check.to_dict(),
         )
     return EXIT_OK if name == "successful" else EXIT_NOT_CONVERGED
+
+
+def _excluded(text: str | None, labels, n: int) -> list[int]:
+    """Row indices of the ``--exclude`` poses (named as in the report's pose column)."""
+    if not text:
+        return []
+    names = [v.strip() for v in text.split(",") if v.strip()]
+    column = [str(i) for i in range(n)] if labels is None else [str(v) for v in labels]
+    rows = []
+    for v in names:
+        if v not in column:
+            shown = "0.." + str(n - 1) if labels is None else "the robot indices in the report"
+            raise ValueError(f"--exclude: no pose {v!r} (the poses are {shown})")
+        rows.append(column.index(v))
+    if len(set(rows)) != len(rows):
+        raise ValueError(f"--exclude: a pose is named twice in {text!r}")
+    if n - len(rows) < 3:
+        raise ValueError(
+            f"--exclude leaves {n - len(rows)} of {n} poses; at least 3 are needed to calibrate"
+        )
+    return sorted(rows)
 
 
 def _to_numpy(cal):

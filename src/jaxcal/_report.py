@@ -117,6 +117,7 @@ def format_report(
     outlier_factor: float = OUTLIER_FACTOR,
     weight_threshold: float = WEIGHT_THRESHOLD,
     max_rows: int | None = None,
+    excluded=(),
 ) -> str:
     """The text report of an (unbatched) :class:`jaxcal.Calibration`.
 
@@ -128,7 +129,9 @@ def format_report(
     :class:`jaxcal._conventions.ConventionReport`) when given. ``units`` labels lengths;
     ``setup`` names the frames of ``X`` and ``Z``; ``pose_labels`` names the rows (default
     the pose index); ``max_rows`` shortens the table to the flagged and the worst poses.
-    ``A``, ``B`` are only used for the pose count when given.
+    ``A``, ``B`` are only used for the pose count when given. ``excluded``: indices of poses
+    left out of the fit (pose weight 0): marked ``EXCLUDED``, their residuals are held-out
+    ones, and the summary, the medians and the outlier test cover the fitted poses only.
     """
     from ._conventions import FRAMES
 
@@ -158,7 +161,11 @@ def format_report(
         if steps is not None:
             how += f", {int(np.asarray(steps))} steps"
     L.append(f"Method:   {how}")
-    L.append(f"Poses:    {n}    Units: {u}")
+    excluded = sorted(int(i) for i in excluded)
+    if excluded:
+        L.append(f"Poses:    {n - len(excluded)} fitted + {len(excluded)} excluded    Units: {u}")
+    else:
+        L.append(f"Poses:    {n}    Units: {u}")
     if status is not None:
         L.append(f"Status:   {status_message(status)}")
     L.append("")
@@ -193,12 +200,24 @@ def format_report(
         )
     flagged: dict[int, str] = {}
     if rot is not None and tr is not None:
+        used = np.setdiff1d(np.arange(rot.shape[0]), excluded)
+        ru, tu = rot[used], tr[used]
         L.append(
-            f"Loop residuals: rotation median {np.median(rot):.4g} deg, RMS "
-            f"{np.sqrt(np.mean(rot**2)):.4g}, max {np.max(rot):.4g};  translation median "
-            f"{np.median(tr):.4g} {u}, RMS {np.sqrt(np.mean(tr**2)):.4g}, max {np.max(tr):.4g}"
+            f"Loop residuals{' (fitted poses)' if excluded else ''}: rotation median "
+            f"{np.median(ru):.4g} deg, RMS {np.sqrt(np.mean(ru**2)):.4g}, max {np.max(ru):.4g};"
+            f"  translation median {np.median(tu):.4g} {u}, RMS {np.sqrt(np.mean(tu**2)):.4g}, "
+            f"max {np.max(tu):.4g}"
         )
-        flagged = outliers(rot, tr, w, outlier_factor, weight_threshold)
+        if excluded:
+            L.append(
+                f"Held out (excluded): rotation median {np.median(rot[excluded]):.4g} deg, "
+                f"translation median {np.median(tr[excluded]):.4g} {u}"
+            )
+        wu = None if w is None else np.asarray(w)[used]
+        flagged = {
+            int(used[i]): why
+            for i, why in outliers(ru, tu, wu, outlier_factor, weight_threshold).items()
+        }
         labels = (
             [str(i) for i in range(rot.shape[0])]
             if pose_labels is None
@@ -218,11 +237,13 @@ def format_report(
                     -(rot[i] / max(np.median(rot), 1e-300) + tr[i] / max(np.median(tr), 1e-300))
                 ),
             )
-            keep = set(flagged) | set(worst[: max(max_rows - len(flagged), 0)])
+            keep = set(flagged) | set(excluded) | set(worst[: max(max_rows - len(flagged), 0)])
             rows = sorted(keep)
         for i in rows:
             wi = f"{w[i]:>7.2f}" if w is not None else f"{'':>7}"
             flag = f"OUTLIER ({flagged[i]})" if i in flagged else ""
+            if i in excluded:
+                flag = "EXCLUDED (held out)"
             L.append(f"  {labels[i]:>{width}}  {rot[i]:>10.4f}  {tr[i]:>14.5g}  {wi}  {flag}")
         if len(rows) < rot.shape[0]:
             L.append(f"  ({rot.shape[0] - len(rows)} unremarkable poses not shown)")
