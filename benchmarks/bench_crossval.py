@@ -22,7 +22,7 @@ import numpy as np
 jax.config.update("jax_enable_x64", True)
 
 import jaxcal  # noqa: E402
-from jaxcal._conventions import _inv  # noqa: E402
+from jaxcal._opencv import opencv_solve  # noqa: E402
 
 LINEAR = ("kronecker", "dual_quaternion", "zhuang", "shah")
 REFINED = {
@@ -39,26 +39,6 @@ def _residuals(A, B, X, Z):
     1e-6 off orthonormal, as ~0.01 deg at these residuals of ~0.3 deg)."""
     res = jaxcal.pose_residuals(jnp.asarray(A), jnp.asarray(B), jnp.asarray(X), jnp.asarray(Z))
     return np.asarray(res.rotation_deg), np.asarray(res.translation)
-
-
-def _opencv(name, A, B, method):
-    """OpenCV in its own convention (see tests/test_real_data.py), as the data set's (X, Z)."""
-    import cv2
-
-    cam, grip = (_inv(B), _inv(A)) if name == "ali2019_kuka_1" else (A, B)
-    R_b2w, t_b2w, R_g2c, t_g2c = cv2.calibrateRobotWorldHandEye(
-        list(cam[:, :3, :3]),
-        list(cam[:, :3, 3:4]),
-        list(grip[:, :3, :3]),
-        list(grip[:, :3, 3:4]),
-        method=method,
-    )
-    Xcv, Zcv = np.eye(4), np.eye(4)
-    Xcv[:3, :3], Xcv[:3, 3] = R_b2w, t_b2w.ravel()
-    Zcv[:3, :3], Zcv[:3, 3] = R_g2c, t_g2c.ravel()
-    if name == "ali2019_kuka_1":
-        return _inv(Zcv), _inv(Xcv)
-    return Xcv, Zcv
 
 
 def fold_masks(n: int, k: int, seed: int = 0) -> np.ndarray:
@@ -104,14 +84,13 @@ def cross_validate(name, A, B, masks):
         assert np.allclose(medians, (np.median(rot), np.median(tr)), rtol=1e-9)
         table[label] = (*medians, time.perf_counter() - t0)
     try:
-        import cv2
+        import cv2  # noqa: F401
 
-        for label, method in [
-            ("OpenCV SHAH", cv2.CALIB_ROBOT_WORLD_HAND_EYE_SHAH),
-            ("OpenCV LI", cv2.CALIB_ROBOT_WORLD_HAND_EYE_LI),
-        ]:
+        # OpenCV in its own convention: ali2019's A are robot poses T_base<-tcp
+        invert = name == "ali2019_kuka_1"
+        for label, method in [("OpenCV SHAH", "shah"), ("OpenCV LI", "li")]:
             t0 = time.perf_counter()
-            fits = [_opencv(name, A[m > 0], B[m > 0], method) for m in masks]
+            fits = [opencv_solve(A[m > 0], B[m > 0], method, invert=invert) for m in masks]
             X, Z = np.stack([f[0] for f in fits]), np.stack([f[1] for f in fits])
             table[label] = (*pooled(X, Z), time.perf_counter() - t0)
     except ImportError:

@@ -12,6 +12,7 @@ import pytest
 
 import jaxcal
 from helpers import JIT, Problem, perturb, random_problem, rotation_error, solution_errors
+from jaxcal._opencv import opencv_solve as _opencv_solve
 
 cv2 = pytest.importorskip("cv2")
 if not hasattr(cv2, "calibrateRobotWorldHandEye"):
@@ -29,11 +30,8 @@ def opencv_inputs(A, B):
 
 
 def opencv_solve(A, B, method):
-    R_b2w, t_b2w, R_g2c, t_g2c = cv2.calibrateRobotWorldHandEye(*opencv_inputs(A, B), method=method)
-    X, Z = np.eye(4), np.eye(4)
-    X[:3, :3], X[:3, 3] = R_b2w, t_b2w[:, 0]
-    Z[:3, :3], Z[:3, 3] = R_g2c, t_g2c[:, 0]
-    return X, Z
+    name = "shah" if method == cv2.CALIB_ROBOT_WORLD_HAND_EYE_SHAH else "li"
+    return _opencv_solve(A, B, name)
 
 
 def opencv_batch(A, B, method, count=BATCH):

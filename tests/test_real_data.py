@@ -16,6 +16,7 @@ import pytest
 import jaxcal
 from jaxcal._cli import calibrate_jitted
 from jaxcal._conventions import _inv, convention_check
+from jaxcal._opencv import opencv_solve
 from jaxcal._report import status_name
 
 DATA = jaxcal.find_datasets_dir()
@@ -59,31 +60,9 @@ def opencv_shah(name, A, B):
 
     OpenCV solves cTw wTb = cTg gTb with cTw = T_cam<-board (world = board) and
     gTb = T_gripper<-base. tabb_ds1 is in exactly that form. ali2019_kuka_1 has
-    A = T_base<-tcp, B = T_board<-cam, so OpenCV gets inv(B), inv(A) and its (X, Z) =
-    (T_board<-base, T_cam<-tcp) map back to ali's X = T_tcp<-cam = inv(Z_cv),
-    Z = T_base<-board = inv(X_cv).
+    A = T_base<-tcp, B = T_board<-cam, so OpenCV gets inv(B), inv(A) (``invert``).
     """
-    import cv2
-
-    if name == "ali2019_kuka_1":
-        cam, grip = _inv(B), _inv(A)
-    else:
-        cam, grip = A, B
-    R_w2c, t_w2c, R_b2g, t_b2g = (
-        list(cam[:, :3, :3]),
-        list(cam[:, :3, 3:4]),
-        list(grip[:, :3, :3]),
-        list(grip[:, :3, 3:4]),
-    )
-    R_b2w, t_b2w, R_g2c, t_g2c = cv2.calibrateRobotWorldHandEye(
-        R_w2c, t_w2c, R_b2g, t_b2g, method=cv2.CALIB_ROBOT_WORLD_HAND_EYE_SHAH
-    )
-    Xcv, Zcv = np.eye(4), np.eye(4)
-    Xcv[:3, :3], Xcv[:3, 3] = R_b2w, t_b2w.ravel()
-    Zcv[:3, :3], Zcv[:3, 3] = R_g2c, t_g2c.ravel()
-    if name == "ali2019_kuka_1":
-        return _inv(Zcv), _inv(Xcv)
-    return Xcv, Zcv
+    return opencv_solve(A, B, "shah", invert=name == "ali2019_kuka_1")
 
 
 def jaxcal_default(A, B):

@@ -61,3 +61,46 @@ def to_opencv(X, Z):
     """``(R_base2world, t_base2world, R_gripper2cam, t_gripper2cam)`` as NumPy, t as 3x1."""
     X, Z = np.asarray(X), np.asarray(Z)
     return X[..., :3, :3], X[..., :3, 3:4], Z[..., :3, :3], Z[..., :3, 3:4]
+
+
+def opencv_solve(A, B, method: str = "shah", *, invert: bool = False):
+    """``(X, Z)`` of ``A_i X = Z B_i`` (NumPy) from OpenCV's ``calibrateRobotWorldHandEye``.
+
+    For tests and benchmarks (``cv2`` is not a jaxcal dependency: ``pip install
+    opencv-python-headless``). ``method``: ``"shah"`` or ``"li"``. OpenCV gets ``A`` as
+    ``cTw`` and ``B`` as ``gTb``; with ``invert`` it gets the inverted equation
+    ``B_i^-1 Z^-1 = X^-1 A_i^-1`` instead (``A' = B^-1``, ``B' = A^-1``; for data whose ``A``
+    are robot poses ``T_base<-flange``) and its ``(X', Z')`` are mapped back,
+    ``X = Z'^-1``, ``Z = X'^-1``.
+    """
+    import cv2
+
+    flags = {
+        "shah": cv2.CALIB_ROBOT_WORLD_HAND_EYE_SHAH,
+        "li": cv2.CALIB_ROBOT_WORLD_HAND_EYE_LI,
+    }
+    if method not in flags:
+        raise ValueError(f"method must be 'shah' or 'li', got {method!r}")
+    A, B = np.asarray(A, dtype=np.float64), np.asarray(B, dtype=np.float64)
+    if invert:
+        A, B = _inverse(B), _inverse(A)
+    R_b2w, t_b2w, R_g2c, t_g2c = cv2.calibrateRobotWorldHandEye(
+        list(A[:, :3, :3]),
+        list(A[:, :3, 3:4]),
+        list(B[:, :3, :3]),
+        list(B[:, :3, 3:4]),
+        method=flags[method],
+    )
+    X, Z = np.eye(4), np.eye(4)
+    X[:3, :3], X[:3, 3] = R_b2w, np.ravel(t_b2w)
+    Z[:3, :3], Z[:3, 3] = R_g2c, np.ravel(t_g2c)
+    return (_inverse(Z), _inverse(X)) if invert else (X, Z)
+
+
+def _inverse(T):
+    Ti = np.zeros_like(T)
+    R = np.swapaxes(T[..., :3, :3], -1, -2)
+    Ti[..., :3, :3] = R
+    Ti[..., :3, 3] = -np.einsum("...ij,...j->...i", R, T[..., :3, 3])
+    Ti[..., 3, 3] = 1.0
+    return Ti
