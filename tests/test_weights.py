@@ -178,3 +178,38 @@ def test_bad_weights_are_rejected_with_the_pose_named():
         jaxcal.dual_quaternion(Ab, Bb, weights=jnp.ones((2, N)).at[1, 3].set(-2.0))
     with pytest.raises(ValueError, match=r"of problem \(0,\) have a positive weight"):
         jaxcal.refine(Ab, Bb, *jaxcal.kronecker(Ab, Bb), weights=jnp.zeros((2, N)))
+
+
+def test_poses_of_weight_zero_may_hold_nan():
+    """A missing detection as a nan pose with weight 0: validated, solved and differentiated
+    as if the pose were not there (inside jit too); its residual is nan, the status clean."""
+    A, B = _noisy(31)
+    keep = np.arange(N) != 4
+    Bn = B.at[4].set(jnp.nan)
+    An = A.at[4, 0, 0].set(jnp.inf)
+    w = jnp.asarray(keep, dtype=A.dtype)
+    with pytest.raises(ValueError, match=r"B\[4\] \(pose 4\) contains non-finite"):
+        jaxcal.kronecker(A, Bn)
+    for solve in LINEAR_METHODS.values():
+        X1, Z1 = solve(A[keep], B[keep])
+        X2, Z2 = solve(An, Bn, weights=w)
+        X3, _ = jax.jit(lambda A, B, w, solve=solve: solve(A, B, weights=w, check=False))(An, Bn, w)
+        _close(X1, X2, 1e3, 1e-10)
+        _close(Z1, Z2, 1e3, 1e-10)
+        _close(X1, X3, 1e3, 1e-10)
+    sub = jaxcal.calibrate(A[keep], B[keep], weighting="paper")
+    cal = jaxcal.calibrate(An, Bn, weights=w, weighting="paper")
+    _close(sub.X, cal.X, 1e3, 1e-10)
+    _close(sub.covariance, cal.covariance, float(jnp.max(jnp.abs(sub.covariance))), 1e-8)
+    assert cal.status == jaxcal.RESULTS.successful
+    assert np.isnan(cal.translation_residuals[4])
+    assert np.all(np.isfinite(np.delete(np.asarray(cal.translation_residuals), 4)))
+    assert int(jaxcal.pose_pairs_status(An, Bn)) != 0
+    assert int(jaxcal.pose_pairs_status(An, Bn, weights=w)) == 0
+
+    def f(A):
+        X, Z = jaxcal.kronecker(A, Bn, weights=w, check=False)
+        return jnp.sum(X[:3, 3]) + jnp.sum(Z[:3, :3])
+
+    g = jax.grad(f)(An)
+    assert np.all(np.isfinite(g)) and np.all(g[4] == 0)

@@ -11,11 +11,10 @@ from jaxtyping import Array, Bool, Float, Int
 
 from ._refine import Loss, Weighting, refine
 from ._residuals import pose_residuals
-from ._solution import prepare_pose_pairs, translation_scale
+from ._solution import drop_unused_poses, prepare_pose_pairs, translation_scale
 from ._validate import (
     POSES_NONFINITE,
     POSES_NOT_RIGID,
-    as_pose_weights,
     is_traced,
     pose_pairs_status,
 )
@@ -161,12 +160,12 @@ def calibrate(
 
     if method not in LINEAR_METHODS:
         raise ValueError(f"method must be one of {sorted(LINEAR_METHODS)}, got {method!r}")
-    A, B = prepare_pose_pairs(A, B, check)
-    pose_weights = as_pose_weights(weights, A, check)
-    X0, Z0 = LINEAR_METHODS[method](A, B, weights=pose_weights, check=False)
+    A, B, pose_weights = prepare_pose_pairs(A, B, check, weights)
+    As, Bs = (A, B) if weights is None else drop_unused_poses(A, B, pose_weights)
+    X0, Z0 = LINEAR_METHODS[method](As, Bs, weights=pose_weights, check=False)
     ref = refine(
-        A,
-        B,
+        As,
+        Bs,
         X0,
         Z0,
         weighting=weighting,
@@ -181,10 +180,10 @@ def calibrate(
         check=False,
     )
     res = pose_residuals(A, B, ref.X, ref.Z)
-    s = jnp.vectorize(translation_scale, signature="(n,4,4),(n,4,4),(n)->()")(A, B, pose_weights)
+    s = jnp.vectorize(translation_scale, signature="(n,4,4),(n,4,4),(n)->()")(As, Bs, pose_weights)
     rel, mask, degenerate = _unobservable(ref.information, s)
     rX, tX, rZ, tZ = _std_from_cov(ref.covariance, ref.X, ref.Z)
-    pstatus = pose_pairs_status(A, B)
+    pstatus = pose_pairs_status(A, B, weights=pose_weights)
     combine = _combine_status
     for _ in range(degenerate.ndim):
         combine = jax.vmap(combine)

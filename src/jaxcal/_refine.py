@@ -63,8 +63,7 @@ from jaxtyping import Array, Float, Int
 from ._lm import dense_jacobian, levenberg_marquardt
 from ._se3 import se3_exp, se3_exp_minus_identity, se3_inverse, se3_log
 from ._so3 import hat
-from ._solution import prepare_pose_pairs, translation_scale
-from ._validate import as_pose_weights
+from ._solution import drop_unused_poses, prepare_pose_pairs, translation_scale
 
 Weighting = Literal["auto", "given", "paper"]
 Loss = Literal["squared", "huber", "cauchy"]
@@ -584,8 +583,9 @@ def refine(
     squared residuals; a pose of weight 0 is left out of the fit (the noise scales and the
     covariance count the poses of positive weight).
     """
-    A, B = prepare_pose_pairs(A, B, check)
-    pose_weights = as_pose_weights(weights, A, check)
+    A, B, pose_weights = prepare_pose_pairs(A, B, check, weights)
+    if weights is not None:
+        A, B = drop_unused_poses(A, B, pose_weights)
     X0 = jnp.asarray(X0, A.dtype)
     Z0 = jnp.asarray(Z0, A.dtype)
     if weighting not in ("auto", "given", "paper"):

@@ -44,10 +44,11 @@ def vee(K: Float[Array, "*batch 3 3"]) -> Float[Array, "*batch 3"]:
 
 
 def safe_norm(v: Float[Array, "*batch d"], axis: int = -1) -> Float[Array, "*batch"]:
-    """Euclidean norm whose gradient at ``v = 0`` is ``0`` instead of ``nan``."""
+    """Euclidean norm whose gradient at ``v = 0`` is ``0`` instead of ``nan`` (and nan for
+    a nan input: the zero branch is ``0 * |v|^2``)."""
     n2 = jnp.sum(v * v, axis=axis)
     positive = n2 > 0
-    return jnp.where(positive, jnp.sqrt(jnp.where(positive, n2, 1.0)), 0.0)
+    return jnp.where(positive, jnp.sqrt(jnp.where(positive, n2, 1.0)), 0.0 * n2)
 
 
 def _theta_from_squared(theta2):

@@ -20,23 +20,37 @@ class LinearSolution(eqx.Module):
         yield self.Z
 
 
-def prepare_pose_pairs(A, B, check: bool) -> tuple[Array, Array]:
-    """Arrays of one floating dtype; validated (raising ``ValueError``) when ``check``."""
+def prepare_pose_pairs(A, B, check: bool, weights=None) -> tuple[Array, Array, Array]:
+    """``(A, B, w)``: arrays of one floating dtype and the pose weights (ones if ``None``);
+    validated (raising ``ValueError``) when ``check``. Poses of weight 0 are not checked
+    (they may hold anything, e.g. nan for a missing detection)."""
     A = as_pose_array(A, "A")
     B = as_pose_array(B, "B")
-    if check:
-        check_pose_pairs(A, B)
-    elif A.shape != B.shape:
+    if A.shape != B.shape:
+        check_pose_pairs(A, B)  # names the shape mismatch
         raise ValueError(f"A and B must have the same shape, got {A.shape} and {B.shape}")
     dtype = jnp.promote_types(A.dtype, B.dtype)
-    return A.astype(dtype), B.astype(dtype)
+    A, B = A.astype(dtype), B.astype(dtype)
+    w = as_pose_weights(weights, A, check)
+    if check:
+        check_pose_pairs(A, B, used=None if weights is None else w > 0)
+    return A, B, w
+
+
+def drop_unused_poses(A, B, w) -> tuple[Array, Array]:
+    """``A``, ``B`` with every pose of weight 0 replaced by the identity, so that whatever it
+    held (nan, garbage) cannot reach a weighted sum (``0 * nan`` is nan) or its gradient."""
+    keep = (w > 0)[..., None, None]
+    eye = jnp.eye(4, dtype=A.dtype)
+    return jnp.where(keep, A, eye), jnp.where(keep, B, eye)
 
 
 def solve_batched(single: Callable, A, B, check: bool, weights=None) -> LinearSolution:
     """Apply a single-problem solver ``(n,4,4),(n,4,4),(n) -> (4,4),(4,4)`` over batch dims
     (the last argument: per-pose weights, see :func:`jaxcal._validate.as_pose_weights`)."""
-    A, B = prepare_pose_pairs(A, B, check)
-    w = as_pose_weights(weights, A, check)
+    A, B, w = prepare_pose_pairs(A, B, check, weights)
+    if weights is not None:
+        A, B = drop_unused_poses(A, B, w)
     X, Z = jnp.vectorize(single, signature="(n,4,4),(n,4,4),(n)->(4,4),(4,4)")(A, B, w)
     return LinearSolution(X, Z)
 

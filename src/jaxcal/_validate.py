@@ -41,16 +41,19 @@ def _where(name: str, index: tuple[int, ...]) -> str:
     return f"{name}[{pose}] (pose {pose})"
 
 
-def check_poses(T, name: str = "A", atol: float = RIGID_TOLERANCE) -> None:
+def check_poses(T, name: str = "A", atol: float = RIGID_TOLERANCE, used=None) -> None:
     """Raise ``ValueError`` naming the first pose of ``T`` that is not a rigid transform.
 
     Checks: all entries finite; last row ``[0, 0, 0, 1]`` (within ``atol``); rotation block
     orthonormal (``max |R^T R - I| <= atol``) with ``det R = +1`` (within ``atol``).
-    Does nothing for traced values (inside ``jit``), where values are unknown.
+    Does nothing for traced values (inside ``jit``), where values are unknown. ``used``
+    (bools, ``T.shape[:-2]``): check only those poses (the others have weight 0).
     """
-    if is_traced(T):
+    if is_traced(T) or is_traced(used):
         return
     T = np.asarray(T, dtype=np.float64)
+    if used is not None:
+        T = np.where(np.asarray(used)[..., None, None], T, np.eye(4))
     finite = np.isfinite(T).all(axis=(-2, -1))
     if not finite.all():
         idx = tuple(int(i) for i in np.argwhere(~finite)[0])
@@ -80,10 +83,11 @@ def check_poses(T, name: str = "A", atol: float = RIGID_TOLERANCE) -> None:
         )
 
 
-def check_pose_pairs(A, B, atol: float = RIGID_TOLERANCE, min_poses: int = 3) -> None:
+def check_pose_pairs(A, B, atol: float = RIGID_TOLERANCE, min_poses: int = 3, used=None) -> None:
     """Validate the pose pairs of ``A_i X = Z B_i``; raise ``ValueError`` naming the problem.
 
-    Shapes are always checked (they are static under ``jit``); values only outside ``jit``.
+    Shapes are always checked (they are static under ``jit``); values only outside ``jit``,
+    and only of the poses ``used`` marks (default all; the others have weight 0).
     """
     A = as_pose_array(A, "A")
     B = as_pose_array(B, "B")
@@ -100,8 +104,8 @@ def check_pose_pairs(A, B, atol: float = RIGID_TOLERANCE, min_poses: int = 3) ->
         raise ValueError(
             f"at least {min_poses} pose pairs are needed to solve A_i X = Z B_i, got {A.shape[-3]}"
         )
-    check_poses(A, "A", atol)
-    check_poses(B, "B", atol)
+    check_poses(A, "A", atol, used)
+    check_poses(B, "B", atol, used)
 
 
 def as_pose_weights(weights, A: Array, check: bool = True) -> Array:
@@ -149,8 +153,14 @@ def pose_pairs_status(
     A: Float[Array, "*batch n 4 4"],
     B: Float[Array, "*batch n 4 4"],
     atol: float = RIGID_TOLERANCE,
+    weights: Float[Array, "*batch n"] | None = None,
 ) -> Int[Array, "*batch"]:
-    """Jittable check: ``POSES_OK``, ``POSES_NONFINITE`` or ``POSES_NOT_RIGID`` per problem."""
+    """Jittable check: ``POSES_OK``, ``POSES_NONFINITE`` or ``POSES_NOT_RIGID`` per problem
+    (poses of weight 0 in ``weights`` are not checked)."""
+    if weights is not None:
+        keep = (jnp.asarray(weights) > 0)[..., None, None]
+        A = jnp.where(keep, A, jnp.eye(4, dtype=A.dtype))
+        B = jnp.where(keep, B, jnp.eye(4, dtype=B.dtype))
 
     def bad_rigid(T):
         R = T[..., :3, :3]
