@@ -11,10 +11,11 @@ from jaxtyping import Array, Bool, Float, Int
 
 from ._refine import Loss, Weighting, refine
 from ._residuals import pose_residuals
-from ._solution import drop_unused_poses, prepare_pose_pairs, translation_scale
+from ._solution import prepare_pose_pairs, translation_scale
 from ._validate import (
     POSES_NONFINITE,
     POSES_NOT_RIGID,
+    drop_unused_poses,
     is_traced,
     pose_pairs_status,
 )

@@ -16,7 +16,7 @@ def _positive_sqrt(x):
 
 
 def dual_quaternion_system(
-    A: Float[Array, "n 4 4"], B: Float[Array, "n 4 4"], w: Float[Array, " n"] | None = None
+    A: Float[Array, "n 4 4"], B: Float[Array, "n 4 4"], w: Float[Array, " n"]
 ):
     """Per-pose 8 x 16 blocks ``T_i`` of ``T_i (r_X, d_X, r_Z, d_Z) = 0``.
 
@@ -26,8 +26,6 @@ def dual_quaternion_system(
     with ``L``/``R`` the left/right quaternion multiplication matrices and each ``q_B_i``
     sign-aligned to its ``q_A_i`` (:mod:`jaxcal._signs`, with the pose weights ``w``).
     """
-    if w is None:
-        w = jnp.ones(A.shape[0], A.dtype)
     _, _, s = consistent_signs(A, B, w)
     qA = dual_quaternion_from_se3(A)
     qB = dual_quaternion_from_se3(B) * s[:, None]

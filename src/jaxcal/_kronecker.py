@@ -15,18 +15,16 @@ def _unvec(v):
 
 
 def kronecker_normal_equations(
-    A: Float[Array, "n 4 4"], B: Float[Array, "n 4 4"], w: Float[Array, " n"] | None = None
+    A: Float[Array, "n 4 4"], B: Float[Array, "n 4 4"], w: Float[Array, " n"]
 ):
     """Normal equations ``N x = b`` of the paper's eq. (19), formed without the tall matrix.
 
     With column-major ``vec`` and unknowns ``x = (vec R_X, vec R_Z, t_X, t_Z)``, pose ``i``
     contributes the rows ``[I (x) R_A, -(R_B^T (x) I), 0, 0] x = 0`` (rotation, 9 rows) and
-    ``[0, -(t_B^T (x) I), R_A, -I] x = -t_A`` (translation, 3 rows), weighted by ``w_i``
-    (default 1). Every block of ``C^T W C`` is a sum over poses of small products, e.g.
+    ``[0, -(t_B^T (x) I), R_A, -I] x = -t_A`` (translation, 3 rows), weighted by ``w_i``.
+    Every block of ``C^T W C`` is a sum over poses of small products, e.g.
     ``-sum w R_B^T (x) R_A^T``.
     """
-    if w is None:
-        w = jnp.ones(A.shape[0], A.dtype)
     RA, tA, RB, tB = A[:, :3, :3], A[:, :3, 3], B[:, :3, :3], B[:, :3, 3]
     wRA, wtB = RA * w[:, None, None], tB * w[:, None]
     total = jnp.sum(w)

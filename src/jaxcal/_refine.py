@@ -63,7 +63,8 @@ from jaxtyping import Array, Float, Int
 from ._lm import dense_jacobian, levenberg_marquardt
 from ._se3 import se3_exp, se3_exp_minus_identity, se3_inverse, se3_log
 from ._so3 import hat
-from ._solution import drop_unused_poses, prepare_pose_pairs, translation_scale
+from ._solution import prepare_pose_pairs, translation_scale
+from ._validate import drop_unused_poses
 
 Weighting = Literal["auto", "given", "paper"]
 Loss = Literal["squared", "huber", "cauchy"]

@@ -6,7 +6,7 @@ import equinox as eqx
 import jax.numpy as jnp
 from jaxtyping import Array, Float
 
-from ._validate import as_pose_array, as_pose_weights, check_pose_pairs
+from ._validate import as_pose_array, as_pose_weights, check_pose_pairs, drop_unused_poses
 
 
 class LinearSolution(eqx.Module):
@@ -37,14 +37,6 @@ def prepare_pose_pairs(A, B, check: bool, weights=None) -> tuple[Array, Array, A
     return A, B, w
 
 
-def drop_unused_poses(A, B, w) -> tuple[Array, Array]:
-    """``A``, ``B`` with every pose of weight 0 replaced by the identity, so that whatever it
-    held (nan, garbage) cannot reach a weighted sum (``0 * nan`` is nan) or its gradient."""
-    keep = (w > 0)[..., None, None]
-    eye = jnp.eye(4, dtype=A.dtype)
-    return jnp.where(keep, A, eye), jnp.where(keep, B, eye)
-
-
 def solve_batched(single: Callable, A, B, check: bool, weights=None) -> LinearSolution:
     """Apply a single-problem solver ``(n,4,4),(n,4,4),(n) -> (4,4),(4,4)`` over batch dims
     (the last argument: per-pose weights, see :func:`jaxcal._validate.as_pose_weights`)."""
@@ -56,7 +48,7 @@ def solve_batched(single: Callable, A, B, check: bool, weights=None) -> LinearSo
 
 
 def translation_scale(
-    A: Float[Array, "n 4 4"], B: Float[Array, "n 4 4"], w: Float[Array, " n"] | None = None
+    A: Float[Array, "n 4 4"], B: Float[Array, "n 4 4"], w: Float[Array, " n"]
 ) -> Float[Array, ""]:
     """Weighted RMS length of all translations of ``A`` and ``B`` (1 if they are all zero).
 
@@ -65,10 +57,7 @@ def translation_scale(
     problem unchanged. Poses of weight ``w_i = 0`` do not count.
     """
     sq = jnp.sum(A[:, :3, 3] ** 2, axis=-1) + jnp.sum(B[:, :3, 3] ** 2, axis=-1)
-    if w is None:
-        ms = 0.5 * jnp.mean(sq)
-    else:
-        total = jnp.sum(w)
-        ms = 0.5 * jnp.sum(w * sq) / jnp.where(total > 0, total, 1.0)
+    total = jnp.sum(w)
+    ms = 0.5 * jnp.sum(w * sq) / jnp.where(total > 0, total, 1.0)
     positive = ms > 0
     return jnp.where(positive, jnp.sqrt(jnp.where(positive, ms, 1.0)), 1.0)

@@ -149,6 +149,15 @@ def as_pose_weights(weights, A: Array, check: bool = True) -> Array:
     return w
 
 
+def drop_unused_poses(A, B, w) -> tuple[Array, Array]:
+    """``A``, ``B`` with every pose of weight 0 replaced by the identity, so that whatever it
+    held (nan, garbage) cannot reach a weighted sum (``0 * nan`` is nan) or its gradient."""
+    keep = (jnp.asarray(w) > 0)[..., None, None]
+    return jnp.where(keep, A, jnp.eye(4, dtype=A.dtype)), jnp.where(
+        keep, B, jnp.eye(4, dtype=B.dtype)
+    )
+
+
 def pose_pairs_status(
     A: Float[Array, "*batch n 4 4"],
     B: Float[Array, "*batch n 4 4"],
@@ -158,9 +167,7 @@ def pose_pairs_status(
     """Jittable check: ``POSES_OK``, ``POSES_NONFINITE`` or ``POSES_NOT_RIGID`` per problem
     (poses of weight 0 in ``weights`` are not checked)."""
     if weights is not None:
-        keep = (jnp.asarray(weights) > 0)[..., None, None]
-        A = jnp.where(keep, A, jnp.eye(4, dtype=A.dtype))
-        B = jnp.where(keep, B, jnp.eye(4, dtype=B.dtype))
+        A, B = drop_unused_poses(A, B, weights)
 
     def bad_rigid(T):
         R = T[..., :3, :3]
