@@ -126,13 +126,16 @@ def bench_figure1(n_poses, trials, methods, pad=True):
     full = (tuple(n_poses) == FULL_N) and trials >= FULL_TRIALS
     if not full:
         sim_per_n = sim_s / len(n_poses)
-        if pad:  # one compile per method; every n costs what n_max costs
+        if pad:  # one compile per method; every n costs what n_max costs (~linear in n)
             est_compile = compile_s
+            grow = FULL_N[-1] / n_poses[-1]
             est_run = sum(
-                float(np.mean(per_problem[m])) * len(FULL_N) * len(CONDITIONS) * FULL_TRIALS
+                grow * float(np.mean(per_problem[m])) * len(FULL_N) * len(CONDITIONS) * FULL_TRIALS
                 for m in methods
             )
-            est_run += sim_s * FULL_TRIALS / trials
+            # sim_s is mostly the simulation's compile at small trial counts: not scaled.
+            est_compile += sim_s
+            what = "compile (incl. simulation, not scaled by trials)", "solve"
         else:
             est_compile = sum(per_compile[m] for m in methods) * len(FULL_N)
             est_compile += sim_per_n * len(FULL_N)
@@ -142,9 +145,10 @@ def bench_figure1(n_poses, trials, methods, pad=True):
                     np.full(len(FULL_N), per_problem[m][0])
                 )  # fmt: skip
                 est_run += float(np.sum(t)) * len(CONDITIONS) * FULL_TRIALS
+            what = "compile (incl. simulation)", "solve"
         print(
             f"EXTRAPOLATED (not measured) full study, n = 3..30 x {FULL_TRIALS} trials: "
-            f"compile ~{est_compile / 60:.1f} min (incl. simulation), solve ~{est_run / 60:.1f} "
+            f"{what[0]} ~{est_compile / 60:.1f} min, {what[1]} ~{est_run / 60:.1f} "
             f"min, total ~{(est_compile + est_run) / 60:.1f} min"
         )
         print()
