@@ -4,6 +4,7 @@ All calibrations use 20 stations (the demo's size), so the jitted ``calibrate`` 
 convention check compile once for the whole module.
 """
 
+import os
 import subprocess
 import sys
 
@@ -223,6 +224,58 @@ def test_module_help_subprocess():
     )
     assert r.returncode == 0, r.stderr
     assert "calibrate" in r.stdout and "simulate" in r.stdout and "demo" in r.stdout
+
+
+def _demo_rows(stdout: str) -> list[list[str]]:
+    """The demo's table rows without the time column."""
+    rows = [ln.split() for ln in stdout.splitlines() if ln.startswith(("kronecker", "calibrate"))]
+    assert len(rows) == 2, stdout
+    return [r[:-1] for r in rows]
+
+
+def test_command_line_keeps_compiled_programs(tmp_path):
+    """``jaxcal demo`` twice: the first run fills the compilation cache, the second loads
+    from it and prints the same calibration."""
+    cache = tmp_path / "cache"
+    env = {**os.environ, "JAXCAL_CACHE_DIR": str(cache)}
+    env.pop("JAX_COMPILATION_CACHE_DIR", None)
+    env.pop("JAXCAL_COMPILE_CACHE", None)
+    runs = []
+    for _ in range(2):
+        r = subprocess.run(
+            [sys.executable, "-m", "jaxcal", "demo"],
+            capture_output=True, text=True, timeout=300, env=env,
+        )  # fmt: skip
+        assert r.returncode == 0, r.stderr
+        runs.append(r.stdout)
+        entries = sorted(p.name for p in cache.iterdir())
+        assert len(entries) >= 5, entries  # one per compiled program of the demo
+    assert sorted(p.name for p in cache.iterdir()) == entries  # nothing compiled again
+    assert _demo_rows(runs[0]) == _demo_rows(runs[1])
+
+
+def test_command_line_cache_switches(tmp_path, monkeypatch):
+    from jaxcal._compile_cache import (
+        command_line_cache,
+        default_cache_dir,
+        enable_compilation_cache,
+    )
+
+    monkeypatch.setenv("JAXCAL_CACHE_DIR", str(tmp_path / "c"))
+    assert default_cache_dir() == tmp_path / "c"
+    monkeypatch.delenv("JAXCAL_CACHE_DIR")
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "xdg"))
+    assert default_cache_dir() == tmp_path / "xdg" / "jaxcal" / "xla"
+    # Switched off, or JAX's own folder set: nothing is configured, no folder is made.
+    monkeypatch.setenv("JAXCAL_COMPILE_CACHE", "0")
+    assert command_line_cache() is None
+    monkeypatch.setenv("JAXCAL_COMPILE_CACHE", "1")
+    monkeypatch.setenv("JAX_COMPILATION_CACHE_DIR", str(tmp_path / "jax"))
+    assert command_line_cache() is None
+    assert not (tmp_path / "xdg").exists()
+    # A folder that cannot be made (its parent is a file): cache left off.
+    (tmp_path / "file").write_text("")
+    assert enable_compilation_cache(tmp_path / "file" / "cache") is None
 
 
 def test_simulate_table_and_figure(tmp_path, capsys, monkeypatch):

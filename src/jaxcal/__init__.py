@@ -11,6 +11,8 @@ from ._calibrate import TANGENT_NAMES as TANGENT_NAMES
 from ._calibrate import Calibration as Calibration
 from ._calibrate import DegenerateCalibrationWarning as DegenerateCalibrationWarning
 from ._calibrate import calibrate as calibrate
+from ._compile_cache import default_cache_dir as default_cache_dir
+from ._compile_cache import enable_compilation_cache as enable_compilation_cache
 from ._conventions import CAMERA_DIRECTIONS as CAMERA_DIRECTIONS
 from ._conventions import FRAMES as FRAMES
 from ._conventions import ROBOT_DIRECTIONS as ROBOT_DIRECTIONS

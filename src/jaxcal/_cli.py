@@ -124,7 +124,13 @@ def build_parser() -> argparse.ArgumentParser:
     parser = _Parser(
         prog="jaxcal",
         description=("Simultaneous robot-world / hand-eye calibration, A_i X = Z B_i, in JAX."),
-        epilog="Run 'jaxcal COMMAND --help' for the options of each command.",
+        epilog=(
+            "Run 'jaxcal COMMAND --help' for the options of each command.\n\n"
+            "Compiled programs are kept in JAX's persistent compilation cache, by default in\n"
+            "~/.cache/jaxcal/xla (JAXCAL_CACHE_DIR moves it, JAXCAL_COMPILE_CACHE=0 switches it\n"
+            "off, JAX_COMPILATION_CACHE_DIR wins over both): a later run with the same number of\n"
+            "poses and options skips most of the compile time."
+        ),
         formatter_class=_Formatter,
     )
     from . import __version__

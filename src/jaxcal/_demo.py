@@ -290,7 +290,8 @@ def run_demo(n: int = 20, seed: int = 0, *, report: bool = False, out=None) -> d
         )
     print(
         "\nErrors are against the simulated truth; E = sum_i ||A_i X - Z B_i||_F^2 (mm^2 + "
-        "unitless rotation part). Times include JIT compilation on first use.",
+        "unitless rotation part). Times include JIT compilation (or loading it from the "
+        "compilation cache) on first use.",
         file=out,
     )
     angle_Z = float(_rotation_error_deg(scene.Z, np.eye(4)))
