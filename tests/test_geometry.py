@@ -178,6 +178,67 @@ def test_so3_se3_vs_jaxlie():
 
 
 @jax.jit
+def _se3_jacobians(xi):
+    from jaxcal._se3 import se3_inverse_right_jacobian, se3_right_jacobian
+
+    def log_right(x):  # d log(exp(x) exp(eta)) / d eta at 0
+        T = jaxcal.se3_exp(x)
+        return jax.jacfwd(lambda eta: jaxcal.se3_log(T @ jaxcal.se3_exp(eta)))(jnp.zeros(6))
+
+    def exp_right(x):  # vee(exp(x)^-1 d exp(x + d) / dd) at 0
+        M = jnp.einsum(
+            "ij,jkd->ikd", jaxcal.se3_inverse(jaxcal.se3_exp(x)), jax.jacfwd(jaxcal.se3_exp)(x)
+        )
+        return jnp.concatenate([M[:3, 3], jax.vmap(jaxcal.vee, -1, -1)(M[:3, :3])], axis=0)
+
+    def total(f):
+        return lambda x: jnp.sum(f(x) * jnp.arange(36.0).reshape(6, 6))
+
+    return {
+        "L": se3_inverse_right_jacobian(xi),
+        "J": se3_right_jacobian(xi),
+        "L_autodiff": jax.vmap(log_right)(xi),
+        "J_autodiff": jax.vmap(exp_right)(xi),
+        "L_jaxlie": jaxlie_call(lambda x: jax.vmap(lambda v: jaxlie.SE3.exp(v).jlog())(x), xi),
+        "grad_L": jax.vmap(jax.grad(total(se3_inverse_right_jacobian)))(xi),
+        "grad_J": jax.vmap(jax.grad(total(se3_right_jacobian)))(xi),
+    }
+
+
+def test_se3_jacobians_closed_form():
+    """``J_r`` and ``J_r^-1`` of SE(3) in closed form equal forward-mode derivatives of
+    ``exp`` and ``log`` and jaxlie's ``jlog``: at random tangents, at 0, at tiny angles, on
+    both sides of the series switch (0.1 rad) and near 180 degrees; finite gradients."""
+    rng = np.random.default_rng(8)
+    axis = unit([1.0, -2.0, 0.5])
+    angles = [0.0, 1e-9, 1e-4, 0.0999, 0.1001, 1.0, 3.0, np.pi - 1e-6]
+    special = [np.concatenate([[0.3, -2.0, 1.5], a * axis]) for a in angles]
+    omega = rng.normal(size=(40, 3))  # angles below pi: log(exp(xi)) = xi
+    omega *= rng.uniform(0.0, 3.0, size=(40, 1)) / np.linalg.norm(omega, axis=-1, keepdims=True)
+    rand = np.concatenate([3.0 * rng.normal(size=(40, 3)), omega], axis=-1)
+    xi = np.concatenate([np.stack(special), rand])
+    r = {k: np.asarray(v) for k, v in _se3_jacobians(jnp.asarray(xi)).items()}
+    assert all(np.isfinite(v).all() for v in r.values())
+    # jaxlie only at the random tangents and to 1e-11: its small-angle branches are coarser
+    # (measured 1e-4 off autodiff at some of the special angles, 5e-13 at random ones).
+    checks = {"L_autodiff": (0, 1e-13), "J_autodiff": (0, 1e-13), "L_jaxlie": (8, 1e-11)}
+    for k, ref in (("L", "L_autodiff"), ("L", "L_jaxlie"), ("J", "J_autodiff")):
+        first, tol = checks[ref]
+        got, want = r[k][first:], r[ref][first:]
+        np.testing.assert_allclose(got, want, rtol=0, atol=tol * np.abs(want).max(), err_msg=ref)
+    eye = np.broadcast_to(np.eye(6), r["L"].shape)
+    np.testing.assert_allclose(r["J"] @ r["L"], eye, atol=1e-12)
+    # zero rotation: J_r^-1 = I + ad(xi) / 2 exactly (ad(xi)^2 = 0)
+    np.testing.assert_allclose(r["L"][0], np.eye(6) + 0.5 * _ad(xi[0]), atol=1e-15)
+
+
+def _ad(xi):
+    """``ad(xi) = [[hat(omega), hat(rho)], [0, hat(omega)]]`` (NumPy) at zero rotation."""
+    K = lambda v: np.array([[0, -v[2], v[1]], [v[2], 0, -v[0]], [-v[1], v[0], 0]])  # noqa: E731
+    return np.block([[K(xi[3:]), K(xi[:3])], [np.zeros((3, 3)), K(xi[3:])]])
+
+
+@jax.jit
 def _identity_values():
     I3, I4 = jnp.eye(3), jnp.eye(4)
     tiny = jnp.asarray([1e-9, -2e-9, 3e-9])

@@ -123,7 +123,34 @@ def test_roundoff_trust_region_stops_at_the_optimum():
     np.testing.assert_allclose(again.E, r.E, rtol=1e-12)
 
 
-@pytest.mark.parametrize("residual", ["paper", "log"])
+@pytest.mark.parametrize("seed", [0, 1])
+def test_log_jacobian_matches_autodiff(seed):
+    """The closed-form Jacobian of the whitened ``log(E_i)`` residuals equals ``jax.jacfwd``
+    at the linear solution, at loop errors near 180 degrees, at the truth (tiny errors)
+    and away from the centre (``y`` of 1e-2 and of ~2 rad)."""
+    A, B, X, Z, _ = _problem(seed)
+    n = A.shape[0]
+    flip = jaxcal.make_pose(jnp.diag(jnp.array([1.0, -1.0, -1.0])), jnp.zeros(3))
+    W = jax.random.normal(jax.random.key(seed), (n, 6, 6))
+    sqrt_w = jnp.linspace(0.5, 1.0, n)
+    ys = [jnp.zeros(12), 1e-2 * jax.random.normal(jax.random.key(7), (12,))]
+    ys.append(jnp.concatenate([jnp.ones(3), 1.2 * _unit(3), -jnp.ones(3), 1.9 * _unit(4)]))
+    for XX, ZZ in ((X, Z), (X @ flip, Z)):
+        for y in ys:
+            args = (A, B, XX, ZZ, W, sqrt_w)
+            J_auto = jax.jacfwd(lambda y, a=args: _refine._residuals(y, a))(y)
+            r, J = _refine._log_residuals_and_jacobian(y, args)
+            np.testing.assert_array_equal(r, _refine._residuals(y, args))
+            scale = float(jnp.max(jnp.abs(J_auto)))
+            np.testing.assert_allclose(J, J_auto, rtol=0, atol=1e-13 * scale)
+
+
+def _unit(seed):
+    v = jax.random.normal(jax.random.key(seed), (3,))
+    return v / jnp.linalg.norm(v)
+
+
+@pytest.mark.parametrize("residual", ["paper", "log", "log (jacfwd)"])
 def test_dense_jacobian_matches_autodiff(residual):
     """``dense_jacobian`` changes how the LM's linearisation is computed, not its value:
     JVPs in ``y``, in the data and in both, the gradient and Hessian of the loss, and
@@ -134,10 +161,12 @@ def test_dense_jacobian_matches_autodiff(residual):
         R = _refine.paper_system(A, B, jnp.ones(12), jnp.ones(n))
         v = jnp.concatenate([X[:3].reshape(12), Z[:3].reshape(12), jnp.ones(1)])
         fn, args = _refine._paper_residuals, (R, R @ v, X, Z)
+        dense = _refine._dense_paper_residuals
     else:
         W = jnp.broadcast_to(jnp.eye(6), (n, 6, 6)) * 3.0
         fn, args = _refine._residuals, (A, B, X, Z, W, jnp.linspace(0.5, 1.0, n))
-    dense = _lm.dense_jacobian(fn)
+        # the LM's own (closed-form Jacobian), and jacfwd's
+        dense = _refine._dense_residuals if residual == "log" else _lm.dense_jacobian(fn)
     keys = iter(jax.random.split(jax.random.key(5), 20))
     y = 1e-2 * jax.random.normal(next(keys), (12,))
     dy = jax.random.normal(next(keys), (12,))

@@ -55,7 +55,7 @@ def _is_zero(t) -> bool:
     return isinstance(t, SymbolicZero)
 
 
-def dense_jacobian(fn):
+def dense_jacobian(fn, jacobian=None):
     """``fn(y, args)`` whose JVP in ``y`` is a product with its Jacobian, formed once.
 
     optimistix linearises the residual at every step and lineax's ``Normal(Cholesky())``
@@ -64,7 +64,9 @@ def dense_jacobian(fn):
     ``J = jacfwd(fn)(y, args)`` once and the linearised map is ``J dy``: the same numbers
     (a JVP is linear), one small matmul per basis vector. Tangents of ``args`` (the
     implicit-function gradients with respect to the data) go through ``fn``'s own JVP;
-    higher derivatives differentiate ``jacfwd(fn)``, so they stay exact.
+    higher derivatives differentiate ``jacfwd(fn)``, so they stay exact. ``jacobian(y, args)
+    -> (fn(y, args), J)`` replaces ``jacfwd`` by a cheaper exact form (higher derivatives
+    then differentiate it, so it must be ``fn``'s Jacobian for every ``y`` and ``args``).
     """
 
     @jax.custom_jvp
@@ -81,8 +83,11 @@ def dense_jacobian(fn):
         if _is_zero(dy):
             out = fn(y, args)
             tangent = jnp.zeros_like(out)
-        else:  # the primal rides along as jacfwd's aux: fn is traced once
+        elif jacobian is None:  # the primal rides along as jacfwd's aux: fn is traced once
             J, out = jax.jacfwd(with_primal, has_aux=True)(y, args)
+            tangent = J @ dy
+        else:
+            out, J = jacobian(y, args)
             tangent = J @ dy
         leaves = jax.tree_util.tree_leaves(dargs, is_leaf=_is_zero)
         if not all(_is_zero(t) for t in leaves):

@@ -61,7 +61,14 @@ import optimistix as optx
 from jaxtyping import Array, Float, Int
 
 from ._lm import dense_jacobian, levenberg_marquardt
-from ._se3 import se3_exp, se3_exp_minus_identity, se3_inverse, se3_log
+from ._se3 import (
+    se3_exp,
+    se3_exp_minus_identity,
+    se3_inverse,
+    se3_inverse_right_jacobian,
+    se3_log,
+    se3_right_jacobian,
+)
 from ._so3 import hat
 from ._solution import prepare_pose_pairs, translation_scale
 from ._validate import drop_unused_poses
@@ -231,6 +238,29 @@ def _residuals(y, args):
     return r * sqrt_w[:, None]
 
 
+def _log_residuals_and_jacobian(y, args):
+    """``(r, dr/dy)`` of :func:`_residuals` for a per-pose whitening ``W`` (n, 6, 6).
+
+    With ``X = X_c exp(dx)``, ``Z = Z_c exp(dz)`` and ``xi_i = log(E_i)``: a change ``d`` of
+    ``dx`` moves ``X`` by the right increment ``J_r(dx) d`` and ``E_i`` by the same, one of
+    ``dz`` moves ``Z`` by ``J_r(dz) d`` and ``E_i`` by the right increment
+    ``-Ad((B_i E_i)^-1) J_r(dz) d`` (``E_i = B_i^-1 Z^-1 A_i X``). So
+    ``dxi_i/dy = L_i [J_r(dx), -Ad((B_i E_i)^-1) J_r(dz)]`` with
+    ``L_i = J_r(xi_i)^-1``, all in closed form (:func:`se3_right_jacobian`,
+    :func:`se3_inverse_right_jacobian`; ``jax.jacfwd`` of the loop costs ~3x more to run
+    and to compile). Exact for every ``y``.
+    """
+    A, B, Xc, Zc, W, sqrt_w = args
+    E = loop_errors(A, B, Xc @ se3_exp(y[:6]), Zc @ se3_exp(y[6:]))
+    xi = se3_log(E)
+    L = se3_inverse_right_jacobian(xi)  # (n, 6, 6)
+    Jx, Jz = se3_right_jacobian(y.reshape(2, 6))
+    Ad_z = adjoint(se3_inverse(B @ E))
+    J_log = jnp.concatenate([L @ Jx, -(L @ Ad_z) @ Jz], axis=-1)  # (n, 6, 12)
+    r = jnp.einsum("nij,nj->ni", W, xi) * sqrt_w[:, None]
+    return r, (W @ J_log) * sqrt_w[:, None, None]
+
+
 def paper_system(A, B, entry_weights, sqrt_w) -> Float[Array, "25 25"]:
     """Triangular ``R`` with ``||R [x; z; 1]||^2 = sum_i w_i ||D_i||^2`` for all ``X, Z``.
 
@@ -328,8 +358,8 @@ def _paper_residuals(y, args):
     return r_c + R[:, :24] @ jnp.concatenate([dX.reshape(12), dZ.reshape(12)])
 
 
-# The LM's residuals, linearised by one jacfwd per step (see dense_jacobian).
-_dense_residuals = dense_jacobian(_residuals)
+# The LM's residuals, linearised once per step (see dense_jacobian).
+_dense_residuals = dense_jacobian(_residuals, _log_residuals_and_jacobian)
 _dense_paper_residuals = dense_jacobian(_paper_residuals)
 
 
@@ -517,11 +547,11 @@ def linearised_statistics(
     dtype = A.dtype
     args = (A, B, X, Z, W, jnp.sqrt(w))
     y0 = jnp.zeros(12, dtype)
-    resid = _residuals(y0, args)  # (n, k)
     if W.ndim == 1:  # the paper's entries: closed form (jacfwd costs 20x the residual)
+        resid = _residuals(y0, args)  # (n, k)
         J = paper_jacobian(A, B, X, Z) * W[None, :, None] * jnp.sqrt(w)[:, None, None]
     else:
-        J = jax.jacfwd(lambda y: _residuals(y, args))(y0)  # (n, k, 12)
+        resid, J = _log_residuals_and_jacobian(y0, args)  # (n, k), (n, k, 12)
     # Sums over poses as one flat matmul: XLA:CPU runs a contraction over the two axes
     # (pose, residual) of an einsum ~3x slower.
     k = resid.shape[-1]

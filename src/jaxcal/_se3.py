@@ -106,6 +106,84 @@ def se3_log(T: Float[Array, "*batch 4 4"]) -> Float[Array, "*batch 6"]:
     return jnp.concatenate([rho, omega], axis=-1)
 
 
+def _q_coefficients(theta2):
+    """Coefficients of Barfoot's ``Q(rho, omega)``: ``(theta - sin)/theta^3``,
+    ``(theta^2 + 2 cos - 2)/(2 theta^4)``, ``(2 theta - 3 sin + theta cos)/(2 theta^5)``.
+
+    Series below ``theta = 0.1``: there the closed forms lose ``eps / theta^k`` to
+    cancellation, which their ``theta^k``-sized matrix factors make ``eps |rho| / theta``
+    at worst; the series (to ``theta^6``) are exact to round-off there.
+    """
+    small = theta2 < 1e-2
+    t2 = jnp.where(small, 1.0, theta2)
+    theta = jnp.sqrt(t2)
+    s, c = jnp.sin(theta), jnp.cos(theta)
+    c1 = jnp.where(
+        small,
+        1.0 / 6 - theta2 / 120 + theta2**2 / 5040 - theta2**3 / 362880,
+        (theta - s) / (theta * t2),
+    )
+    c2 = jnp.where(
+        small,
+        1.0 / 24 - theta2 / 720 + theta2**2 / 40320 - theta2**3 / 3628800,
+        (t2 + 2.0 * c - 2.0) / (2.0 * t2 * t2),
+    )
+    c3 = jnp.where(
+        small,
+        1.0 / 120 - theta2 / 2520 + theta2**2 / 120960 - theta2**3 / 9979200,
+        (2.0 * theta - 3.0 * s + theta * c) / (2.0 * t2 * t2 * theta),
+    )
+    return c1, c2, c3
+
+
+def _q_matrix(rho, omega):
+    """Barfoot's ``Q(rho, omega)``, the translation-rotation block of SE(3)'s left Jacobian."""
+    P, Rh = hat(omega), hat(rho)
+    c1, c2, c3 = (c[..., None, None] for c in _q_coefficients(jnp.sum(omega * omega, axis=-1)))
+    PR, RP = P @ Rh, Rh @ P
+    PRP = PR @ P
+    return (
+        0.5 * Rh
+        + c1 * (PR + RP + PRP)
+        + c2 * (P @ PR + RP @ P - 3.0 * PRP)
+        + c3 * (PRP @ P + P @ PRP)
+    )
+
+
+def _blocks(diag, corner):
+    """``[[diag, corner], [0, diag]]`` (6 x 6 from 3 x 3 blocks)."""
+    top = jnp.concatenate([diag, corner], axis=-1)
+    return jnp.concatenate([top, jnp.concatenate([jnp.zeros_like(diag), diag], axis=-1)], -2)
+
+
+def se3_right_jacobian(xi: Float[Array, "*batch 6"]) -> Float[Array, "*batch 6 6"]:
+    """``J_r(xi)`` with ``exp(xi + d) = exp(xi) exp(J_r(xi) d + O(d^2))``.
+
+    ``J_r(xi) = J_l(-xi) = [[J(-omega), Q(-rho, -omega)], [0, J(-omega)]]`` in the
+    ``(rho, omega)`` order, with SO(3)'s left Jacobian ``J`` and Barfoot's ``Q``.
+    """
+    rho, omega = -xi[..., :3], -xi[..., 3:]
+    b, c = _left_jacobian_coefficients(jnp.sum(omega * omega, axis=-1))
+    K = hat(omega)
+    eye = jnp.broadcast_to(jnp.eye(3, dtype=xi.dtype), K.shape)
+    J = eye + b[..., None, None] * K + c[..., None, None] * (K @ K)
+    return _blocks(J, _q_matrix(rho, omega))
+
+
+def se3_inverse_right_jacobian(xi: Float[Array, "*batch 6"]) -> Float[Array, "*batch 6 6"]:
+    """``J_r(xi)^-1``: ``log(exp(xi) exp(eta)) = xi + J_r(xi)^-1 eta + O(eta^2)``.
+
+    ``J_l(-xi)^-1 = [[J^-1, -J^-1 Q J^-1], [0, J^-1]]`` at ``(-rho, -omega)``, with
+    ``J^-1 = I - K/2 + D K^2`` (``K = hat(-omega)``, ``D`` finite up to ``theta = pi``).
+    """
+    rho, omega = -xi[..., :3], -xi[..., 3:]
+    d = _inverse_left_jacobian_coefficient(jnp.sum(omega * omega, axis=-1))
+    K = hat(omega)
+    eye = jnp.broadcast_to(jnp.eye(3, dtype=xi.dtype), K.shape)
+    J_inv = eye - 0.5 * K + d[..., None, None] * (K @ K)
+    return _blocks(J_inv, -(J_inv @ _q_matrix(rho, omega)) @ J_inv)
+
+
 def random_pose(
     key: PRNGKeyArray,
     shape: tuple[int, ...] = (),
