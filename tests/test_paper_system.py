@@ -11,6 +11,7 @@ from functools import partial
 import jax
 import jax.numpy as jnp
 import numpy as np
+import optimistix as optx
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
@@ -143,6 +144,40 @@ def test_log_jacobian_matches_autodiff(seed):
             np.testing.assert_array_equal(r, _refine._residuals(y, args))
             scale = float(jnp.max(jnp.abs(J_auto)))
             np.testing.assert_allclose(J, J_auto, rtol=0, atol=1e-13 * scale)
+
+
+def test_log_residual_lm_on_rounded_rotations():
+    """Pose files round rotations (tabb_ds1: 1e-6 off orthonormal). ``orthonormal_rotations``
+    returns their polar factors (and leaves rotations alone); on the result the closed-form
+    Jacobian is ``jax.jacfwd``'s, and the LM ends where the true gradient vanishes."""
+    A, B, X, Z, _ = _problem(1, n=12)
+    Ar, Br = jnp.round(A, 6), jnp.round(B, 6)
+    Rr = np.asarray(Ar[:, :3, :3])
+    assert np.abs(np.swapaxes(Rr, -1, -2) @ Rr - np.eye(3)).max() > 1e-7
+    An, Bn = _refine.orthonormal_rotations(Ar), _refine.orthonormal_rotations(Br)
+    U, _, Vt = np.linalg.svd(Rr)
+    np.testing.assert_allclose(An[:, :3, :3], U @ Vt, rtol=0, atol=1e-14)
+    np.testing.assert_array_equal(An[:, :3, 3], Ar[:, :3, 3])
+    np.testing.assert_allclose(_refine.orthonormal_rotations(A), A, rtol=0, atol=1e-15)
+    n = A.shape[0]
+    W = jax.random.normal(jax.random.key(2), (n, 6, 6)) + 3.0 * jnp.eye(6)[None]
+    ones = jnp.ones(n)
+
+    @jax.jit
+    def jacobians(X, Z):
+        args = (An, Bn, X, Z, W, ones)
+        J = jax.jacfwd(lambda y: _refine._residuals(y, args))(jnp.zeros(12))
+        return J, *_refine._log_residuals_and_jacobian(jnp.zeros(12), args)
+
+    def gradient(X, Z):  # of the whitened sum of squares, by jacfwd (not the closed form)
+        J, r, J_closed = jacobians(X, Z)
+        np.testing.assert_allclose(J_closed, J, rtol=0, atol=1e-13 * float(jnp.max(jnp.abs(J))))
+        return jnp.einsum("nik,ni->k", J, r)
+
+    g0 = gradient(X, Z)
+    Xr, Zr, _, result = jax.jit(partial(_refine._solve_round, max_steps=100))(An, Bn, X, Z, W, ones)
+    assert result == optx.RESULTS.successful
+    assert float(jnp.max(jnp.abs(gradient(Xr, Zr)))) < 1e-9 * float(jnp.max(jnp.abs(g0)))
 
 
 def _unit(seed):

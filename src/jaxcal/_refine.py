@@ -238,6 +238,24 @@ def _residuals(y, args):
     return r * sqrt_w[:, None]
 
 
+def orthonormal_rotations(T: Float[Array, "*batch 4 4"], iterations: int = 3):
+    """``T`` with its rotation block replaced by the nearest rotation (polar factor).
+
+    Newton--Schulz ``R <- R (3 I - R^T R) / 2``: quadratic convergence, so 3 iterations take
+    a block ``1e-4`` off orthonormal (the validation's limit) to round-off; a rotation is
+    left unchanged to round-off. Pose files round rotations to a few decimals (tabb_ds1:
+    ``1e-6`` off); the SO(3) log of such a loop error is not the function whose Jacobian
+    :func:`_log_residuals_and_jacobian` gives (measured ``1.7e-6`` relative on tabb_ds1, which
+    moved the LM's end point by ``2e-7`` of the translations and cost it 2x the steps).
+    Array operations only (no LAPACK: see :func:`linearised_statistics`).
+    """
+    R = T[..., :3, :3]
+    eye = jnp.broadcast_to(jnp.eye(3, dtype=T.dtype), R.shape)
+    for _ in range(iterations):
+        R = 0.5 * R @ (3.0 * eye - jnp.swapaxes(R, -1, -2) @ R)
+    return T.at[..., :3, :3].set(R)
+
+
 def _log_residuals_and_jacobian(y, args):
     """``(r, dr/dy)`` of :func:`_residuals` for a per-pose whitening ``W`` (n, 6, 6).
 
@@ -407,6 +425,8 @@ def _refine_single(
     p = pose_weights * (n_eff / jnp.where(total > 0, total, 1.0))
     s = translation_scale(A, B, p)
     An, Bn = A.at[:, :3, 3].divide(s), B.at[:, :3, 3].divide(s)
+    if weighting != "paper":  # log(E_i) and its closed-form Jacobian need rigid E_i
+        An, Bn = orthonormal_rotations(An), orthonormal_rotations(Bn)
     X0n, Z0n = X0.at[:3, 3].divide(s), Z0.at[:3, 3].divide(s)
     n = A.shape[0]
     floor = 1e-20 if dtype == jnp.float64 else 1e-10  # variance floor, normalised units
