@@ -36,8 +36,8 @@
 # and the real data sets of Table 1 from `$JAXCAL_NOTEBOOK_DATASETS` (comma-separated, of
 # `tabb_ds1`, `ali2019_kuka`), so CI can run the notebook small. The default size takes a
 # while on a small CPU: on the 2-core development machine the default refinement costs
-# ~10-18 ms per problem (every `n` padded to the largest, see below; the paper-weighted one
-# ~0.1-1 ms), and XLA compiles each method once (~8 s for the default refinement, 1-5 s
+# ~3-5 ms per problem (every `n` padded to the largest, see below; the paper-weighted one
+# ~0.1-1 ms), and XLA compiles each method once (~6 s for the default refinement, 1-5 s
 # for the others).
 #
 # Every method solves the very same simulated problems (common random numbers), so the
@@ -203,7 +203,7 @@ for better, worse in CLAIMS:
 #   n = 5 and 1.62 vs 3.09 at n = 20, noise on A). Against the default refinement it is
 #   mixed: better with noise on B (`σ1 + σ2` 3.87 vs 5.61 at n = 5, 1.34 vs 1.49 at n = 20),
 #   worse with noise on A at n = 20 (1.62 vs 1.45; it wins 32% of the paired trials there).
-#   It costs ~1 ms per problem in the study against ~20 ms for the default refinement.
+#   It costs ~0.1-1 ms per problem in the study against ~3-5 ms for the default refinement.
 
 # %%
 for (better, worse, measure), (share, paired) in verdicts.items():

@@ -38,7 +38,9 @@ Compilation and batching
       linearisation, ``refined_paper`` is faster vmapped: padded study, n = 3..30, 30,000
       problems, one process: ``vmap`` 5.5 s, ``map`` 10.0 s (2-core CPU), so ``"auto"`` vmaps it
       on a single CPU device (and maps it on several: the vmapped LM on two fake CPU devices at
-      once has hung). (Not measured on a GPU: ``vmap`` there is a guess.)
+      once has hung). With the closed-form Jacobian of the log residuals, ``"refined"``,
+      300 problems per n: ``vmap`` 5.5 / 11.1 ms per problem at n = 5 / 30, ``map`` 1.9 /
+      4.5 ms, so it stays mapped. (Not measured on a GPU: ``vmap`` there is a guess.)
 
     In ``"map"`` mode a problem's result does not depend on how the trials are chunked or
     split across devices (the groups of ``map_batch_size`` always start at multiples of it):
