@@ -179,8 +179,6 @@ def test_so3_se3_vs_jaxlie():
 
 @jax.jit
 def _se3_jacobians(xi):
-    from jaxcal._se3 import se3_inverse_right_jacobian, se3_right_jacobian
-
     def log_right(x):  # d log(exp(x) exp(eta)) / d eta at 0
         T = jaxcal.se3_exp(x)
         return jax.jacfwd(lambda eta: jaxcal.se3_log(T @ jaxcal.se3_exp(eta)))(jnp.zeros(6))
@@ -195,13 +193,13 @@ def _se3_jacobians(xi):
         return lambda x: jnp.sum(f(x) * jnp.arange(36.0).reshape(6, 6))
 
     return {
-        "L": se3_inverse_right_jacobian(xi),
-        "J": se3_right_jacobian(xi),
+        "L": jaxcal.se3_inverse_right_jacobian(xi),
+        "J": jaxcal.se3_right_jacobian(xi),
         "L_autodiff": jax.vmap(log_right)(xi),
         "J_autodiff": jax.vmap(exp_right)(xi),
         "L_jaxlie": jaxlie_call(lambda x: jax.vmap(lambda v: jaxlie.SE3.exp(v).jlog())(x), xi),
-        "grad_L": jax.vmap(jax.grad(total(se3_inverse_right_jacobian)))(xi),
-        "grad_J": jax.vmap(jax.grad(total(se3_right_jacobian)))(xi),
+        "grad_L": jax.vmap(jax.grad(total(jaxcal.se3_inverse_right_jacobian)))(xi),
+        "grad_J": jax.vmap(jax.grad(total(jaxcal.se3_right_jacobian)))(xi),
     }
 
 

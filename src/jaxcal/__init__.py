@@ -58,7 +58,9 @@ from ._se3 import make_pose as make_pose
 from ._se3 import random_pose as random_pose
 from ._se3 import se3_exp as se3_exp
 from ._se3 import se3_inverse as se3_inverse
+from ._se3 import se3_inverse_right_jacobian as se3_inverse_right_jacobian
 from ._se3 import se3_log as se3_log
+from ._se3 import se3_right_jacobian as se3_right_jacobian
 from ._shah import shah as shah
 from ._simulate import NO_NOISE as NO_NOISE
 from ._simulate import PAPER_NOISE as PAPER_NOISE
