@@ -74,6 +74,8 @@ def test_calibrate_writes_result(files, scene, tmp_path, capsys):
         "Observability: all 12",
         "Convention check",
         "OK: the given directions close the loop",
+        "Noise:    estimated, per coordinate rotation",
+        "per frame, * chosen:",
     ):
         assert text in report
     result = io.load_result(out)
@@ -118,6 +120,43 @@ def test_exclude_leaves_poses_out_and_reports_them_held_out(files, scene, tmp_pa
     # the held-out station's residual is that of the wrong pose: far above the others
     held_out = result["translation_residuals"][5]
     assert held_out > 10 * np.median(np.delete(result["translation_residuals"], 5))
+
+
+def test_noise_model_options(files, scene, tmp_path, capsys):
+    """--weighting given/paper and --noise-frame reach calibrate, the report and the file."""
+    import jaxcal
+    from jaxcal import _cli
+
+    assert _cli.NOISE_FRAMES == jaxcal.NOISE_FRAMES
+    robot, camera = files
+    base = ["calibrate", str(robot), str(camera), *UNITS]
+    out = tmp_path / "given.json"
+    given = ["--weighting", "given", "--rotation-sigma", "0.05", "--translation-sigma", "0.5"]
+    code = main([*base, *given, "--noise-frame", "Z.source", "-o", str(out)])
+    captured = capsys.readouterr()
+    assert code == 0, captured.err
+    line = next(ln for ln in captured.out.splitlines() if ln.startswith("Noise:"))
+    assert line.startswith("Noise:    given, per coordinate rotation 0.05 deg, translation 0.5 mm")
+    assert "in frame Z.source (left-multiplied on B_i)" in line
+    assert "* chosen" not in captured.out
+    result = io.load_result(out)
+    assert result["weighting"] == "given" and result["noise_frame_name"] == "Z.source"
+    np.testing.assert_allclose(result["noise_std"], [0.5, np.radians(0.05)], rtol=1e-12)
+    errs = solution_errors(result["X"], result["Z"], scene.X, scene.Z)
+    assert errs["rot_X_deg"] < 1.0 and errs["trans_X"] < 10.0
+
+    assert main([*base, "--weighting", "paper"]) == 0
+    assert "Noise:    unweighted E (the paper's)" in capsys.readouterr().out
+
+    for extra, message in [
+        (["--weighting", "given"], "needs --rotation-sigma and --translation-sigma"),
+        (["--rotation-sigma", "1"], "need --weighting given"),
+        ([*given[:3], "-1", *given[4:]], "must be positive"),
+        (["--weighting", "paper", "--noise-frame", "X.source"], "no effect"),
+    ]:
+        code = main([*base, *extra])
+        msg = one_line_error(capsys.readouterr().err)
+        assert code == 2 and message in msg, (extra, msg)
 
 
 @pytest.mark.parametrize(
@@ -214,6 +253,7 @@ def test_help(command, capsys):
     if command == ["calibrate"]:
         for flag in ("--setup", "--robot-direction", "--camera-direction", "--robot-units",
                      "--units", "--method", "--no-refine", "--loss", "--output",
+                     "--weighting", "--noise-frame", "--rotation-sigma",
                      "--quaternion-order", "T_flange<-cam"):  # fmt: skip
             assert flag in out
 

@@ -122,9 +122,11 @@ def test_calibrate_with_zero_weights_is_calibrate_of_the_subset(case):
     w[keep] = 1.0
     sub = jaxcal.calibrate(A[keep], B[keep], **kw)
     full = jaxcal.calibrate(A, B, weights=jnp.asarray(2.5 * w), **kw)
-    # The two paths round differently and the LM stops within ~1e-8 of the data scale; the
-    # Huber case (reweighting rounds) differed by 2e-7 mm in X and 4e-9 relative in E.
-    t = 1e-9 if case != "huber" else 1e-8
+    # The two paths round differently and the LM stops within ~1e-8 of the data scale (its
+    # tolerance). The Huber case (reweighting rounds, whose last LM starts close and stops
+    # early) differed by 2e-7 mm in X and 4e-9 relative in E, 1.0e-8 once jitted: E is not
+    # the objective it minimises, so E moves to first order with X, to the LM's tolerance.
+    t = 1e-9 if case != "huber" else 3e-8
     _close(sub.X, full.X, 1e3, t)
     _close(sub.Z, full.Z, 1e3, t)
     _close(full.E, 2.5 * sub.E, float(sub.E), t)  # E carries the weights as given
@@ -132,7 +134,8 @@ def test_calibrate_with_zero_weights_is_calibrate_of_the_subset(case):
     _close(sub.covariance, full.covariance, cov_scale, 10 * t)
     _close(sub.noise_std, full.noise_std, float(jnp.max(sub.noise_std)), t)
     _close(sub.X_translation_std, full.X_translation_std, 1.0, t)
-    _close(sub.rotation_residuals_deg, full.rotation_residuals_deg[keep], 1.0, t)
+    # rotations to 10 t rad (frame choice, jitted: measured 1.6e-8 deg = 3e-10 rad apart)
+    _close(sub.rotation_residuals_deg, full.rotation_residuals_deg[keep], np.degrees(10.0), t)
     _close(sub.weights, full.weights[keep], 1.0, t)
     assert full.status == sub.status
     # the left-out poses still get their residuals

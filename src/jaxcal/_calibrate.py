@@ -9,7 +9,7 @@ import numpy as np
 import optimistix as optx
 from jaxtyping import Array, Bool, Float, Int
 
-from ._refine import Loss, Weighting, refine
+from ._refine import NOISE_FRAMES, Loss, Weighting, refine
 from ._residuals import pose_residuals
 from ._solution import prepare_pose_pairs, translation_scale
 from ._validate import (
@@ -55,6 +55,11 @@ class Calibration(eqx.Module):
     Conditioning: ``information_eigenvalues`` (ascending, of the information matrix in
     normalised units) and ``unobservable`` (12 bools: the coordinates that dominate the
     unobservable directions). Solver: ``num_steps`` and ``status`` (a :class:`RESULTS`).
+    Noise model: ``noise_std`` (translation in input units, rotation in radians, per
+    coordinate), ``noise_frame`` (index into :data:`jaxcal.NOISE_FRAMES`, ``-1`` for the
+    paper's weighting) and ``frame_held_out`` (per frame, the leave-one-out rotation (deg) and
+    translation error that chose it; zeros when the frame was not chosen), see
+    :class:`jaxcal.Refinement`.
     """
 
     X: Float[Array, "*batch 4 4"]
@@ -69,6 +74,8 @@ class Calibration(eqx.Module):
     Z_rotation_std_deg: Float[Array, "*batch 3"]
     Z_translation_std: Float[Array, "*batch 3"]
     noise_std: Float[Array, "*batch 2"]
+    noise_frame: Int[Array, "*batch"]
+    frame_held_out: Float[Array, "*batch 4 2"]
     information_eigenvalues: Float[Array, "*batch 12"]
     unobservable: Bool[Array, "*batch 12"]
     num_steps: Int[Array, "*batch"]
@@ -81,6 +88,14 @@ class Calibration(eqx.Module):
         if mask.ndim != 1:
             raise ValueError("unobservable_names() needs an unbatched Calibration")
         return [name for name, bad in zip(TANGENT_NAMES, mask, strict=True) if bad]
+
+    def noise_frame_name(self) -> str | None:
+        """The :data:`jaxcal.NOISE_FRAMES` entry used (``None`` for the paper's weighting;
+        unbatched results only)."""
+        k = np.asarray(self.noise_frame)
+        if k.ndim != 0:
+            raise ValueError("noise_frame_name() needs an unbatched Calibration")
+        return None if int(k) < 0 else NOISE_FRAMES[int(k)]
 
     def downweighted_poses(self, threshold: float = 0.5) -> list[int]:
         """Indices of poses whose robust weight is below ``threshold`` (unbatched only)."""
@@ -155,31 +170,50 @@ def calibrate(
     gets its residuals (a held-out pose). Outside ``jit`` the poses are validated
     (``ValueError`` naming the pose)
     and a degenerate configuration triggers a warning naming the unobservable coordinates;
-    inside ``jit`` read ``status``.
+    inside ``jit`` read ``status``. The solve itself is one jitted program, compiled once per
+    shape, dtype, method and options (inlined into a caller's ``jit``).
     """
     from . import LINEAR_METHODS
 
     if method not in LINEAR_METHODS:
         raise ValueError(f"method must be one of {sorted(LINEAR_METHODS)}, got {method!r}")
     A, B, pose_weights = prepare_pose_pairs(A, B, check, weights)
-    As, Bs = (A, B) if weights is None else drop_unused_poses(A, B, pose_weights)
-    X0, Z0 = LINEAR_METHODS[method](As, Bs, weights=pose_weights, check=False)
-    ref = refine(
-        As,
-        Bs,
-        X0,
-        Z0,
+    options = dict(
         weighting=weighting,
-        rotation_sigma=rotation_sigma,
-        translation_sigma=translation_sigma,
+        rotation_sigma=None if rotation_sigma is None else float(rotation_sigma),
+        translation_sigma=None if translation_sigma is None else float(translation_sigma),
         loss=loss,
-        loss_scale=loss_scale,
-        rounds=rounds if refine_solution else 0,
-        max_steps=max_steps if refine_solution else 0,
+        loss_scale=None if loss_scale is None else float(loss_scale),
+        rounds=int(rounds) if refine_solution else 0,
+        max_steps=int(max_steps) if refine_solution else 0,
         noise_frame=noise_frame,
-        weights=pose_weights,
-        check=False,
     )
+    # One jitted program per method and options (refine's keyword checks raise while it
+    # is traced, with their messages).
+    cal = _calibrate_jitted(A, B, pose_weights, method, weights is not None, **options)
+    if warn and not is_traced(A, B, cal.X) and bool(jnp.any(cal.status == RESULTS.degenerate)):
+        names = (
+            cal.unobservable_names()
+            if cal.X.ndim == 2
+            else "see Calibration.unobservable per problem"
+        )
+        warnings.warn(
+            f"AX = ZB is degenerate for these poses: unobservable coordinates {names}. "
+            "Collect poses with rotations about at least two non-parallel axes.",
+            DegenerateCalibrationWarning,
+            stacklevel=2,
+        )
+    return cal
+
+
+@eqx.filter_jit
+def _calibrate_jitted(A, B, pose_weights, method: str, weighted: bool, **options) -> Calibration:
+    """:func:`calibrate` after validation (one jitted program per method and options)."""
+    from . import LINEAR_METHODS
+
+    As, Bs = drop_unused_poses(A, B, pose_weights) if weighted else (A, B)
+    X0, Z0 = LINEAR_METHODS[method](As, Bs, weights=pose_weights, check=False)
+    ref = refine(As, Bs, X0, Z0, weights=pose_weights, check=False, **options)
     res = pose_residuals(A, B, ref.X, ref.Z)
     s = jnp.vectorize(translation_scale, signature="(n,4,4),(n,4,4),(n)->()")(As, Bs, pose_weights)
     rel, mask, degenerate = _unobservable(ref.information, s)
@@ -202,24 +236,14 @@ def calibrate(
         Z_rotation_std_deg=rZ,
         Z_translation_std=tZ,
         noise_std=ref.noise_std,
+        noise_frame=ref.noise_frame,
+        frame_held_out=ref.frame_held_out,
         information_eigenvalues=rel,
         unobservable=mask,
         num_steps=ref.num_steps,
         status=status,
         method=method,
     )
-    if warn and not is_traced(A, B, cal.X) and bool(jnp.any(degenerate)):
-        names = (
-            cal.unobservable_names()
-            if degenerate.ndim == 0
-            else "see Calibration.unobservable per problem"
-        )
-        warnings.warn(
-            f"AX = ZB is degenerate for these poses: unobservable coordinates {names}. "
-            "Collect poses with rotations about at least two non-parallel axes.",
-            DegenerateCalibrationWarning,
-            stacklevel=2,
-        )
     return cal
 
 

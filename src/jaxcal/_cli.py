@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import argparse
 import functools
+import math
 import sys
 from pathlib import Path
 
@@ -26,6 +27,9 @@ EXIT_NOT_CONVERGED = 3
 
 METHODS = ("kronecker", "dual_quaternion", "zhuang", "shah")
 SIMULATE_METHODS = (*METHODS, "calibrate")
+#: ``jaxcal.NOISE_FRAMES``, spelled out so that building the parser imports no JAX (a test
+#: checks that they agree, as for ``METHODS`` and ``jaxcal.LINEAR_METHODS``).
+NOISE_FRAMES = ("X.source", "X.target", "Z.target", "Z.source")
 
 
 class _Parser(argparse.ArgumentParser):
@@ -52,9 +56,17 @@ def _one_line(err: BaseException) -> str:
 
 
 @functools.cache
-def calibrate_jitted(method: str, refine_solution: bool, loss: str):
+def calibrate_jitted(
+    method: str,
+    refine_solution: bool,
+    loss: str,
+    weighting: str = "auto",
+    noise_frame: str | None = None,
+    sigmas: tuple[float, float] | None = None,
+):
     """``jaxcal.calibrate`` under ``equinox.filter_jit`` (cached per settings).
 
+    ``sigmas``: ``(rotation_sigma in rad, translation_sigma)`` for ``weighting="given"``.
     Inputs must already be validated (``check=False``, ``warn=False`` inside): read the
     returned ``status`` and ``unobservable`` instead of warnings.
     """
@@ -62,9 +74,22 @@ def calibrate_jitted(method: str, refine_solution: bool, loss: str):
 
     from ._calibrate import calibrate
 
+    rotation_sigma, translation_sigma = sigmas or (None, None)
+
     def run(A, B, weights=None):
         return calibrate(
-            A, B, method, refine_solution, loss=loss, weights=weights, check=False, warn=False
+            A,
+            B,
+            method,
+            refine_solution,
+            loss=loss,
+            weighting=weighting,  # type: ignore[arg-type]
+            noise_frame=noise_frame,
+            rotation_sigma=rotation_sigma,
+            translation_sigma=translation_sigma,
+            weights=weights,
+            check=False,
+            warn=False,
         )
 
     return eqx.filter_jit(run)
@@ -254,6 +279,33 @@ def build_parser() -> argparse.ArgumentParser:
         "(default: %(default)s)",
     )
     g.add_argument(
+        "--weighting",
+        choices=("auto", "given", "paper"),
+        default="auto",
+        help="auto: rotation and translation noise scales estimated from the residuals; "
+        "given: --rotation-sigma and --translation-sigma; paper: the unweighted "
+        "E = sum_i ||A_i X - Z B_i||_F^2 (default: %(default)s)",
+    )
+    g.add_argument(
+        "--noise-frame",
+        choices=NOISE_FRAMES,
+        help="frame the noise lives in (X.source: right-multiplied on B_i, X.target: right "
+        "on A_i, Z.target: left on A_i, Z.source: left on B_i); default: auto chooses by "
+        "leave-one-out loop error, given uses X.source",
+    )
+    g.add_argument(
+        "--rotation-sigma",
+        type=float,
+        metavar="DEG",
+        help="with --weighting given: rotation noise per axis, degrees",
+    )
+    g.add_argument(
+        "--translation-sigma",
+        type=float,
+        metavar="LENGTH",
+        help="with --weighting given: translation noise per coordinate, in the --units",
+    )
+    g.add_argument(
         "--exclude",
         metavar="POSES",
         help="comma-separated poses to leave out of the fit, as the report's pose column "
@@ -401,9 +453,34 @@ def _check_output_path(path: str) -> str:
     return kind
 
 
+def _noise_options(args) -> tuple[str, str | None, tuple[float, float] | None]:
+    """``(weighting, noise_frame, sigmas)`` for :func:`calibrate_jitted`; ``ValueError`` for
+    an inconsistent combination."""
+    weighting = getattr(args, "weighting", "auto")
+    frame = getattr(args, "noise_frame", None)
+    r, t = getattr(args, "rotation_sigma", None), getattr(args, "translation_sigma", None)
+    if weighting == "given":
+        if r is None or t is None:
+            raise ValueError("--weighting given needs --rotation-sigma and --translation-sigma")
+        if not (r > 0 and t > 0 and math.isfinite(r) and math.isfinite(t)):
+            raise ValueError(
+                f"--rotation-sigma and --translation-sigma must be positive, got {r:g}, {t:g}"
+            )
+        return weighting, frame, (math.radians(r), t)
+    if r is not None or t is not None:
+        raise ValueError("--rotation-sigma / --translation-sigma need --weighting given")
+    if weighting == "paper" and frame is not None:
+        raise ValueError("--noise-frame has no effect with --weighting paper (no noise model)")
+    return weighting, frame, None
+
+
 def cmd_calibrate(args) -> int:
     from . import io
 
+    try:
+        _noise_options(args)
+    except ValueError as e:
+        return _fail("calibrate", _one_line(e), EXIT_USAGE)
     try:
         if args.output:
             _check_output_path(args.output)
@@ -533,11 +610,12 @@ def _calibrate_poses(
     check_pose_pairs(A, B)
     excluded = _excluded(getattr(args, "exclude", None), labels, n)
     refine = not args.no_refine
+    noise = _noise_options(args)
     with io._float64():
         weights = None
         if excluded:
             weights = jnp.ones(n, jnp.float64).at[jnp.asarray(excluded)].set(0.0)
-        cal = calibrate_jitted(args.method, refine, args.loss)(
+        cal = calibrate_jitted(args.method, refine, args.loss, *noise)(
             jnp.asarray(A, jnp.float64), jnp.asarray(B, jnp.float64), weights
         )
         cal = _to_numpy(cal)
@@ -549,6 +627,7 @@ def _calibrate_poses(
         convention=check,
         refined=refine,
         loss=args.loss if refine else None,
+        weighting=noise[0],
         pose_labels=labels,
         excluded=excluded,
     )
@@ -583,6 +662,8 @@ def _calibrate_poses(
             method=args.method,
             refined=refine,
             loss=args.loss if refine else None,
+            weighting=noise[0],
+            noise_frame_name=cal.noise_frame_name(),
             status=name,
             status_message=status_message(cal.status),
             units=units,

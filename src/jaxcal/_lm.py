@@ -83,11 +83,11 @@ def dense_jacobian(fn, jacobian=None):
         if _is_zero(dy):
             out = fn(y, args)
             tangent = jnp.zeros_like(out)
-        elif jacobian is None:  # the primal rides along as jacfwd's aux: fn is traced once
-            J, out = jax.jacfwd(with_primal, has_aux=True)(y, args)
-            tangent = J @ dy
         else:
-            out, J = jacobian(y, args)
+            if jacobian is None:  # the primal rides along as jacfwd's aux: fn is traced once
+                J, out = jax.jacfwd(with_primal, has_aux=True)(y, args)
+            else:
+                out, J = jacobian(y, args)
             tangent = J @ dy
         leaves = jax.tree_util.tree_leaves(dargs, is_leaf=_is_zero)
         if not all(_is_zero(t) for t in leaves):

@@ -62,6 +62,7 @@ from jaxtyping import Array, Float, Int
 
 from ._lm import dense_jacobian, levenberg_marquardt
 from ._se3 import (
+    _blocks,
     se3_exp,
     se3_exp_minus_identity,
     se3_inverse,
@@ -106,7 +107,12 @@ class Refinement(eqx.Module):
     (input length units, radians): estimated (``"auto"``), given (``"given"``), or the RMS
     of the residuals (``"paper"``). ``information``: ``J^T J`` of the whitened problem,
     12 x 12 over ``(dx, dz)`` with translations in input units. ``num_steps``: LM steps over
-    all rounds. ``result``: optimistix status of the last solve.
+    all rounds. ``result``: optimistix status of the last solve. ``noise_frame``: index into
+    :data:`NOISE_FRAMES` of the frame whose whitening was used (``-1`` for ``"paper"``).
+    ``frame_held_out``: ``(4, 2)``, per frame, the leave-one-out loop error that chose it
+    (rotation in degrees, translation in input units; RMS over the poses for the squared
+    loss, median for the robust ones); zeros unless the frame was chosen (``"auto"`` with
+    ``noise_frame=None``).
     """
 
     X: Float[Array, "*batch 4 4"]
@@ -119,6 +125,8 @@ class Refinement(eqx.Module):
     covariance: Float[Array, "*batch 12 12"]
     num_steps: Int[Array, "*batch"]
     result: optx.RESULTS
+    noise_frame: Int[Array, "*batch"]
+    frame_held_out: Float[Array, "*batch 4 2"]
 
 
 def _bcast(T, like):
@@ -182,8 +190,7 @@ def paper_jacobian(A, B, X, Z) -> Float[Array, "n 12 12"]:
 def adjoint(T: Float[Array, "*batch 4 4"]) -> Float[Array, "*batch 6 6"]:
     """``Ad(T) = [[R, [t]x R], [0, R]]`` on ``(rho, omega)``: ``log(T e T^-1) = Ad(T) log(e)``."""
     R, t = T[..., :3, :3], T[..., :3, 3]
-    top = jnp.concatenate([R, hat(t) @ R], axis=-1)
-    return jnp.concatenate([top, jnp.concatenate([jnp.zeros_like(R), R], axis=-1)], axis=-2)
+    return _blocks(R, hat(t) @ R)
 
 
 def noise_frame_poses(A, B, X, Z, frame: Float[Array, "4"]) -> Float[Array, "n 4 4"]:
@@ -536,8 +543,16 @@ def _refine_single(
         total_steps = jnp.sum(outs[3])
         outs = jax.tree_util.tree_map(lambda x: x[k], outs)
         outs = (*outs[:3], total_steps, *outs[4:])
+        frame_index = k.astype(jnp.int32)
+        # Reported as RMS (squared loss: sums over the poses in use) or medians, in degrees
+        # and input length units: the same order as the sums/medians that chose the frame.
+        mean = held_out_errors / (jnp.maximum(n_eff, 1.0) if loss == "squared" else 1.0)
+        to_user = jnp.stack([jnp.degrees(jnp.ones((), dtype)), s])
+        frame_held_out = jnp.sqrt(jnp.maximum(mean, jnp.finfo(dtype).tiny)) * to_user[None, :]
     else:
         outs, _ = fit(jax.nn.one_hot(frame or 0, 4, dtype=dtype))
+        frame_index = jnp.asarray(-1 if weighting == "paper" else frame or 0, jnp.int32)
+        frame_held_out = jnp.zeros((4, 2), dtype)
     X, Z, w, steps, result, info, cov, objective, variances = outs
     # Back to input length units: tangent order (rho_X, omega_X, rho_Z, omega_Z).
     Ds = jnp.concatenate([jnp.full(3, s), jnp.ones(3, dtype)])
@@ -548,7 +563,10 @@ def _refine_single(
     Xu, Zu = X.at[:3, 3].multiply(s), Z.at[:3, 3].multiply(s)
     D_loop = A @ _bcast(Xu, A) - _bcast(Zu, B) @ B
     E = jnp.sum(pose_weights * jnp.sum(D_loop * D_loop, axis=(-2, -1)))
-    return Xu, Zu, E, objective, w, noise_std, info_user, cov_user, steps, result
+    return (
+        *(Xu, Zu, E, objective, w, noise_std, info_user, cov_user, steps, result),
+        *(frame_index, frame_held_out),
+    )
 
 
 def linearised_statistics(
@@ -635,7 +653,8 @@ def refine(
     differentiable (optimistix's implicit adjoint) with respect to ``A``, ``B``, ``X0``,
     ``Z0``. ``weights`` (``(..., n)``, default all 1): relative per-pose weights of the
     squared residuals; a pose of weight 0 is left out of the fit (the noise scales and the
-    covariance count the poses of positive weight).
+    covariance count the poses of positive weight). After validation it runs as one jitted
+    program, compiled once per shape, dtype and options.
     """
     A, B, pose_weights = prepare_pose_pairs(A, B, check, weights)
     if weights is not None:
@@ -659,20 +678,30 @@ def refine(
                 f"translation_sigma={translation_sigma}"
             )
     sigmas = jnp.asarray([translation_sigma or 1.0, rotation_sigma or 1.0], dtype=A.dtype)
-    single = partial(
-        _refine_single,
-        sigmas=sigmas,
+    return _refine_jitted(
+        A,
+        B,
+        X0,
+        Z0,
+        pose_weights,
+        sigmas,
         weighting=weighting,
         loss=loss,
         loss_scale=LOSS_SCALES[loss] if loss_scale is None else float(loss_scale),
-        rounds=rounds,
-        max_steps=max_steps,
+        rounds=int(rounds),
+        max_steps=int(max_steps),
         frame=None if noise_frame is None else NOISE_FRAMES.index(noise_frame),
     )
+
+
+@eqx.filter_jit
+def _refine_jitted(A, B, X0, Z0, pose_weights, sigmas, **options) -> Refinement:
+    """:func:`refine` after validation: one jitted program per set of ``options`` (static),
+    shape and dtype, with the batch dimensions vmapped."""
     batch = A.shape[:-3]
     X0 = jnp.broadcast_to(X0, (*batch, 4, 4))
     Z0 = jnp.broadcast_to(Z0, (*batch, 4, 4))
-    fn = single
+    fn = partial(_refine_single, sigmas=sigmas, **options)
     for _ in batch:
         fn = jax.vmap(fn)
     return Refinement(*fn(A, B, X0, Z0, pose_weights))

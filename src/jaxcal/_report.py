@@ -98,6 +98,41 @@ def _pose_block(name, frame, meaning, T, t_std, r_std, units: str) -> list[str]:
     return lines
 
 
+#: Where each of :data:`jaxcal.NOISE_FRAMES` puts the noise.
+_FRAME_MEANING = {
+    "X.source": "right-multiplied on B_i",
+    "X.target": "right-multiplied on A_i",
+    "Z.target": "left-multiplied on A_i",
+    "Z.source": "left-multiplied on B_i",
+}
+
+
+def _noise_lines(cal, units: str, weighting: str | None = None) -> list[str]:
+    """The noise model: scales per coordinate, frame, and the held-out errors that chose it."""
+    from ._refine import NOISE_FRAMES
+
+    std, k = _get(cal, "noise_std"), getattr(cal, "noise_frame", None)
+    if std is None or k is None:
+        return []
+    k = int(np.asarray(k))
+    scales = f"rotation {np.degrees(std[1]):.3g} deg, translation {std[0]:.3g} {units}"
+    if k < 0:
+        return [f"Noise:    unweighted E (the paper's); residual RMS per coordinate {scales}"]
+    name = NOISE_FRAMES[k]
+    how = {"auto": "estimated, ", "given": "given, "}.get(weighting or "", "")
+    lines = [f"Noise:    {how}per coordinate {scales}, in frame {name} ({_FRAME_MEANING[name]})"]
+    held = _get(cal, "frame_held_out")
+    if held is not None and np.any(held > 0):
+        cells = [
+            f"{f} {r:.4g} / {t:.4g}" + (" *" if i == k else "")
+            for i, (f, (r, t)) in enumerate(zip(NOISE_FRAMES, held, strict=True))
+        ]
+        head = f"leave-one-out loop error (rotation deg / {units}) per frame, * chosen:"
+        lines.append("          " + head)
+        lines.append("            " + ",   ".join(cells))
+    return lines
+
+
 def _get(cal, name):
     v = getattr(cal, name, None)
     return None if v is None else np.asarray(v, dtype=np.float64)
@@ -113,6 +148,7 @@ def format_report(
     convention=None,
     refined: bool | None = None,
     loss: str | None = None,
+    weighting: str | None = None,
     pose_labels=None,
     outlier_factor: float = OUTLIER_FACTOR,
     weight_threshold: float = WEIGHT_THRESHOLD,
@@ -121,14 +157,17 @@ def format_report(
 ) -> str:
     """The text report of an (unbatched) :class:`jaxcal.Calibration`.
 
-    Sections: set-up and method, ``X`` and ``Z`` (matrix, translation with its standard
-    deviation, quaternion ``wxyz``, rotation standard deviation), the fit (``E``, residual
+    Sections: set-up, method and noise model (scales, frame), ``X`` and ``Z`` (matrix,
+    translation with its standard deviation, quaternion ``wxyz``, rotation standard
+    deviation), the fit (``E``, residual
     summary, per-pose table with outliers flagged: residual above ``outlier_factor`` times
     the median, or robust weight below ``weight_threshold``), the status, the degeneracy
     verdict (unobservable coordinates), and the convention check (``convention``, a
     :class:`jaxcal._conventions.ConventionReport`) when given. ``units`` labels lengths;
     ``setup`` names the frames of ``X`` and ``Z``; ``pose_labels`` names the rows (default
     the pose index); ``max_rows`` shortens the table to the flagged and the worst poses.
+    ``weighting`` (``"auto"``, ``"given"``, ``"paper"``) labels the noise line (estimated or
+    given scales); the noise frame and the held-out errors that chose it come from ``cal``.
     ``A``, ``B`` are only used for the pose count when given. ``excluded``: indices of poses
     left out of the fit (pose weight 0): marked ``EXCLUDED``, their residuals are held-out
     ones, and the summary, the medians and the outlier test cover the fitted poses only.
@@ -161,6 +200,7 @@ def format_report(
         if steps is not None:
             how += f", {int(np.asarray(steps))} steps"
     L.append(f"Method:   {how}")
+    L += _noise_lines(cal, u, weighting)
     excluded = sorted(int(i) for i in excluded)
     if excluded:
         L.append(f"Poses:    {n - len(excluded)} fitted + {len(excluded)} excluded    Units: {u}")

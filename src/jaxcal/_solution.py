@@ -1,8 +1,10 @@
 """The result of a linear solver, and the plumbing shared by all of them."""
 
 from collections.abc import Callable
+from functools import partial
 
 import equinox as eqx
+import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Float
 
@@ -39,9 +41,17 @@ def prepare_pose_pairs(A, B, check: bool, weights=None) -> tuple[Array, Array, A
 
 def solve_batched(single: Callable, A, B, check: bool, weights=None) -> LinearSolution:
     """Apply a single-problem solver ``(n,4,4),(n,4,4),(n) -> (4,4),(4,4)`` over batch dims
-    (the last argument: per-pose weights, see :func:`jaxcal._validate.as_pose_weights`)."""
+    (the last argument: per-pose weights, see :func:`jaxcal._validate.as_pose_weights`).
+
+    Validation (``check``) runs outside, the solve as one jitted program (cached per solver,
+    shape and dtype; inside a caller's ``jit`` it is inlined)."""
     A, B, w = prepare_pose_pairs(A, B, check, weights)
-    if weights is not None:
+    return _solve_jitted(single, A, B, w, weights is not None)
+
+
+@partial(jax.jit, static_argnums=(0, 4))
+def _solve_jitted(single: Callable, A, B, w, weighted: bool) -> LinearSolution:
+    if weighted:
         A, B = drop_unused_poses(A, B, w)
     X, Z = jnp.vectorize(single, signature="(n,4,4),(n,4,4),(n)->(4,4),(4,4)")(A, B, w)
     return LinearSolution(X, Z)
