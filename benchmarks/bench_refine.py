@@ -13,7 +13,8 @@ Speed: ``refine(weighting="paper")`` of a batch under jit+vmap (and jit+lax.map)
 residuals of ``A_i X - Z B_i`` and the 25-residual form jaxcal solves (same ``E``). With
 ``XLA_FLAGS=--xla_force_host_platform_device_count=2`` (one CPU "device" per core) the batch
 is also split over the devices, one piece each, run concurrently (lax.map inside: the
-vmapped LM hung when two such devices ran it at once).
+vmapped LM hung when two such devices ran it at once). Then plain calls outside ``jit``
+(first and later calls) and the compile time of each jitted entry point.
 """
 
 import argparse
@@ -182,6 +183,27 @@ def speed(batch, n):
         )
 
 
+def call_times(n=20):
+    """Wall time of plain calls outside ``jit`` (validation, then the solver's own cached
+    jitted program): the first call compiles it, later ones (also on new data of the same
+    shape) reuse it."""
+    print(f"\nCalls outside jit, one problem, n = {n} (first call compiles)")
+    problems = [jaxcal.simulate_problem(jax.random.key(k), n) for k in (11, 12)]
+    entry = {
+        "kronecker": jaxcal.kronecker,
+        "dual_quaternion": jaxcal.dual_quaternion,
+        "calibrate (default)": lambda A, B: jaxcal.calibrate(A, B, warn=False),
+    }
+    print(f"  {'function':<22}{'first s':>9}{'again ms':>10}{'new data ms':>13}")
+    for name, f in entry.items():
+        times = []
+        for p in (problems[0], problems[0], problems[1]):
+            t = time.perf_counter()
+            jax.block_until_ready(f(p.A, p.B))
+            times.append(time.perf_counter() - t)
+        print(f"  {name:<22}{times[0]:>9.2f}{1e3 * times[1]:>10.1f}{1e3 * times[2]:>13.1f}")
+
+
 def compile_times(n=20):
     """Cold compile time of each jitted entry point on one problem, then ``calibrate`` again
     from JAX's persistent compilation cache (a fresh process that finds it warm)."""
@@ -223,6 +245,7 @@ def main():
     print(f"jax {jax.__version__}, backend {jax.default_backend()}")
     speed(a.speed_batch, 20)
     accuracy(a.trials, a.n)
+    call_times()
     compile_times()
 
 
