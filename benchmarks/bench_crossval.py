@@ -75,9 +75,14 @@ def cross_validate(name, A, B, masks):
 
         def one(w, kw=kw):
             cal = jaxcal.calibrate(Aj, Bj, weights=w, check=False, warn=False, **kw)
-            return cal.X, cal.Z, cal.rotation_residuals_deg, cal.translation_residuals
+            residuals = (cal.rotation_residuals_deg, cal.translation_residuals)
+            return cal.X, cal.Z, *residuals, cal.noise_frame
 
-        X, Z, rot, tr = jax.block_until_ready(jax.jit(lambda W: jax.lax.map(one, W))(W))
+        X, Z, rot, tr, frames = jax.block_until_ready(jax.jit(lambda W: jax.lax.map(one, W))(W))
+        chosen = [jaxcal.NOISE_FRAMES[k] if k >= 0 else "-" for k in np.asarray(frames)]
+        if "weighting" not in kw:
+            counts = {f: chosen.count(f) for f in dict.fromkeys(chosen)}
+            print(f"  {name}, {label}: noise frame per fold {counts}")
         medians = pooled(X, Z)
         # calibrate's own residuals of the held-out poses agree with the NumPy ones
         rot, tr = np.asarray(rot)[held_out], np.asarray(tr)[held_out]

@@ -58,6 +58,15 @@ def test_demo_prints_every_method(capsys):
     assert rot_x < 1.0 and rot_z < 1.0 and trans_x < 10.0 and trans_z < 10.0
 
 
+def test_demo_report_names_the_noise_model(capsys):
+    assert main(["demo", "--report"]) == 0
+    out = capsys.readouterr().out
+    assert "jaxcal calibration report" in out
+    noise = next(ln for ln in out.splitlines() if ln.startswith("Noise:"))
+    assert noise.startswith("Noise:    estimated, per coordinate rotation")
+    assert "per frame, * chosen:" in out
+
+
 def test_calibrate_writes_result(files, scene, tmp_path, capsys):
     robot, camera = files
     out = tmp_path / "result.json"

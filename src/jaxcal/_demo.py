@@ -306,7 +306,9 @@ def run_demo(n: int = 20, seed: int = 0, *, report: bool = False, out=None) -> d
 
         print("", file=out)
         print(
-            format_report(cal, A=A, B=B, units="mm", setup=scene.setup, convention=check),
+            format_report(
+                cal, A=A, B=B, units="mm", setup=scene.setup, convention=check, weighting="auto"
+            ),
             file=out,
         )
     return results
