@@ -367,3 +367,24 @@ def test_noise_frame_choice_is_reported_with_its_leave_one_out_errors():
     np.testing.assert_array_equal(batch.noise_frame, [k, k])
     with pytest.raises(ValueError, match="unbatched"):
         batch.noise_frame_name()
+
+
+@pytest.mark.parametrize("weighting", ["auto", "paper"])
+def test_float32_calibrate_matches_float64(weighting):
+    """float32 in, float32 out, with x64 enabled and strict dtype promotion (conftest): the
+    LM's step size used to be float64 there (optimistix starts it as ``jnp.array(1.0)``) and
+    lineax refused the mixed-precision damped system. The float32 estimate agrees with the
+    float64 one to float32 round-off amplified by the conditioning."""
+    p = jaxcal.simulate_problem(jax.random.key(4), 20)
+    A32, B32 = p.A.astype(jnp.float32), p.B.astype(jnp.float32)
+    c32 = jaxcal.calibrate(A32, B32, weighting=weighting)
+    c64 = jaxcal.calibrate(p.A, p.B, weighting=weighting)
+    for field in ("X", "Z", "E", "covariance", "noise_std", "frame_held_out"):
+        assert getattr(c32, field).dtype == jnp.float32, field
+    assert c32.status == jaxcal.RESULTS.successful
+    assert np.all(np.isfinite(np.asarray(c32.covariance)))
+    assert int(c32.noise_frame) == int(c64.noise_frame)
+    for T32, T64 in ((c32.X, c64.X), (c32.Z, c64.Z)):
+        rot, trans = _errors(np.asarray(T32, np.float64), T64)
+        print(f"\nfloat32 vs float64 ({weighting}): {rot:.1e} deg, {trans:.1e} mm")
+        assert rot < 1e-4 and trans < 0.01  # measured <= 7.4e-6 deg, 2.4e-4 mm

@@ -25,13 +25,27 @@ from jax.custom_derivatives import SymbolicZero
 ROUNDOFF = 64.0
 
 
+def _dtype(y):
+    return jnp.result_type(*jax.tree_util.tree_leaves(y))
+
+
 class RoundoffTrustRegion(optx.ClassicalTrustRegion):
-    """:class:`optimistix.ClassicalTrustRegion` that accepts steps that are round-off."""
+    """:class:`optimistix.ClassicalTrustRegion` that accepts steps that are round-off.
+
+    Its step size also keeps the dtype of ``y``: optimistix's starts as ``jnp.array(1.0)``
+    and is multiplied by array constants, float64 when x64 is enabled, which made the damped
+    system of a float32 problem mixed-precision (lineax refused it).
+    """
+
+    def init(self, y, f_info_struct):
+        state = super().init(y, f_info_struct)
+        return eqx.tree_at(lambda s: s.step_size, state, state.step_size.astype(_dtype(y)))
 
     def step(self, first_step, y, y_eval, f_info, f_eval_info, state):
         step_size, accept, result, new_state = super().step(
             first_step, y, y_eval, f_info, f_eval_info, state
         )
+        step_size = step_size.astype(_dtype(y))
         f_min = f_info.as_min()
         tol = ROUNDOFF * jnp.finfo(f_min.dtype).eps * jnp.abs(f_min)
         y_diff = jax.tree_util.tree_map(lambda a, b: a - b, y_eval, y)
