@@ -388,3 +388,40 @@ def test_float32_calibrate_matches_float64(weighting):
         rot, trans = _errors(np.asarray(T32, np.float64), T64)
         print(f"\nfloat32 vs float64 ({weighting}): {rot:.1e} deg, {trans:.1e} mm")
         assert rot < 1e-4 and trans < 0.01  # measured <= 7.4e-6 deg, 2.4e-4 mm
+
+
+def test_plain_calls_compile_once_per_shape():
+    """Outside ``jit`` the solvers validate and then run their own cached jitted program: a
+    second call on new data of the same shape compiles nothing (before, optimistix re-traced
+    and re-compiled the LM on every plain ``calibrate`` call: 3.6-4.8 s each), a new shape
+    compiles again."""
+    import logging
+
+    class Messages(logging.Handler):
+        def __init__(self):
+            super().__init__()
+            self.messages = []
+
+        def emit(self, record):
+            self.messages.append(record.getMessage())
+
+    first, second = (jaxcal.simulate_problem(jax.random.key(k), 12) for k in (1, 2))
+    calls = {
+        "calibrate": lambda A, B: jaxcal.calibrate(A, B),
+        "refine": lambda A, B: jaxcal.refine(A, B, first.X, first.Z, weighting="paper"),
+        "kronecker": jaxcal.kronecker,
+    }
+    for f in calls.values():
+        jax.block_until_ready(f(first.A, first.B))
+    handler, logger = Messages(), logging.getLogger("jax")
+    logger.addHandler(handler)
+    try:
+        with jax.log_compiles():
+            for name, f in calls.items():
+                jax.block_until_ready(f(second.A, second.B))
+                compiled = [m for m in handler.messages if m.startswith("Compiling")]
+                assert compiled == [], (name, compiled)
+            jax.block_until_ready(jaxcal.kronecker(second.A[:11], second.B[:11]))
+            assert any(m.startswith("Compiling") for m in handler.messages)
+    finally:
+        logger.removeHandler(handler)
