@@ -478,7 +478,7 @@ def cmd_calibrate(args) -> int:
     from . import io
 
     try:
-        _noise_options(args)
+        noise = _noise_options(args)
     except ValueError as e:
         return _fail("calibrate", _one_line(e), EXIT_USAGE)
     try:
@@ -518,7 +518,7 @@ def cmd_calibrate(args) -> int:
         out_units = args.units or ru
         robot_poses = _rescale(robot.poses, ru, out_units)
         camera_poses = _rescale(camera.poses, cu, out_units)
-        return _calibrate_poses(args, robot_poses, camera_poses, out_units, ru, cu, labels)
+        return _calibrate_poses(args, noise, robot_poses, camera_poses, out_units, ru, cu, labels)
     except (ValueError, OSError) as e:  # PoseFileError is a ValueError
         return _fail("calibrate", _one_line(e))
 
@@ -559,7 +559,7 @@ def _pair_index(camera, column: str, n_robot: int, path) -> list[int]:
 
 
 def _calibrate_poses(
-    args, robot_poses, camera_poses, units, robot_units, camera_units, labels=None
+    args, noise, robot_poses, camera_poses, units, robot_units, camera_units, labels=None
 ) -> int:
     import jax.numpy as jnp
     import numpy as np
@@ -610,7 +610,6 @@ def _calibrate_poses(
     check_pose_pairs(A, B)
     excluded = _excluded(getattr(args, "exclude", None), labels, n)
     refine = not args.no_refine
-    noise = _noise_options(args)
     with io._float64():
         weights = None
         if excluded:

@@ -657,8 +657,6 @@ def refine(
     program, compiled once per shape, dtype and options.
     """
     A, B, pose_weights = prepare_pose_pairs(A, B, check, weights)
-    if weights is not None:
-        A, B = drop_unused_poses(A, B, pose_weights)
     X0 = jnp.asarray(X0, A.dtype)
     Z0 = jnp.asarray(Z0, A.dtype)
     if weighting not in ("auto", "given", "paper"):
@@ -685,6 +683,7 @@ def refine(
         Z0,
         pose_weights,
         sigmas,
+        weighted=weights is not None,
         weighting=weighting,
         loss=loss,
         loss_scale=LOSS_SCALES[loss] if loss_scale is None else float(loss_scale),
@@ -695,9 +694,11 @@ def refine(
 
 
 @eqx.filter_jit
-def _refine_jitted(A, B, X0, Z0, pose_weights, sigmas, **options) -> Refinement:
+def _refine_jitted(A, B, X0, Z0, pose_weights, sigmas, weighted: bool, **options) -> Refinement:
     """:func:`refine` after validation: one jitted program per set of ``options`` (static),
-    shape and dtype, with the batch dimensions vmapped."""
+    shape and dtype, with the batch dimensions vmapped (``weighted``: weight-0 poses given)."""
+    if weighted:
+        A, B = drop_unused_poses(A, B, pose_weights)
     batch = A.shape[:-3]
     X0 = jnp.broadcast_to(X0, (*batch, 4, 4))
     Z0 = jnp.broadcast_to(Z0, (*batch, 4, 4))
