@@ -25,7 +25,7 @@ are worst in rotation on ali2019_kuka_1.)
   the refinement, exact refits for Kronecker), RMS or median over the training poses; and
   the same falling back to Kronecker where no candidate is below 1.
 
-Slow (every candidate is one jitted fit per fold, ~5 min in all on 2 cores).
+Every candidate is one jitted fit per fold (~2 min in all on 2 cores).
 """
 
 import argparse
