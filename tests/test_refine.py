@@ -8,6 +8,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+import helpers
 import jaxcal
 
 
@@ -173,6 +174,66 @@ def test_gradient_finite_at_zero_noise():
 
     g = jax.grad(f)(A)
     assert jnp.all(jnp.isfinite(g))
+
+
+@pytest.mark.parametrize("weighting", ["auto", "paper"])
+def test_special_rotations_recovered_with_finite_gradients(weighting):
+    """``calibrate`` at the special points of SO(3), noise-free, 5 poses: ``X``, ``Z`` or both
+    the identity or 180-degree rotations, ``A_i`` rotations by 180 degrees, relative rotations
+    of 180 degrees between poses (``helpers.nasty_cases``, the linear solvers' cases).
+
+    Exact recovery, every field finite, a clean status, and a finite gradient of a function
+    of ``(X, Z)`` with respect to tangent perturbations of the ``A_i``. For the paper's
+    weighting it matches central differences; with ``"auto"`` the noise scales estimated
+    from zero residuals are at their floor, and the weighting a perturbation induces depends
+    on its direction, so the derivative there is finite but not a linear map to compare.
+    """
+    cases = helpers.nasty_cases()
+    names = list(cases)
+    batch = helpers.stack_problems([p for p, _ in cases.values()])
+    A, B = jnp.asarray(batch.A), jnp.asarray(batch.B)
+    n = A.shape[1]
+    w1 = jax.random.normal(jax.random.key(31), (4, 4), jnp.float64)
+    w2 = jax.random.normal(jax.random.key(32), (4, 4), jnp.float64)
+
+    def f(xi, A, B):
+        cal = jaxcal.calibrate(A @ jaxcal.se3_exp(xi), B, weighting=weighting, check=False)
+        return jnp.sum(cal.X * w1) + jnp.sum(cal.Z * w2), cal
+
+    xi0 = jnp.zeros((len(names), n, 6), jnp.float64)
+    value_and_grad = jax.jit(jax.vmap(jax.value_and_grad(f, has_aux=True)))
+    (_, cal), g = value_and_grad(xi0, A, B)
+    er_x, et_x = _errors(cal.X, batch.X)
+    er_z, et_z = _errors(cal.Z, batch.Z)
+    # translation tolerance relative to each problem's data scale (its largest translation)
+    t_all = np.concatenate([batch.A[..., :3, 3], batch.B[..., :3, 3]], axis=1)
+    scale = np.maximum(np.linalg.norm(t_all, axis=-1).max(axis=1), 1.0)
+    for i, name in enumerate(names):
+        assert max(er_x[i], er_z[i]) < np.degrees(1e-9), (name, er_x[i], er_z[i])
+        assert max(et_x[i], et_z[i]) < 1e-7 * scale[i], (name, et_x[i], et_z[i])
+    for leaf in jax.tree_util.tree_leaves(cal):
+        if jnp.issubdtype(jnp.asarray(leaf).dtype, jnp.floating):
+            assert np.isfinite(np.asarray(leaf)).all()
+    worst_t = float(max((et_x / scale).max(), (et_z / scale).max()))
+    print(
+        f"\n{weighting}: worst rotation {np.radians(max(er_x.max(), er_z.max())):.1e} rad, "
+        f"translation {worst_t:.1e} of the data scale"
+    )
+    status = np.asarray(cal.status._value)
+    assert np.all(status == 0), [(name, int(c)) for name, c in zip(names, status, strict=True)]
+    g = np.asarray(g)
+    bad = [name for name, gi in zip(names, g, strict=True) if not np.isfinite(gi).all()]
+    assert not bad, f"non-finite gradient: {bad}"
+    assert (np.abs(g).reshape(len(names), -1).max(axis=1) > 0).all()
+    if weighting == "paper":
+        d = jax.random.normal(jax.random.key(33), xi0.shape, jnp.float64)
+        h = 1e-4
+        values = jax.jit(jax.vmap(lambda xi, A, B: f(xi, A, B)[0]))
+        fd = (np.asarray(values(h * d, A, B)) - np.asarray(values(-h * d, A, B))) / (2 * h)
+        directional = np.einsum("bij,bij->b", g, np.asarray(d))
+        rel = np.abs(directional - fd) / np.maximum(np.abs(fd), 1e-6)
+        print(f"paper: gradient vs central differences, worst relative error {rel.max():.1e}")
+        np.testing.assert_allclose(directional, fd, rtol=1e-4, atol=1e-6)
 
 
 def _in_chunks(fn, A, B, size=100):
