@@ -26,6 +26,7 @@ import numpy as np
 jax.config.update("jax_enable_x64", True)
 
 import jaxcal  # noqa: E402
+from jaxcal._jit_options import FAST_COMPILE  # noqa: E402
 
 
 def _err(T, T0):
@@ -205,8 +206,10 @@ def call_times(n=20):
 
 
 def compile_times(n=20):
-    """Cold compile time of each jitted entry point on one problem, then ``calibrate`` again
-    from JAX's persistent compilation cache (a fresh process that finds it warm)."""
+    """Cold compile time of each jitted entry point on one problem, with XLA's default
+    options and with those jaxcal's plain calls use for one problem on CPU
+    (``jaxcal._jit_options.FAST_COMPILE``), then ``calibrate`` again from JAX's persistent
+    compilation cache (a fresh process that finds it warm)."""
     import tempfile
 
     p = jaxcal.simulate_problem(jax.random.key(5), n)
@@ -217,11 +220,16 @@ def compile_times(n=20):
         A, B, X0, Z0, noise_frame="X.source"
     )
     entry["calibrate (default)"] = lambda A, B: jaxcal.calibrate(A, B, warn=False)
-    print(f"\nCompile time, one problem, n = {n} (jax.jit(f).lower(A, B).compile())")
+    print(f"\nCompile time, one problem, n = {n} (jax.jit(f).lower(A, B).compile(options)):")
+    print("XLA's default options (inside your jit) / the options of jaxcal's plain calls")
+    fast = dict(FAST_COMPILE) if jax.default_backend() == "cpu" else None
     for name, f in entry.items():
-        t = time.perf_counter()
-        jax.jit(lambda A, B, f=f: f(A, B)).lower(p.A, p.B).compile()
-        print(f"  {name:<26} {time.perf_counter() - t:6.2f} s")
+        times = []
+        for options in (None, fast):
+            t = time.perf_counter()
+            jax.jit(lambda A, B, f=f: f(A, B)).lower(p.A, p.B).compile(options)
+            times.append(time.perf_counter() - t)
+        print(f"  {name:<26} {times[0]:6.2f} s {times[1]:6.2f} s")
     # Last in the run: JAX initialises the cache once per process and keeps the folder.
     jax.config.update("jax_compilation_cache_dir", tempfile.mkdtemp(prefix="jaxcal-bench-"))
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)

@@ -486,3 +486,32 @@ def test_plain_calls_compile_once_per_shape():
             assert any(m.startswith("Compiling") for m in handler.messages)
     finally:
         logger.removeHandler(handler)
+
+
+def test_plain_calls_compile_options(monkeypatch):
+    """Plain calls compile a single problem with XLA:CPU's fast-compile options and a batch
+    with the faster-compiling fusion emitter only (``jaxcal._jit_options``); under a
+    caller's ``jit`` none are passed (JAX refuses them on nested programs), and the results
+    agree with the caller-jitted ones to round-off."""
+    from jaxcal import _jit_options as opts
+
+    A = jnp.zeros((5, 4, 4))
+    if jax.default_backend() == "cpu":
+        assert opts.compile_options(False, A) == opts.FAST_COMPILE
+        assert opts.compile_options(True, A) == opts.BATCH
+        monkeypatch.setenv(opts.FAST_COMPILE_ENV, "0")
+        assert opts.compile_options(False, A) == opts.BATCH
+        monkeypatch.delenv(opts.FAST_COMPILE_ENV)
+    traced = jax.jit(lambda A: jnp.asarray(len(opts.compile_options(False, A))))(A)
+    assert int(traced) == 0
+    prob = jaxcal.simulate_problem(jax.random.key(41), 10)
+    plain = jaxcal.calibrate(prob.A, prob.B)
+    jitted = jax.jit(lambda A, B: jaxcal.calibrate(A, B, check=False, warn=False))(prob.A, prob.B)
+    np.testing.assert_allclose(plain.E, jitted.E, rtol=1e-12)
+    np.testing.assert_allclose(plain.X, jitted.X, rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(plain.covariance, jitted.covariance, rtol=1e-8, atol=1e-20)
+    batch = jaxcal.simulate_batch(jax.random.key(42), 3, 10)
+    X, Z = jaxcal.kronecker(batch.A, batch.B)
+    X_jit, Z_jit = jax.jit(jaxcal.kronecker)(batch.A, batch.B)
+    np.testing.assert_allclose(X, X_jit, rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(Z, Z_jit, rtol=1e-12, atol=1e-9)

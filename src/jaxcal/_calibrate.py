@@ -9,6 +9,7 @@ import numpy as np
 import optimistix as optx
 from jaxtyping import Array, Bool, Float, Int
 
+from ._jit_options import compile_options, filter_jit_with
 from ._refine import NOISE_FRAMES, Loss, Weighting, refine
 from ._residuals import pose_residuals
 from ._solution import prepare_pose_pairs, translation_scale
@@ -190,7 +191,9 @@ def calibrate(
     )
     # One jitted program per method and options (refine's keyword checks raise while it
     # is traced, with their messages).
-    cal = _calibrate_jitted(A, B, pose_weights, method, weights is not None, **options)
+    top_level = compile_options(A.ndim > 3, A, B, pose_weights)
+    calibrate_jitted = filter_jit_with(_calibrate_jitted, top_level)
+    cal = calibrate_jitted(A, B, pose_weights, method, weights is not None, **options)
     if warn and not is_traced(A, B, cal.X) and bool(jnp.any(cal.status == RESULTS.degenerate)):
         names = (
             cal.unobservable_names()
@@ -206,7 +209,6 @@ def calibrate(
     return cal
 
 
-@eqx.filter_jit
 def _calibrate_jitted(A, B, pose_weights, method: str, weighted: bool, **options) -> Calibration:
     """:func:`calibrate` after validation (one jitted program per method and options)."""
     from . import LINEAR_METHODS

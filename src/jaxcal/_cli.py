@@ -64,14 +64,13 @@ def calibrate_jitted(
     noise_frame: str | None = None,
     sigmas: tuple[float, float] | None = None,
 ):
-    """``jaxcal.calibrate`` under ``equinox.filter_jit`` (cached per settings).
+    """``jaxcal.calibrate`` with these settings (cached per settings; ``calibrate`` itself
+    runs as one jitted program per shape, with :mod:`jaxcal._jit_options`' compile options).
 
     ``sigmas``: ``(rotation_sigma in rad, translation_sigma)`` for ``weighting="given"``.
     Inputs must already be validated (``check=False``, ``warn=False`` inside): read the
     returned ``status`` and ``unobservable`` instead of warnings.
     """
-    import equinox as eqx
-
     from ._calibrate import calibrate
 
     rotation_sigma, translation_sigma = sigmas or (None, None)
@@ -92,7 +91,7 @@ def calibrate_jitted(
             warn=False,
         )
 
-    return eqx.filter_jit(run)
+    return run
 
 
 # ---------------------------------------------------------------------------------------

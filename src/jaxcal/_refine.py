@@ -60,6 +60,7 @@ import numpy as np
 import optimistix as optx
 from jaxtyping import Array, Float, Int
 
+from ._jit_options import compile_options, filter_jit_with
 from ._lm import dense_jacobian, levenberg_marquardt
 from ._se3 import (
     _blocks,
@@ -676,7 +677,9 @@ def refine(
                 f"translation_sigma={translation_sigma}"
             )
     sigmas = jnp.asarray([translation_sigma or 1.0, rotation_sigma or 1.0], dtype=A.dtype)
-    return _refine_jitted(
+    top_level = compile_options(A.ndim > 3, A, B, X0, Z0, pose_weights)
+    refine_jitted = filter_jit_with(_refine_jitted, top_level)
+    return refine_jitted(
         A,
         B,
         X0,
@@ -693,7 +696,6 @@ def refine(
     )
 
 
-@eqx.filter_jit
 def _refine_jitted(A, B, X0, Z0, pose_weights, sigmas, weighted: bool, **options) -> Refinement:
     """:func:`refine` after validation: one jitted program per set of ``options`` (static),
     shape and dtype, with the batch dimensions vmapped (``weighted``: weight-0 poses given)."""

@@ -1,13 +1,12 @@
 """The result of a linear solver, and the plumbing shared by all of them."""
 
 from collections.abc import Callable
-from functools import partial
 
 import equinox as eqx
-import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Float
 
+from ._jit_options import compile_options, jit_with
 from ._validate import as_pose_array, as_pose_weights, check_pose_pairs, drop_unused_poses
 
 
@@ -46,10 +45,11 @@ def solve_batched(single: Callable, A, B, check: bool, weights=None) -> LinearSo
     Validation (``check``) runs outside, the solve as one jitted program (cached per solver,
     shape and dtype; inside a caller's ``jit`` it is inlined)."""
     A, B, w = prepare_pose_pairs(A, B, check, weights)
-    return _solve_jitted(single, A, B, w, weights is not None)
+    options = compile_options(A.ndim > 3, A, B, w)
+    solve = jit_with(_solve_jitted, options, static_argnums=(0, 4))
+    return solve(single, A, B, w, weights is not None)
 
 
-@partial(jax.jit, static_argnums=(0, 4))
 def _solve_jitted(single: Callable, A, B, w, weighted: bool) -> LinearSolution:
     if weighted:
         A, B = drop_unused_poses(A, B, w)

@@ -1,0 +1,53 @@
+"""XLA compile options for the programs jaxcal jits itself (its plain calls outside ``jit``).
+
+A plain ``calibrate(A, B)`` call compiles one program (see :mod:`jaxcal._solution`,
+:func:`jaxcal.refine`, :func:`jaxcal.calibrate`); for a single problem the compile is
+nearly all of the call's time. On CPU (measured with jax 0.10.2 on the 2-core development
+machine, ``calibrate``, n = 20, one problem): XLA's default options compile in 5.9-6.8 s
+and the program runs in 5.6-5.9 ms; with ``xla_cpu_use_fusion_emitters=False`` (XLA:CPU's
+older fusion code generator) 4.6-5.2 s and 4.9-5.8 ms; with
+``xla_backend_optimization_level=0`` as well 2.1-2.4 s and 18-22 ms. So a single problem
+is compiled with both (:data:`FAST_COMPILE`: a one-off call never notices 20 ms), a batch
+with the first only (:data:`BATCH`: it runs as fast as with the defaults). Set
+``JAXCAL_FAST_COMPILE=0`` to compile single problems as batches (for loops over many
+single calls). Other backends keep XLA's defaults. Inside a caller's ``jit`` the caller's
+options apply: these are top-level compile options.
+"""
+
+import os
+from collections.abc import Callable
+from functools import cache
+
+import equinox as eqx
+import jax
+
+from ._validate import is_traced
+
+#: Options for one problem on CPU: fast to compile, ~4x slower to run.
+FAST_COMPILE = (("xla_backend_optimization_level", 0), ("xla_cpu_use_fusion_emitters", False))
+#: Options for a batch of problems on CPU: ~25% faster to compile, as fast to run.
+BATCH = (("xla_cpu_use_fusion_emitters", False),)
+#: Environment variable that, set to ``0``, compiles single problems with :data:`BATCH`.
+FAST_COMPILE_ENV = "JAXCAL_FAST_COMPILE"
+
+
+def compile_options(batched: bool, *arrays) -> tuple[tuple[str, object], ...]:
+    """The options for a program over one problem (``batched=False``) or a batch; none when
+    any of ``arrays`` is traced (JAX takes compile options on top-level programs only)."""
+    if jax.default_backend() != "cpu" or is_traced(*arrays):
+        return ()
+    if batched or os.environ.get(FAST_COMPILE_ENV) == "0":
+        return BATCH
+    return FAST_COMPILE
+
+
+@cache
+def filter_jit_with(fn: Callable, options: tuple[tuple[str, object], ...]) -> Callable:
+    """``equinox.filter_jit(fn)`` compiled with ``options`` (one wrapper per set)."""
+    return eqx.filter_jit(fn, compiler_options=dict(options) or None)
+
+
+@cache
+def jit_with(fn: Callable, options: tuple[tuple[str, object], ...], **jit_kwargs) -> Callable:
+    """``jax.jit(fn, **jit_kwargs)`` compiled with ``options`` (one wrapper per set)."""
+    return jax.jit(fn, compiler_options=dict(options) or None, **jit_kwargs)
