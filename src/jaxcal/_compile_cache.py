@@ -1,7 +1,9 @@
 """JAX's persistent compilation cache for jaxcal's programs.
 
 Compiling ``calibrate`` takes seconds on a CPU (XLA compiles the LM loop, the statistics
-and the initialiser; ~6 s for n = 20 on a 2-core machine), running it milliseconds. With
+and the initialiser; for n = 20 on a 2-core machine ~4 s for a plain call, whose single
+problem gets XLA:CPU's fast-compile options (:mod:`jaxcal._jit_options`), ~6-8 s with XLA's
+defaults), running it milliseconds. With
 the cache a later process that jits the same program (same shapes, dtypes, options, jax
 version and XLA flags) loads the executable from disk instead of compiling it again.
 
