@@ -497,12 +497,12 @@ def test_plain_calls_compile_options(monkeypatch):
 
     A = jnp.zeros((5, 4, 4))
     if jax.default_backend() == "cpu":
-        assert opts.compile_options(False, A) == opts.FAST_COMPILE
-        assert opts.compile_options(True, A) == opts.BATCH
+        assert opts.compile_options(A) == opts.FAST_COMPILE
+        assert opts.compile_options(A[None]) == opts.BATCH
         monkeypatch.setenv(opts.FAST_COMPILE_ENV, "0")
-        assert opts.compile_options(False, A) == opts.BATCH
+        assert opts.compile_options(A) == opts.BATCH
         monkeypatch.delenv(opts.FAST_COMPILE_ENV)
-    traced = jax.jit(lambda A: jnp.asarray(len(opts.compile_options(False, A))))(A)
+    traced = jax.jit(lambda A: jnp.asarray(len(opts.compile_options(A))))(A)
     assert int(traced) == 0
     prob = jaxcal.simulate_problem(jax.random.key(41), 10)
     plain = jaxcal.calibrate(prob.A, prob.B)

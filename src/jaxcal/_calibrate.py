@@ -191,7 +191,7 @@ def calibrate(
     )
     # One jitted program per method and options (refine's keyword checks raise while it
     # is traced, with their messages).
-    top_level = compile_options(A.ndim > 3, A, B, pose_weights)
+    top_level = compile_options(A, B, pose_weights)
     calibrate_jitted = filter_jit_with(_calibrate_jitted, top_level)
     cal = calibrate_jitted(A, B, pose_weights, method, weights is not None, **options)
     if warn and not is_traced(A, B, cal.X) and bool(jnp.any(cal.status == RESULTS.degenerate)):

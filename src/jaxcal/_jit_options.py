@@ -31,12 +31,13 @@ BATCH = (("xla_cpu_use_fusion_emitters", False),)
 FAST_COMPILE_ENV = "JAXCAL_FAST_COMPILE"
 
 
-def compile_options(batched: bool, *arrays) -> tuple[tuple[str, object], ...]:
-    """The options for a program over one problem (``batched=False``) or a batch; none when
-    any of ``arrays`` is traced (JAX takes compile options on top-level programs only)."""
-    if jax.default_backend() != "cpu" or is_traced(*arrays):
+def compile_options(A, *arrays) -> tuple[tuple[str, object], ...]:
+    """The options for a program over the poses ``A`` (``(..., n, 4, 4)``: one problem, or a
+    batch when it has leading dimensions); none when ``A`` or any of ``arrays`` is traced
+    (JAX takes compile options on top-level programs only)."""
+    if jax.default_backend() != "cpu" or is_traced(A, *arrays):
         return ()
-    if batched or os.environ.get(FAST_COMPILE_ENV) == "0":
+    if A.ndim > 3 or os.environ.get(FAST_COMPILE_ENV) == "0":
         return BATCH
     return FAST_COMPILE
 
@@ -45,9 +46,3 @@ def compile_options(batched: bool, *arrays) -> tuple[tuple[str, object], ...]:
 def filter_jit_with(fn: Callable, options: tuple[tuple[str, object], ...]) -> Callable:
     """``equinox.filter_jit(fn)`` compiled with ``options`` (one wrapper per set)."""
     return eqx.filter_jit(fn, compiler_options=dict(options) or None)
-
-
-@cache
-def jit_with(fn: Callable, options: tuple[tuple[str, object], ...], **jit_kwargs) -> Callable:
-    """``jax.jit(fn, **jit_kwargs)`` compiled with ``options`` (one wrapper per set)."""
-    return jax.jit(fn, compiler_options=dict(options) or None, **jit_kwargs)

@@ -677,7 +677,7 @@ def refine(
                 f"translation_sigma={translation_sigma}"
             )
     sigmas = jnp.asarray([translation_sigma or 1.0, rotation_sigma or 1.0], dtype=A.dtype)
-    top_level = compile_options(A.ndim > 3, A, B, X0, Z0, pose_weights)
+    top_level = compile_options(A, B, X0, Z0, pose_weights)
     refine_jitted = filter_jit_with(_refine_jitted, top_level)
     return refine_jitted(
         A,

@@ -6,7 +6,7 @@ import equinox as eqx
 import jax.numpy as jnp
 from jaxtyping import Array, Float
 
-from ._jit_options import compile_options, jit_with
+from ._jit_options import compile_options, filter_jit_with
 from ._validate import as_pose_array, as_pose_weights, check_pose_pairs, drop_unused_poses
 
 
@@ -45,8 +45,7 @@ def solve_batched(single: Callable, A, B, check: bool, weights=None) -> LinearSo
     Validation (``check``) runs outside, the solve as one jitted program (cached per solver,
     shape and dtype; inside a caller's ``jit`` it is inlined)."""
     A, B, w = prepare_pose_pairs(A, B, check, weights)
-    options = compile_options(A.ndim > 3, A, B, w)
-    solve = jit_with(_solve_jitted, options, static_argnums=(0, 4))
+    solve = filter_jit_with(_solve_jitted, compile_options(A, B, w))
     return solve(single, A, B, w, weights is not None)
 
 
