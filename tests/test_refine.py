@@ -228,8 +228,9 @@ def test_special_rotations_recovered_with_finite_gradients(weighting):
     if weighting == "paper":
         d = jax.random.normal(jax.random.key(33), xi0.shape, jnp.float64)
         h = 1e-4
-        values = jax.jit(jax.vmap(lambda xi, A, B: f(xi, A, B)[0]))
-        fd = (np.asarray(values(h * d, A, B)) - np.asarray(values(-h * d, A, B))) / (2 * h)
+        # values at +-h d from the same compiled program (its gradients unused)
+        values = [np.asarray(value_and_grad(s * h * d, A, B)[0][0]) for s in (1.0, -1.0)]
+        fd = (values[0] - values[1]) / (2 * h)
         directional = np.einsum("bij,bij->b", g, np.asarray(d))
         rel = np.abs(directional - fd) / np.maximum(np.abs(fd), 1e-6)
         print(f"paper: gradient vs central differences, worst relative error {rel.max():.1e}")
