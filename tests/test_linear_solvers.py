@@ -324,6 +324,34 @@ def test_unit_equivariance(name):
         assert rel.max() < 1e-12, rel.max()
 
 
+@pytest.mark.parametrize("weighted", [False, True])
+def test_kronecker_solves_the_papers_tall_system(weighted):
+    """The block-eliminated normal equations give the least-squares solution of eq. (19):
+    the explicit 12n x 24 system (translations divided by the solver's scale, rows weighted
+    by sqrt(w_i)) solved by numpy's lstsq, before the projection onto SO(3)."""
+    from jaxcal._kronecker import _unprojected_solution
+    from jaxcal._solution import translation_scale
+
+    prob = noisy_problem()
+    A, B = prob.A[0], prob.B[0]
+    n = A.shape[0]
+    w = jnp.linspace(0.5, 2.0, n) if weighted else jnp.ones(n)
+    x, z, t = jax.jit(_unprojected_solution)(A, B, w)
+    s = float(translation_scale(A, B, w))
+    An, Bn, wn = np.asarray(A), np.asarray(B), np.asarray(w)
+    eye3, rows, rhs = np.eye(3), [], []
+    for i in range(n):
+        RA, tA, RB, tB = An[i, :3, :3], An[i, :3, 3] / s, Bn[i, :3, :3], Bn[i, :3, 3] / s
+        rot = np.hstack([np.kron(eye3, RA), -np.kron(RB.T, eye3), np.zeros((9, 6))])
+        tra = np.hstack([np.zeros((3, 9)), -np.kron(tB[None, :], eye3), RA, -eye3])
+        rows += [np.sqrt(wn[i]) * rot, np.sqrt(wn[i]) * tra]
+        rhs += [np.zeros(9), -np.sqrt(wn[i]) * tA]
+    u, *_ = np.linalg.lstsq(np.vstack(rows), np.concatenate(rhs), rcond=None)
+    np.testing.assert_allclose(np.asarray(x), u[:9], rtol=0, atol=1e-12)
+    np.testing.assert_allclose(np.asarray(z), u[9:18], rtol=0, atol=1e-12)
+    np.testing.assert_allclose(np.asarray(t) / s, u[18:], rtol=0, atol=1e-12)
+
+
 # ------------------------------------------------------------------------- residuals
 
 

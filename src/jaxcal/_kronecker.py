@@ -1,12 +1,14 @@
 """Li, Wang & Wu (2010), Kronecker-product method: one linear system for R_X, R_Z, t_X, t_Z."""
 
 import jax.numpy as jnp
+from jax.scipy.linalg import cho_solve
 from jaxtyping import Array, Float
 
 from ._se3 import make_pose
+from ._small_linalg import matmul, matvec, ridged_cholesky
 from ._so3 import project_to_so3
 from ._solution import LinearSolution, solve_batched, translation_scale
-from ._translation import solve_normal_equations, translations_given_rotation
+from ._translation import translations_given_rotation
 
 
 def _unvec(v):
@@ -14,55 +16,93 @@ def _unvec(v):
     return jnp.swapaxes(v.reshape(3, 3), -1, -2)
 
 
-def kronecker_normal_equations(
-    A: Float[Array, "n 4 4"], B: Float[Array, "n 4 4"], w: Float[Array, " n"]
-):
-    """Normal equations ``N x = b`` of the paper's eq. (19), formed without the tall matrix.
+def _normal_equation_blocks(A, B, w, scale):
+    """The blocks of the normal equations ``N u = b`` of the paper's eq. (19), all
+    translations divided by ``scale``.
 
-    With column-major ``vec`` and unknowns ``x = (vec R_X, vec R_Z, t_X, t_Z)``, pose ``i``
-    contributes the rows ``[I (x) R_A, -(R_B^T (x) I), 0, 0] x = 0`` (rotation, 9 rows) and
-    ``[0, -(t_B^T (x) I), R_A, -I] x = -t_A`` (translation, 3 rows), weighted by ``w_i``.
-    Every block of ``C^T W C`` is a sum over poses of small products, e.g.
-    ``-sum w R_B^T (x) R_A^T``.
+    With column-major ``vec`` and unknowns ``u = (x, z, t) = (vec R_X, vec R_Z, (t_X, t_Z))``,
+    pose ``i`` contributes the rows ``[I (x) R_A, -(R_B^T (x) I), 0, 0] u = 0`` (rotation,
+    9 rows) and ``[0, -(t_B^T (x) I), R_A, -I] u = -t_A`` (translation, 3 rows), weighted by
+    ``w_i``. Then ``N = [[W I, -S1, 0], [-S1^T, N_zz, N_zt], [0, N_zt^T, N_tt]]`` with
+    ``W = sum w``, ``S1 = sum w R_B^T (x) R_A^T`` and ``b = (0, b_z, b_t)``; every block is a
+    sum over poses of small products, read here from one ``(13, 18)`` product
+    ``sum_i w_i p_i q_i^T`` with ``p_i = (vec R_B^T, t_B, 1)`` and
+    ``q_i = (vec R_A^T, t_B, t_A, R_A^T t_A)``. Returns ``(W, S1, N_zz, N_zt, N_tt, b_z, b_t)``.
     """
-    RA, tA, RB, tB = A[:, :3, :3], A[:, :3, 3], B[:, :3, :3], B[:, :3, 3]
-    wRA, wtB = RA * w[:, None, None], tB * w[:, None]
-    total = jnp.sum(w)
+    n = A.shape[0]
+    RA, tA, RB, tB = A[:, :3, :3], A[:, :3, 3] / scale, B[:, :3, :3], B[:, :3, 3] / scale
     dt = A.dtype
-    eye3, eye9 = jnp.eye(3, dtype=dt), jnp.eye(9, dtype=dt)
-    S1 = jnp.einsum("nba,ndc->acbd", RB, wRA).reshape(9, 9)  # sum w kron(R_B^T, R_A^T)
-    S2 = jnp.einsum("na,nb->ab", wtB, tB)
-    S3 = jnp.einsum("na,nce->ace", wtB, RA).reshape(9, 3)  # sum w (t_B (x) I) R_A
-    S4 = jnp.einsum("a,cd->acd", jnp.sum(wtB, axis=0), eye3).reshape(9, 3)
-    SA = jnp.sum(wRA, axis=0)
-    zeros93 = jnp.zeros((9, 3), dt)
-    N = jnp.block(
-        [
-            [total * eye9, -S1, zeros93, zeros93],
-            [-S1.T, total * eye9 + jnp.kron(S2, eye3), -S3, S4],
-            [zeros93.T, -S3.T, total * eye3, -SA.T],
-            [zeros93.T, S4.T, -SA, total * eye3],
-        ]
-    )
-    b = jnp.concatenate(
-        [
-            jnp.zeros(9, dt),
-            jnp.einsum("na,nc->ac", wtB, tA).reshape(9),
-            -jnp.einsum("nji,nj->i", wRA, tA),
-            jnp.sum(tA * w[:, None], axis=0),
-        ]
-    )
-    return N, b
+    # The row-major flattening of R is vec(R^T): entry 3 j + i holds R[j, i].
+    pT = jnp.concatenate([RB.reshape(n, 9).T, tB.T, jnp.ones((1, n), dt)], axis=0) * w[None, :]
+    RAt_tA = jnp.sum(RA * tA[:, :, None], axis=1)
+    q = jnp.concatenate([RA.reshape(n, 9), tB, tA, RAt_tA], axis=1)
+    M = pT @ q
+    # S1[3a + c, 3b + d] = sum w R_B[b, a] R_A[d, c] = M[3b + a, 3d + c]
+    S1 = jnp.transpose(M[:9, :9].reshape(3, 3, 3, 3), (1, 3, 0, 2)).reshape(9, 9)
+    S3 = M[9:12, :9].reshape(9, 3)  # sum w (t_B (x) I) R_A: S3[3a + c, e] = sum w t_B[a] R_A[c, e]
+    S2 = M[9:12, 9:12]  # sum w t_B t_B^T
+    SA = M[12, :9].reshape(3, 3)  # sum w R_A
+    sum_tB = M[12, 9:12]
+    W = jnp.sum(w)
+    eye3 = jnp.eye(3, dtype=dt)
+    S4 = (sum_tB[:, None, None] * eye3[None]).reshape(9, 3)  # (sum w t_B) (x) I
+    N_zz = W * jnp.eye(9, dtype=dt) + jnp.kron(S2, eye3)
+    N_zt = jnp.concatenate([-S3, S4], axis=1)
+    N_tt = jnp.block([[W * eye3, -SA.T], [-SA, W * eye3]])
+    b_z = M[9:12, 12:15].reshape(9)  # sum w t_B (x) t_A
+    b_t = jnp.concatenate([-M[12, 15:18], M[12, 12:15]])
+    return W, S1, N_zz, N_zt, N_tt, b_z, b_t
+
+
+def _solve_normal_equations(W, S1, N_zz, N_zt, N_tt, b_z, b_t):
+    """``(x, z, t)`` solving the block system of :func:`_normal_equation_blocks`.
+
+    ``x`` is eliminated exactly (its block is ``W I``: ``x = (r_x + S1 z) / W``), then ``t``
+    through the 6 x 6 ``N_tt``, leaving the 9 x 9 Schur complement
+    ``N_zz - S1^T S1 / W - N_zt N_tt^-1 N_zt^T`` for ``z``; both small systems are factored
+    with a relative ridge (:func:`ridged_cholesky`, finite for degenerate poses) and the
+    solution gets two steps of iterative refinement against the full ``N``, which remove
+    the ridges' bias below round-off for a well-conditioned ``N``. (Batched, this is 2x
+    faster than a Cholesky solve of the whole 24 x 24 system, which ran one LAPACK kernel
+    per problem.) The LAPACK calls depend on each other one after the other: two batched
+    LAPACK kernels at once can deadlock XLA:CPU (see _xla_workaround.py).
+    """
+    W_inv = 1.0 / jnp.where(W > 0, W, 1.0)
+    S1T = S1.T
+    factor_t = ridged_cholesky(N_tt)
+    # N_tt^-1 [N_zt^T, b_t] in one call: G = N_tt^-1 N_zt^T (6, 9), and the first q.
+    Gq = cho_solve(factor_t, jnp.concatenate([N_zt.T, b_t[:, None]], axis=1))
+    G, q = Gq[:, :9], Gq[:, 9]
+    schur = N_zz - matmul(S1T, S1) * W_inv - matmul(N_zt, G)
+    factor_z = ridged_cholesky(0.5 * (schur + schur.T))
+
+    def solve(r_x, r_z, q):  # q = N_tt^-1 r_t
+        z = cho_solve(factor_z, r_z + matvec(S1T, r_x) * W_inv - matvec(N_zt, q))
+        return (r_x + matvec(S1, z)) * W_inv, z, q - matvec(G, z)
+
+    x, z, t = solve(jnp.zeros_like(b_z), b_z, q)
+    for _ in range(2):
+        r_x = -(W * x - matvec(S1, z))
+        r_z = b_z - (-matvec(S1T, x) + matvec(N_zz, z) + matvec(N_zt, t))
+        r_t = b_t - (matvec(N_zt.T, z) + matvec(N_tt, t))
+        dx, dz, dt = solve(r_x, r_z, cho_solve(factor_t, r_t))
+        x, z, t = x + dx, z + dz, t + dt
+    return x, z, t
+
+
+def _unprojected_solution(A, B, w):
+    """The least-squares ``(vec R_X, vec R_Z, t_X, t_Z)`` of eq. (19) before projection, in
+    the input's length unit (translations normalised for the solve, see below)."""
+    s = translation_scale(A, B, w)
+    x, z, t = _solve_normal_equations(*_normal_equation_blocks(A, B, w, s))
+    return x, z, t * s
 
 
 def _kronecker_single(A, B, w):
-    s = translation_scale(A, B, w)
-    An = A.at[:, :3, 3].divide(s)
-    Bn = B.at[:, :3, 3].divide(s)
-    N, b = kronecker_normal_equations(An, Bn, w)
-    x = solve_normal_equations(N, b)
-    R_X = project_to_so3(_unvec(x[0:9]))
-    R_Z = project_to_so3(_unvec(x[9:18]))
+    x, z, _ = _unprojected_solution(A, B, w)
+    # One eigh for both (two batched LAPACK eigh at once can deadlock XLA:CPU, see
+    # _xla_workaround.py).
+    R_X, R_Z = project_to_so3(jnp.stack([_unvec(x), _unvec(z)]))
     t_X, t_Z = translations_given_rotation(A, B, R_Z, w)
     return make_pose(R_X, t_X), make_pose(R_Z, t_Z)
 
@@ -78,12 +118,12 @@ def kronecker(
 
     Solves the joint 12n x 24 least-squares system of the paper's eq. (19) in
     ``(vec R_X, vec R_Z, t_X, t_Z)`` (as its 24 x 24 normal equations, assembled as sums over
-    poses and solved by Cholesky), then replaces each 3 x 3 block by the nearest rotation
-    after fixing its determinant sign. The translations are then re-solved by linear least
-    squares with the projected ``R_Z`` fixed: the joint solution's ``t_X, t_Z`` belong to
-    the unconstrained 3 x 3 blocks, not to the rotations returned (on Tabb's DS1 keeping
-    them leaves ``t_X`` 64 mm from the published solution, re-solving 45 mm; on noise-free
-    data both are exact).
+    poses and solved by block elimination and Cholesky), then replaces each 3 x 3 block by
+    the nearest rotation after fixing its determinant sign. The translations are then
+    re-solved by linear least squares with the projected ``R_Z`` fixed: the joint solution's
+    ``t_X, t_Z`` belong to the unconstrained 3 x 3 blocks, not to the rotations returned (on
+    Tabb's DS1 keeping them leaves ``t_X`` 64 mm from the published solution, re-solving
+    45 mm; on noise-free data both are exact).
 
     Unit equivariance: the rotation rows are unitless and the translation rows metric, so
     the plain system (OpenCV's ``CALIB_ROBOT_WORLD_HAND_EYE_LI``) weighs them differently

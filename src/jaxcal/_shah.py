@@ -27,7 +27,10 @@ def shah_rotations(
     _, v = eigh_extreme(K.T @ K, 1, True)
     v = v[:, 0]
     u = K @ v
-    return project_to_so3(_unvec(v)), project_to_so3(_unvec(u))
+    # One eigh for both (two batched LAPACK eigh at once can deadlock XLA:CPU, see
+    # _xla_workaround.py).
+    R_X, R_Z = project_to_so3(jnp.stack([_unvec(v), _unvec(u)]))
+    return R_X, R_Z
 
 
 def _shah_single(A, B, w):

@@ -127,6 +127,11 @@ def nearest_rotation(M: Float[Array, "*batch 3 3"]) -> Float[Array, "*batch 3 3"
     return quaternion_to_matrix(q[..., 0])
 
 
+def det3(M: Float[Array, "*batch 3 3"]) -> Float[Array, "*batch"]:
+    """Determinant of 3 x 3 matrices by cofactors (no LAPACK LU kernel under ``vmap``)."""
+    return jnp.sum(M[..., 0, :] * jnp.cross(M[..., 1, :], M[..., 2, :]), axis=-1)
+
+
 def project_to_so3(M: Float[Array, "*batch 3 3"]) -> Float[Array, "*batch 3 3"]:
     """Nearest rotation to ``sign(det M) M``.
 
@@ -134,7 +139,7 @@ def project_to_so3(M: Float[Array, "*batch 3 3"]) -> Float[Array, "*batch 3 3"]:
     vector) or a slightly negative scale needs; it matches OpenCV's ``normalizeRotation``
     (scale by ``sign(det)/|det|^(1/3)``, then ``U V^T``).
     """
-    sign = jnp.where(jnp.linalg.det(M) < 0, -1.0, 1.0).astype(M.dtype)
+    sign = jnp.where(det3(M) < 0, -1.0, 1.0).astype(M.dtype)
     return nearest_rotation(M * sign[..., None, None])
 
 
@@ -150,4 +155,4 @@ def is_rotation_error(R: Float[Array, "*batch 3 3"]) -> Float[Array, "*batch"]:
     RtR = jnp.swapaxes(R, -1, -2) @ R
     eye = jnp.broadcast_to(jnp.eye(3, dtype=R.dtype), RtR.shape)
     ortho = jnp.max(jnp.abs(RtR - eye), axis=(-2, -1))
-    return jnp.maximum(ortho, jnp.abs(jnp.linalg.det(R) - 1.0))
+    return jnp.maximum(ortho, jnp.abs(det3(R) - 1.0))

@@ -1,28 +1,9 @@
 """Translations of ``A_i X = Z B_i`` by linear least squares once ``R_Z`` is known."""
 
 import jax.numpy as jnp
-from jax.scipy.linalg import cho_factor, cho_solve
 from jaxtyping import Array, Float
 
-#: Ridge of the normal equations relative to their largest diagonal entry (see below).
-RIDGE = 1e-10
-
-
-def solve_normal_equations(N: Float[Array, "k k"], b: Float[Array, " k"]) -> Float[Array, " k"]:
-    """``N x = b`` for symmetric positive semi-definite ``N``, finite even when ``N`` is
-    singular (degenerate poses: the caller reports it, see ``calibrate``'s status).
-
-    Cholesky of ``N + delta I`` (``delta = RIDGE max(diag N)``) followed by two steps of
-    iterative refinement ``x += (N + delta I)^-1 (b - N x)``: for a well-conditioned ``N`` the
-    ridge's bias shrinks by ``delta / lambda_min`` per step (below round-off after two), and
-    along a null direction of a singular ``N`` the solution stays bounded instead of NaN.
-    """
-    delta = RIDGE * jnp.max(jnp.diagonal(N)) + jnp.finfo(N.dtype).tiny
-    factor = cho_factor(N + delta * jnp.eye(N.shape[0], dtype=N.dtype))
-    x = cho_solve(factor, b)
-    for _ in range(2):
-        x = x + cho_solve(factor, b - N @ x)
-    return x
+from ._small_linalg import matmul, matvec, solve_normal_equations
 
 
 def translations_given_rotation(
@@ -34,16 +15,20 @@ def translations_given_rotation(
     """``(t_X, t_Z)`` minimising ``sum_i w_i |R_A_i t_X - t_Z - (R_Z t_B_i - t_A_i)|^2``.
 
     The translation rows of ``A_i X = Z B_i`` are ``R_A_i t_X + t_A_i = R_Z t_B_i + t_Z``;
-    ``R_X`` does not appear in them. Solved through the 6 x 6 normal equations
-    ``[[W I, -sum w R_A^T], [-sum w R_A, W I]]`` (``W = sum_i w_i``), formed as sums over
-    poses.
+    ``R_X`` does not appear in them. Solved in the unknowns ``(t_X, u = R_Z^T t_Z)`` (an
+    orthogonal change of variables: the same solution and conditioning) through the 6 x 6
+    normal equations ``[[W I, -S^T R_Z], [-R_Z^T S, W I]]`` (``W = sum_i w_i``,
+    ``S = sum_i w_i R_A_i``), formed as sums over poses. In these unknowns the matrix depends
+    on ``R_Z``, so its LAPACK factorisation runs after the caller's (two batched LAPACK
+    kernels at once can deadlock XLA:CPU, see _xla_workaround.py; with ``t_Z`` itself it was
+    seen to run beside the eigh that computes ``R_Z``).
     """
     RA, tA, tB = A[:, :3, :3], A[:, :3, 3], B[:, :3, 3]
     total = jnp.sum(w)
     c = (jnp.einsum("ij,nj->ni", R_Z, tB) - tA) * w[:, None]
-    SA = jnp.einsum("n,nij->ij", w, RA)
+    SR = matmul(jnp.einsum("n,nij->ij", w, RA).T, R_Z)
     eye = jnp.eye(3, dtype=A.dtype)
-    N = jnp.block([[total * eye, -SA.T], [-SA, total * eye]])
-    rhs = jnp.concatenate([jnp.einsum("nji,nj->i", RA, c), -jnp.sum(c, axis=0)])
+    N = jnp.block([[total * eye, -SR], [-SR.T, total * eye]])
+    rhs = jnp.concatenate([jnp.einsum("nji,nj->i", RA, c), -matvec(R_Z.T, jnp.sum(c, axis=0))])
     t = solve_normal_equations(N, rhs)
-    return t[:3], t[3:]
+    return t[:3], matvec(R_Z, t[3:])
