@@ -62,10 +62,9 @@ def _solve_normal_equations(W, S1, N_zz, N_zt, N_tt, b_z, b_t):
     ``N_zz - S1^T S1 / W - N_zt N_tt^-1 N_zt^T`` for ``z``; both small systems are factored
     with a relative ridge (:func:`ridged_cholesky`, finite for degenerate poses) and the
     solution gets two steps of iterative refinement against the full ``N``, which remove
-    the ridges' bias below round-off for a well-conditioned ``N``. (Batched, this is 2x
-    faster than a Cholesky solve of the whole 24 x 24 system, which ran one LAPACK kernel
-    per problem.) The LAPACK calls depend on each other one after the other: two batched
-    LAPACK kernels at once can deadlock XLA:CPU (see _xla_workaround.py).
+    the ridges' bias below round-off for a well-conditioned ``N``. The LAPACK calls depend
+    on each other one after the other: two batched LAPACK kernels at once can deadlock
+    XLA:CPU (see _xla_workaround.py).
     """
     W_inv = 1.0 / jnp.where(W > 0, W, 1.0)
     S1T = S1.T
