@@ -230,8 +230,11 @@ def test_map_and_vmap_agree(study):
         map_mode="map",
         progress=False,
     )
-    _same(mapped, study, atol=1e-12, rtol=1e-12, methods=("kronecker",), n=(4,))
-    _same(vmapped, study, atol=1e-12, rtol=1e-12, methods=("kronecker",), n=(4,))
+    # The same program batched differently: XLA fuses (and rounds) the reductions of the
+    # Kronecker solve differently for a batch and for one problem (measured 4.2e-12 mm, 2e-12
+    # relative, at n = 4).
+    _same(mapped, study, atol=1e-10, rtol=1e-10, methods=("kronecker",), n=(4,))
+    _same(vmapped, study, atol=1e-10, rtol=1e-10, methods=("kronecker",), n=(4,))
     # The LM under vmap stops where the batch's slowest problem allows: equal to the
     # solver's tolerance (sigma in mm, rotations in degrees).
     _same(vmapped, study, atol=1e-5, rtol=1e-6, methods=("refined",), n=(4,))
@@ -438,5 +441,8 @@ def test_sharded_two_cpu_devices_subprocess(study, sharded_run):
     assert modes[0] == "dispatch" and len(modes[1]) == 2 and modes[2] == "spmd"
     dispatch = StudyResult.load(out / "dispatch.npz")
     spmd = StudyResult.load(out / "spmd.npz")
-    _same(dispatch, study, atol=1e-12, rtol=1e-12, methods=("kronecker", "refined"), n=(4,))
-    _same(spmd, study, atol=1e-12, rtol=1e-12, methods=("kronecker",), n=(4,))
+    # Round-off of a differently batched program (see test_map_and_vmap_agree), and the LM
+    # started from it.
+    _same(dispatch, study, atol=1e-10, rtol=1e-10, methods=("kronecker",), n=(4,))
+    _same(dispatch, study, atol=1e-9, rtol=1e-9, methods=("refined",), n=(4,))
+    _same(spmd, study, atol=1e-10, rtol=1e-10, methods=("kronecker",), n=(4,))
