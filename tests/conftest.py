@@ -15,17 +15,31 @@ jax.config.update("jax_enable_x64", True)
 jax.config.update("jax_numpy_rank_promotion", "raise")
 jax.config.update("jax_numpy_dtype_promotion", "strict")
 
+import os  # noqa: E402
+
 import pytest  # noqa: E402
 from hypothesis import HealthCheck, settings  # noqa: E402
 
+# Default profile: derandomized, so the examples a run here draws are the ones CI draws (a
+# property test that fails on a fresh random example must not decide whether a change lands).
+# ``JAXCAL_HYPOTHESIS=explore pytest tests`` draws fresh random examples (and stores failures in
+# .hypothesis/ for replay), which is how new counterexamples are looked for.
 settings.register_profile(
     "jaxcal",
     deadline=None,  # the first example of a test pays for JIT compilation
     max_examples=50,
     suppress_health_check=[HealthCheck.too_slow],
     print_blob=True,
+    derandomize=True,
+    database=None,
 )
-settings.load_profile("jaxcal")
+settings.register_profile(
+    "explore",
+    settings.get_profile("jaxcal"),
+    derandomize=False,
+    database=settings.get_profile("default").database,
+)
+settings.load_profile("explore" if os.environ.get("JAXCAL_HYPOTHESIS") == "explore" else "jaxcal")
 
 import helpers  # noqa: E402  (pytest's default "prepend" import mode puts tests/ on sys.path)
 

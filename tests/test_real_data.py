@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 
 import jaxcal
-from jaxcal._cli import calibrate_jitted
+from jaxcal._cli import calibrate_with_settings
 from jaxcal._conventions import _inv, convention_check
 from jaxcal._opencv import opencv_solve
 from jaxcal._report import status_name
@@ -67,7 +67,7 @@ def opencv_shah(name, A, B):
 
 def jaxcal_default(A, B):
     """jaxcal.calibrate with its defaults (jitted: the same computation, compiled once)."""
-    cal = calibrate_jitted("kronecker", True, "squared")(jnp.asarray(A), jnp.asarray(B))
+    cal = calibrate_with_settings("kronecker", True, "squared")(jnp.asarray(A), jnp.asarray(B))
     assert status_name(cal.status) == "successful"
     return np.asarray(cal.X), np.asarray(cal.Z)
 

@@ -27,7 +27,11 @@ def _noisy(seed, n=N, batch=()):
 
 
 def _close(a, b, scale=1.0, tol=1e-9):
-    np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=0, atol=tol * scale)
+    """``|a - b| <= tol * max(scale, max|b|)`` entrywise: relative to the largest entry (a
+    translation), which for 3 noisy poses can be far from the ~1000 mm truth."""
+    b = np.asarray(b)
+    bound = tol * max(scale, float(np.max(np.abs(b))))
+    np.testing.assert_allclose(np.asarray(a), b, rtol=0, atol=bound)
 
 
 @pytest.mark.parametrize("method", sorted(LINEAR_METHODS))
@@ -41,7 +45,8 @@ def test_zero_weight_drops_the_pose(method, seed, keep):
     w[chosen] = 1.0
     X1, Z1 = solve(A[chosen], B[chosen])
     X2, Z2 = solve(A, B, weights=jnp.asarray(w))
-    # translations are ~1000 mm: 1e-9 relative
+    # 1e-9 relative to the largest translation (seed 1716, keep 3: Shah's Z is 6e4 mm off,
+    # and the two solves differed by 1.0e-6 mm there, 1.7e-11 relative)
     _close(X1, X2, 1e3)
     _close(Z1, Z2, 1e3)
 

@@ -17,7 +17,7 @@ import math
 import sys
 from pathlib import Path
 
-__all__ = ["build_parser", "calibrate_jitted", "main"]
+__all__ = ["build_parser", "calibrate_with_settings", "main"]
 
 EXIT_OK = 0
 EXIT_BAD_INPUT = 1
@@ -56,7 +56,7 @@ def _one_line(err: BaseException) -> str:
 
 
 @functools.cache
-def calibrate_jitted(
+def calibrate_with_settings(
     method: str,
     refine_solution: bool,
     loss: str,
@@ -453,7 +453,7 @@ def _check_output_path(path: str) -> str:
 
 
 def _noise_options(args) -> tuple[str, str | None, tuple[float, float] | None]:
-    """``(weighting, noise_frame, sigmas)`` for :func:`calibrate_jitted`; ``ValueError`` for
+    """``(weighting, noise_frame, sigmas)`` for :func:`calibrate_with_settings`; ``ValueError`` for
     an inconsistent combination."""
     weighting = getattr(args, "weighting", "auto")
     frame = getattr(args, "noise_frame", None)
@@ -613,7 +613,7 @@ def _calibrate_poses(
         weights = None
         if excluded:
             weights = jnp.ones(n, jnp.float64).at[jnp.asarray(excluded)].set(0.0)
-        cal = calibrate_jitted(args.method, refine, args.loss, *noise)(
+        cal = calibrate_with_settings(args.method, refine, args.loss, *noise)(
             jnp.asarray(A, jnp.float64), jnp.asarray(B, jnp.float64), weights
         )
         cal = _to_numpy(cal)
@@ -812,7 +812,9 @@ def run_simple_study(
                     prob = _simulate_fn(int(trials), int(n), condition)(key, noise)
                     for method in methods:
                         if method == "calibrate":
-                            cal = calibrate_jitted("kronecker", True, "squared")(prob.A, prob.B)
+                            cal = calibrate_with_settings("kronecker", True, "squared")(
+                                prob.A, prob.B
+                            )
                             X, Z = cal.X, cal.Z
                         else:
                             X, Z, _ = _linear_fn(method)(prob.A, prob.B)

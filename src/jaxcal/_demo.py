@@ -228,7 +228,7 @@ def run_demo(n: int = 20, seed: int = 0, *, report: bool = False, out=None) -> d
     import jax.numpy as jnp
 
     from . import LINEAR_METHODS
-    from ._cli import calibrate_jitted
+    from ._cli import calibrate_with_settings
     from ._conventions import FRAMES, convention_check, pose_pairs
     from .io import _float64
 
@@ -267,7 +267,7 @@ def run_demo(n: int = 20, seed: int = 0, *, report: bool = False, out=None) -> d
             errs = solution_errors(X, Z, scene.X, scene.Z)
             results[method] = {k: float(v) for k, v in errs.items()} | {"E": E}
         t0 = time.perf_counter()
-        cal = calibrate_jitted("kronecker", True, "squared")(Aj, Bj)
+        cal = calibrate_with_settings("kronecker", True, "squared")(Aj, Bj)
         X, Z = np.asarray(cal.X), np.asarray(cal.Z)
         timings["calibrate"] = time.perf_counter() - t0
         errs = solution_errors(X, Z, scene.X, scene.Z)

@@ -5,6 +5,8 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float, Int
 
+from ._so3 import is_rotation_error
+
 #: Default tolerance on ``max |R^T R - I|`` and ``|det R - 1|``. Poses printed with six
 #: decimals (as most robot controllers and calibration tools write them) are orthonormal to
 #: about 1e-6; a scaled, sheared or transposed-translation matrix is off by far more.
@@ -170,16 +172,12 @@ def pose_pairs_status(
         A, B = drop_unused_poses(A, B, weights)
 
     def bad_rigid(T):
-        R = T[..., :3, :3]
-        RtR = jnp.swapaxes(R, -1, -2) @ R
-        eye = jnp.broadcast_to(jnp.eye(3, dtype=T.dtype), RtR.shape)
-        ortho = jnp.max(jnp.abs(RtR - eye), axis=(-2, -1))
-        det = jnp.abs(jnp.linalg.det(R) - 1.0)
+        rotation = is_rotation_error(T[..., :3, :3])
         last = jnp.broadcast_to(
             jnp.asarray([0.0, 0.0, 0.0, 1.0], dtype=T.dtype), T[..., 3, :].shape
         )
         row = jnp.max(jnp.abs(T[..., 3, :] - last), axis=-1)
-        return jnp.any((ortho > atol) | (det > atol) | (row > atol), axis=-1)
+        return jnp.any((rotation > atol) | (row > atol), axis=-1)
 
     nonfinite = ~(
         jnp.all(jnp.isfinite(A), axis=(-3, -2, -1)) & jnp.all(jnp.isfinite(B), axis=(-3, -2, -1))
