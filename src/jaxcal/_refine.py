@@ -521,7 +521,12 @@ def _refine_single(
         if choose_frame:
             # Held-out loop errors log(E_i) (leave-one-out, first order), unwhitened: the
             # same quantity whichever frame whitened the fit.
-            held_out = jnp.linalg.solve(W, loo[..., None])[..., 0]
+            # W = diag(block)^-1/2 Ad(G_i), so W^-1 = Ad(G_i^-1) diag(block)^1/2 (G_i is
+            # rigid: no LU; a batched LU beside the other LAPACK kernels risks XLA:CPU's
+            # deadlock, see _xla_workaround.py).
+            G_inv = se3_inverse(noise_frame_poses(An, Bn, X, Z, onehot))
+            block_std = jnp.sqrt(jnp.concatenate([jnp.full(3, vt), jnp.full(3, vr)]))
+            held_out = jnp.einsum("nij,nj->ni", adjoint(G_inv), loo * block_std[None, :])
             omega_sq = jnp.sum(held_out[:, 3:] ** 2, axis=-1)
             rho_sq = jnp.sum(held_out[:, :3] ** 2, axis=-1)
             if loss == "squared":  # loo is 0 for poses of weight 0
