@@ -7,7 +7,9 @@ Accuracy: medians over trials of the paper's setting (uniform noise on Z-Y-Z Eul
 ``refine(weighting="paper")`` from Kronecker (the paper's unweighted E) and for
 ``calibrate`` (Kronecker + LM, auto weighting): rotation error of X (deg) and translation
 error of X and Z (mm). Convergence: the fraction of problems on which the paper's ``E``
-refined from each linear start reaches the minimum refined from the truth (1e-9 relative).
+refined from each linear start reaches the minimum refined from the truth (1e-9 relative),
+and the fraction on which it ends in a lower minimum than the truth's (a better fit, counted
+apart).
 Speed: ``refine(weighting="paper")`` of a batch under jit+vmap (and jit+lax.map) against
 ``scipy.optimize.least_squares(method="lm")`` problem by problem, given both the 12n
 residuals of ``A_i X - Z B_i`` and the 25-residual form jaxcal solves (same ``E``). With
@@ -38,7 +40,10 @@ def _err(T, T0):
 
 def accuracy(trials, ns):
     print(f"\nMedian errors over {trials} trials, paper's noise on A and B")
-    print(f"{'n':>3} {'method':>16} {'R_X deg':>9} {'t_X mm':>8} {'t_Z mm':>8} {'E reached':>10}")
+    print(
+        f"{'n':>3} {'method':>16} {'R_X deg':>9} {'t_X mm':>8} {'t_Z mm':>8} {'E reached':>10}"
+        f" {'E lower':>8}"
+    )
     cal_fn = jax.jit(lambda A, B: jaxcal.calibrate(A, B, check=False, warn=False))
     ref_fn = jax.jit(lambda A, B, X, Z: jaxcal.refine(A, B, X, Z, weighting="paper", check=False))
     for n in ns:
@@ -48,11 +53,12 @@ def accuracy(trials, ns):
             X, Z = f(p.A, p.B, check=False)
             E = np.asarray(ref_fn(p.A, p.B, X, Z).E)
             reached = np.mean(np.abs(E / E_truth - 1) < 1e-9)
+            lower = np.mean(E < E_truth * (1 - 1e-9))  # a lower minimum than the truth's
             rx, tx = _err(X, p.X)
             _, tz = _err(Z, p.Z)
             print(
                 f"{n:>3} {m:>16} {np.median(rx):>9.4f} {np.median(tx):>8.3f}"
-                f" {np.median(tz):>8.3f} {reached:>10.4f}"
+                f" {np.median(tz):>8.3f} {reached:>10.4f} {lower:>8.4f}"
             )
         X0, Z0 = jaxcal.kronecker(p.A, p.B, check=False)
         refined = {"refine (paper E)": ref_fn(p.A, p.B, X0, Z0), "calibrate": cal_fn(p.A, p.B)}
