@@ -217,6 +217,70 @@ def test_float32(name):
     print(f"\n{name} float32: " + ", ".join(f"{k} {v:.1e}" for k, v in worst.items()))
 
 
+def _degenerate_batch(per_case=4, n=8):
+    """Noise-free problems whose poses do not determine ``X, Z``: rotations about one axis,
+    one rotation with pure translations, and ``n`` identical poses (``per_case`` each)."""
+    k = jax.random.split(jax.random.key(11), 6)
+    T = 3 * per_case
+    axis = jax.random.normal(k[0], (per_case, 1, 3))
+    axis = axis / jnp.linalg.norm(axis, axis=-1, keepdims=True)
+    angles = jax.random.uniform(k[1], (per_case, n, 1), minval=-1.5, maxval=1.5)
+    R0 = jaxcal.random_rotation(k[2], (per_case, 1))
+    t = 300.0 * jax.random.normal(k[3], (per_case, n, 3))
+    one_rotation = jnp.broadcast_to(R0, (per_case, n, 3, 3))
+    R = jnp.concatenate([R0 @ jaxcal.so3_exp(angles * axis), one_rotation, one_rotation])
+    t = jnp.concatenate([t, t, jnp.broadcast_to(t[:, :1], t.shape)])
+    A = jaxcal.make_pose(R, t)
+    X = jaxcal.random_pose(k[4], (T,), 100.0, jnp.float64)
+    Z = jaxcal.random_pose(k[5], (T,), 1000.0, jnp.float64)
+    return A, jaxcal.se3_inverse(Z)[:, None] @ A @ X[:, None]
+
+
+@pytest.mark.parametrize("dtype", [jnp.float64, jnp.float32])
+@pytest.mark.parametrize("name", METHOD_NAMES)
+def test_degenerate_poses_give_finite_values_and_gradients(name, dtype):
+    """Degenerate poses (which ``calibrate`` reports) give finite estimates and gradients.
+
+    In float32 the normal equations' ridge of 1e-10 was lost to round-off: the Kronecker,
+    Shah and Zhuang solves returned NaN for most such problems (one axis: 148-212 of 300,
+    pure translations: up to 294 of 300), and the Kronecker solve also in float64 for
+    identical poses (265 of 300), where the rounding of its Schur complement exceeded the
+    ridge.
+    """
+    A, B = (T.astype(dtype) for T in _degenerate_batch())
+    sol = JIT[name](A, B)
+    for T in (sol.X, sol.Z):
+        assert T.dtype == dtype and np.all(np.isfinite(np.asarray(T)))
+        R = np.asarray(T[..., :3, :3], np.float64)
+        np.testing.assert_allclose(
+            R @ np.swapaxes(R, -1, -2), np.broadcast_to(np.eye(3), R.shape), atol=1e-5
+        )
+
+    def f(A, B):
+        X, Z = UNCHECKED[name](A, B)
+        return jnp.sum(X) + jnp.sum(Z)
+
+    grads = jax.jit(jax.vmap(jax.grad(f, argnums=(0, 1))))(A, B)
+    for g in grads:
+        assert np.all(np.isfinite(np.asarray(g)))
+
+
+def test_translation_pair_inverse():
+    """The closed-form inverse of ``[[W I, -M], [-M^T, W I]] + delta I`` (the translations'
+    normal matrix) against numpy, well posed and singular (a single rotation)."""
+    from jaxcal._small_linalg import RIDGE, translation_pair_inverse
+
+    R = jaxcal.random_rotation(jax.random.key(5), (6,))
+    w = jnp.linspace(0.5, 2.0, 6)
+    for M in (jnp.sum(w[:, None, None] * R, axis=0), jnp.sum(w) * R[0]):
+        W = jnp.sum(w)
+        N = np.block([[W * np.eye(3), -np.asarray(M)], [-np.asarray(M).T, W * np.eye(3)]])
+        expected = np.linalg.inv(N + RIDGE * float(W) * np.eye(6))
+        got = np.asarray(translation_pair_inverse(W, M))
+        np.testing.assert_allclose(got, expected, rtol=0, atol=1e-6 * np.abs(expected).max())
+        assert np.all(np.isfinite(got))
+
+
 # ------------------------------------------------------------------------- gradients
 
 

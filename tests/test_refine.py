@@ -323,13 +323,26 @@ def _single_axis_problem(key, n=12):
     return A, B
 
 
-def test_degenerate_single_rotation_axis_is_reported():
-    A, B = _single_axis_problem(jax.random.key(31))
+def _assert_all_finite(cal):
+    for field in ("X", "Z", "E", "covariance", "information_eigenvalues", "noise_std"):
+        assert np.all(np.isfinite(np.asarray(getattr(cal, field)))), field
+    assert np.all(np.isfinite(np.asarray(cal.frame_held_out))), "frame_held_out"
+
+
+@pytest.mark.parametrize("dtype", [jnp.float64, jnp.float32])
+def test_degenerate_single_rotation_axis_is_reported(dtype):
+    """Reported as degenerate, with finite values: in float32 the covariance's ridge of
+    1e-12 was lost to round-off and the Kronecker start's to NaN, and the status read as
+    lineax's non-finite input instead of ``degenerate``."""
+    A, B = (T.astype(dtype) for T in _single_axis_problem(jax.random.key(31)))
     with pytest.warns(jaxcal.DegenerateCalibrationWarning, match="unobservable"):
         cal = jaxcal.calibrate(A, B)
     assert cal.status == jaxcal.RESULTS.degenerate
     names = cal.unobservable_names()
     assert "t_X.z" in names or "t_Z.z" in names, names
+    _assert_all_finite(cal)
+    if dtype == jnp.float32:
+        return
     # Under jit: no warning, but the status says it.
     with warnings.catch_warnings():
         warnings.simplefilter("error")
@@ -337,7 +350,8 @@ def test_degenerate_single_rotation_axis_is_reported():
     assert jcal.status == jaxcal.RESULTS.degenerate
 
 
-def test_degenerate_pure_translations_is_reported():
+@pytest.mark.parametrize("dtype", [jnp.float64, jnp.float32])
+def test_degenerate_pure_translations_is_reported(dtype):
     k1, k2, k3 = jax.random.split(jax.random.key(32), 3)
     X = jaxcal.random_pose(k1, (), 100.0, jnp.float64)
     Z = jaxcal.random_pose(k2, (), 1000.0, jnp.float64)
@@ -346,9 +360,20 @@ def test_degenerate_pure_translations_is_reported():
     A = jaxcal.make_pose(jnp.broadcast_to(R0, (10, 3, 3)), t)
     B = jaxcal.se3_inverse(Z) @ A @ X
     with pytest.warns(jaxcal.DegenerateCalibrationWarning):
-        cal = jaxcal.calibrate(A, B, method="shah")
+        cal = jaxcal.calibrate(A.astype(dtype), B.astype(dtype), method="shah")
     assert cal.status == jaxcal.RESULTS.degenerate
     assert any(name.startswith("R_") for name in cal.unobservable_names())
+    _assert_all_finite(cal)
+    # From the Kronecker start: finite in both precisions (float32 used to give NaN). In
+    # float32 it is not flagged: the null eigenvalues read 3e-9 to 9e-8 of the largest there,
+    # above the threshold of 1e-9, and a well-posed problem with the paper's weighting has
+    # 3e-7, so float32 cannot tell them apart.
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", jaxcal.DegenerateCalibrationWarning)
+        cal = jaxcal.calibrate(A.astype(dtype), B.astype(dtype), method="kronecker")
+    if dtype == jnp.float64:
+        assert cal.status == jaxcal.RESULTS.degenerate
+    _assert_all_finite(cal)
 
 
 def test_well_posed_is_not_degenerate(noisy_batch):

@@ -5,7 +5,7 @@ from jax.scipy.linalg import cho_solve
 from jaxtyping import Array, Float
 
 from ._se3 import make_pose
-from ._small_linalg import matmul, matvec, ridged_cholesky
+from ._small_linalg import matmul, matvec, ridged_cholesky, translation_pair_inverse
 from ._so3 import project_to_so3
 from ._solution import LinearSolution, solve_batched, translation_scale
 from ._translation import translations_given_rotation
@@ -58,22 +58,28 @@ def _solve_normal_equations(W, S1, N_zz, N_zt, N_tt, b_z, b_t):
     """``(x, z, t)`` solving the block system of :func:`_normal_equation_blocks`.
 
     ``x`` is eliminated exactly (its block is ``W I``: ``x = (r_x + S1 z) / W``), then ``t``
-    through the 6 x 6 ``N_tt``, leaving the 9 x 9 Schur complement
-    ``N_zz - S1^T S1 / W - N_zt N_tt^-1 N_zt^T`` for ``z``; both small systems are factored
-    with a relative ridge (:func:`ridged_cholesky`, finite for degenerate poses) and the
-    solution gets two steps of iterative refinement against the full ``N``, which remove
-    the ridges' bias below round-off for a well-conditioned ``N``. The LAPACK calls depend
-    on each other one after the other: two batched LAPACK kernels at once can deadlock
-    XLA:CPU (see _xla_workaround.py).
+    through the 6 x 6 ``N_tt = [[W I, -S_A^T], [-S_A, W I]]`` (inverted in closed form with a
+    relative ridge, :func:`translation_pair_inverse`), leaving the 9 x 9 Schur complement
+    ``N_zz - S1^T S1 / W - N_zt N_tt^-1 N_zt^T`` for ``z`` (LAPACK Cholesky with a relative
+    ridge, :func:`ridged_cholesky`; both finite for degenerate poses); the solution gets two
+    steps of iterative refinement against the full ``N``, which remove the ridges' bias
+    below round-off for a well-conditioned ``N``. The one LAPACK factorisation is the only
+    batched LAPACK kernel until the caller's ``eigh``, which depends on its result (two at
+    once can deadlock XLA:CPU, see _xla_workaround.py).
     """
     W_inv = 1.0 / jnp.where(W > 0, W, 1.0)
     S1T = S1.T
-    factor_t = ridged_cholesky(N_tt)
-    # N_tt^-1 [N_zt^T, b_t] in one call: G = N_tt^-1 N_zt^T (6, 9), and the first q.
-    Gq = cho_solve(factor_t, jnp.concatenate([N_zt.T, b_t[:, None]], axis=1))
-    G, q = Gq[:, :9], Gq[:, 9]
+    N_tt_inv = translation_pair_inverse(W, -N_tt[3:, :3].T)
+    G = matmul(N_tt_inv, N_zt.T)  # N_tt^-1 N_zt^T (6, 9)
+    q = matvec(N_tt_inv, b_t)
     schur = N_zz - matmul(S1T, S1) * W_inv - matmul(N_zt, G)
-    factor_z = ridged_cholesky(0.5 * (schur + schur.T))
+    # The rounding error of N_zt G is of order eps cond(N_tt) ||N_zt|| ||G||: below the ridge
+    # unless N_tt is near singular (rotations sharing an axis, pure translations), where it
+    # made the Schur complement indefinite and the factorisation NaN (8 identical poses,
+    # float64: errors of 2e-5 in entries of order 10).
+    cond_tt = jnp.sqrt(jnp.sum(N_tt**2) * jnp.sum(N_tt_inv**2))
+    roundoff = 2.0 * jnp.finfo(W.dtype).eps * cond_tt * jnp.sqrt(jnp.sum(N_zt**2) * jnp.sum(G**2))
+    factor_z = ridged_cholesky(0.5 * (schur + schur.T), roundoff)
 
     def solve(r_x, r_z, q):  # q = N_tt^-1 r_t
         z = cho_solve(factor_z, r_z + matvec(S1T, r_x) * W_inv - matvec(N_zt, q))
@@ -84,7 +90,7 @@ def _solve_normal_equations(W, S1, N_zz, N_zt, N_tt, b_z, b_t):
         r_x = -(W * x - matvec(S1, z))
         r_z = b_z - (-matvec(S1T, x) + matvec(N_zz, z) + matvec(N_zt, t))
         r_t = b_t - (matvec(N_zt.T, z) + matvec(N_tt, t))
-        dx, dz, dt = solve(r_x, r_z, cho_solve(factor_t, r_t))
+        dx, dz, dt = solve(r_x, r_z, matvec(N_tt_inv, r_t))
         x, z, t = x + dx, z + dz, t + dt
     return x, z, t
 

@@ -585,9 +585,9 @@ def linearised_statistics(
     ``M = sum_i J_i^T S J_i`` (the sandwich form), where ``S`` is the pooled covariance of the
     residuals at the optimum, or the identity when the residual model is given
     (``model_is_exact``), in which case ``Cov = H^-1``. ``H^-1`` has a ridge of ``1e-12`` of
-    its largest diagonal entry: unobservable directions get a huge variance. ``n_eff``: the
-    number of poses the fit uses (default all; ``S``'s degrees of freedom). ``loo``
-    (``leave_one_out``, else ``None``): the first-order leave-one-out residuals
+    its largest diagonal entry (16 eps in float32): unobservable directions get a huge
+    variance. ``n_eff``: the number of poses the fit uses (default all; ``S``'s degrees of
+    freedom). ``loo`` (``leave_one_out``, else ``None``): the first-order leave-one-out residuals
     ``(I - J_i H^-1 J_i^T)^-1 r_i``, divided by the square root of the pose weight (0 for a
     pose of weight 0).
     """
@@ -615,7 +615,10 @@ def linearised_statistics(
     # eigendecomposition here: two batched LAPACK eigh calls running concurrently deadlocked
     # XLA:CPU's 2-thread pool, see _xla_workaround.py.)
     Hs = 0.5 * (H + H.T)
-    ridge = 1e-12 * jnp.max(jnp.diagonal(Hs)) + jnp.finfo(dtype).tiny
+    # 1e-12 is lost to round-off in float32, where a singular H (degenerate poses) then
+    # gave a NaN covariance: at least 16 eps there.
+    relative = max(1e-12, 16.0 * float(jnp.finfo(dtype).eps))
+    ridge = relative * jnp.max(jnp.diagonal(Hs)) + jnp.finfo(dtype).tiny
     L = jnp.linalg.cholesky(Hs + ridge * jnp.eye(12, dtype=dtype))
     H_inv = jax.scipy.linalg.cho_solve((L, True), jnp.eye(12, dtype=dtype))
     cov = H_inv @ M @ H_inv

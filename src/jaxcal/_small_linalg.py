@@ -2,7 +2,9 @@
 
 Under ``vmap`` on CPU a batched ``dot`` of tiny matrices runs slower than the same product
 written as a multiply and a sum, which XLA fuses with the operations around it; the
-normal equations are solved by LAPACK's Cholesky with a ridge and iterative refinement.
+normal equations are solved by LAPACK's Cholesky with a ridge and iterative refinement,
+except the 6 x 6 translation systems ``[[W I, -M], [-M^T, W I]]``, inverted in closed form
+(:func:`translation_pair_inverse`).
 """
 
 import jax.numpy as jnp
@@ -24,10 +26,20 @@ def matmul(M: Float[Array, "p q"], P: Float[Array, "q r"]) -> Float[Array, "p r"
 RIDGE = 1e-10
 
 
-def ridged_cholesky(N: Float[Array, "k k"]) -> tuple[Array, bool]:
-    """Cholesky factor (for ``cho_solve``) of ``N + delta I``, ``delta = RIDGE max(diag N)``:
-    finite for a singular positive semi-definite ``N``."""
-    delta = RIDGE * jnp.max(jnp.diagonal(N)) + jnp.finfo(N.dtype).tiny
+def relative_ridge(dtype) -> float:
+    """``max(RIDGE, 16 eps)``: in float32 a ridge of ``1e-10`` is lost to round-off and a
+    singular normal matrix (degenerate poses) made the factorisation, and the solvers,
+    return NaN."""
+    return max(RIDGE, 16.0 * float(jnp.finfo(dtype).eps))
+
+
+def ridged_cholesky(N: Float[Array, "k k"], roundoff=0.0) -> tuple[Array, bool]:
+    """Cholesky factor (for ``cho_solve``) of ``N + delta I``, ``delta = r max(diag N) +
+    roundoff`` with ``r`` the :func:`relative_ridge`: finite for a singular positive
+    semi-definite ``N`` whose entries are exact to ``roundoff`` (the caller's bound on
+    their rounding errors, when they come from a cancelling difference)."""
+    delta = relative_ridge(N.dtype) * jnp.max(jnp.diagonal(N)) + roundoff
+    delta = delta + jnp.finfo(N.dtype).tiny
     return cho_factor(N + delta * jnp.eye(N.shape[0], dtype=N.dtype))
 
 
@@ -45,3 +57,43 @@ def solve_normal_equations(N: Float[Array, "k k"], b: Float[Array, " k"]) -> Flo
     for _ in range(2):
         x = x + cho_solve(factor, b - matvec(N, x))
     return x
+
+
+def _symmetric_3x3_inverse(C: Float[Array, "3 3"]) -> Float[Array, "3 3"]:
+    """Inverse of a symmetric positive definite 3 x 3 matrix by its adjugate."""
+    a, b, c = C[0, 0], C[0, 1], C[0, 2]
+    d, e, f = C[1, 1], C[1, 2], C[2, 2]
+    adj = jnp.stack(
+        [
+            jnp.stack([d * f - e * e, c * e - b * f, b * e - c * d]),
+            jnp.stack([c * e - b * f, a * f - c * c, b * c - a * e]),
+            jnp.stack([b * e - c * d, b * c - a * e, a * d - b * b]),
+        ]
+    )
+    det = a * adj[0, 0] + b * adj[0, 1] + c * adj[0, 2]
+    return adj / jnp.maximum(det, jnp.finfo(C.dtype).tiny)
+
+
+def translation_pair_inverse(W: Float[Array, ""], M: Float[Array, "3 3"]) -> Float[Array, "6 6"]:
+    """Closed-form inverse of ``N + delta I`` for ``N = [[W I, -M], [-M^T, W I]]``.
+
+    These are the normal equations of the translation rows ``R_A_i t_X - t_Z = ...`` (and
+    of their rotated forms): ``W = sum_i w_i`` and ``M`` a weighted sum of rotations, so
+    ``||M||_2 <= W`` and ``N`` is positive semi-definite, singular exactly when the
+    rotations share an axis (then the translation along it is unobservable). With
+    ``V = W + delta`` and ``m = M / V``, ``(N + delta I)^-1 = [[I + m C^-1 m^T, m C^-1],
+    [C^-1 m^T, C^-1]] / V`` for the 3 x 3 Schur complement ``C = I - m^T m >= 2 delta / V``,
+    inverted by its adjugate (array operations, no LAPACK). The ridge
+    ``delta = r W`` (:func:`relative_ridge`) keeps ``C`` well above its round-off in float32
+    and float64, so the result is finite for degenerate poses; callers refine against ``N``.
+    """
+    dtype = M.dtype
+    rho = relative_ridge(dtype)
+    V = jnp.where(W > 0, W, 1.0) * (1.0 + rho)
+    m = M / V
+    eye = jnp.eye(3, dtype=dtype)
+    C_inv = _symmetric_3x3_inverse(eye - matmul(m.T, m))
+    mC = matmul(m, C_inv)
+    top = jnp.concatenate([eye + matmul(mC, m.T), mC], axis=1)
+    bottom = jnp.concatenate([mC.T, C_inv], axis=1)
+    return jnp.concatenate([top, bottom], axis=0) / V

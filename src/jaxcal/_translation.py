@@ -3,7 +3,7 @@
 import jax.numpy as jnp
 from jaxtyping import Array, Float
 
-from ._small_linalg import matmul, matvec, solve_normal_equations
+from ._small_linalg import matmul, matvec, translation_pair_inverse
 
 
 def translations_given_rotation(
@@ -18,17 +18,24 @@ def translations_given_rotation(
     ``R_X`` does not appear in them. Solved in the unknowns ``(t_X, u = R_Z^T t_Z)`` (an
     orthogonal change of variables: the same solution and conditioning) through the 6 x 6
     normal equations ``[[W I, -S^T R_Z], [-R_Z^T S, W I]]`` (``W = sum_i w_i``,
-    ``S = sum_i w_i R_A_i``), formed as sums over poses. In these unknowns the matrix depends
-    on ``R_Z``, so its LAPACK factorisation runs after the caller's (two batched LAPACK
-    kernels at once can deadlock XLA:CPU, see _xla_workaround.py; with ``t_Z`` itself it was
-    seen to run beside the eigh that computes ``R_Z``).
+    ``S = sum_i w_i R_A_i``), formed as sums over poses and inverted in closed form
+    (:func:`translation_pair_inverse`, with a ridge), then two steps of iterative refinement
+    against the exact matrix. No LAPACK kernel: it used to be a Cholesky, which had to wait
+    for the caller's (two batched LAPACK kernels at once can deadlock XLA:CPU, see
+    _xla_workaround.py).
     """
     RA, tA, tB = A[:, :3, :3], A[:, :3, 3], B[:, :3, 3]
     total = jnp.sum(w)
-    c = (jnp.einsum("ij,nj->ni", R_Z, tB) - tA) * w[:, None]
-    SR = matmul(jnp.einsum("n,nij->ij", w, RA).T, R_Z)
+    # Products as multiplies and sums (see _small_linalg): batched dots of these tiny
+    # shapes ran slower under vmap.
+    c = (jnp.sum(R_Z[None] * tB[:, None, :], axis=-1) - tA) * w[:, None]
+    SR = matmul(jnp.sum(w[:, None, None] * RA, axis=0).T, R_Z)
     eye = jnp.eye(3, dtype=A.dtype)
     N = jnp.block([[total * eye, -SR], [-SR.T, total * eye]])
-    rhs = jnp.concatenate([jnp.einsum("nji,nj->i", RA, c), -matvec(R_Z.T, jnp.sum(c, axis=0))])
-    t = solve_normal_equations(N, rhs)
+    rhs_x = jnp.sum(RA * c[:, :, None], axis=(0, 1))
+    rhs = jnp.concatenate([rhs_x, -matvec(R_Z.T, jnp.sum(c, axis=0))])
+    N_inv = translation_pair_inverse(total, SR)
+    t = matvec(N_inv, rhs)
+    for _ in range(2):
+        t = t + matvec(N_inv, rhs - matvec(N, t))
     return t[:3], matvec(R_Z, t[3:])
