@@ -331,18 +331,24 @@ def _assert_all_finite(cal):
 
 @pytest.mark.parametrize("dtype", [jnp.float64, jnp.float32])
 def test_degenerate_single_rotation_axis_is_reported(dtype):
-    """Reported as degenerate, with finite values: in float32 the covariance's ridge of
-    1e-12 was lost to round-off and the Kronecker start's to NaN, and the status read as
-    lineax's non-finite input instead of ``degenerate``."""
+    """Reported as degenerate, with finite values. float32: finite values (the covariance's
+    ridge of 1e-12 was lost to round-off and the Kronecker start was NaN, and the status read
+    as lineax's non-finite input); the flag itself is not reliable there (the null
+    information eigenvalues lie at float32's round-off of the largest, see below)."""
     A, B = (T.astype(dtype) for T in _single_axis_problem(jax.random.key(31)))
+    if dtype == jnp.float32:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", jaxcal.DegenerateCalibrationWarning)
+            cal = jaxcal.calibrate(A, B)
+        assert cal.status in (jaxcal.RESULTS.degenerate, jaxcal.RESULTS.successful)
+        _assert_all_finite(cal)
+        return
     with pytest.warns(jaxcal.DegenerateCalibrationWarning, match="unobservable"):
         cal = jaxcal.calibrate(A, B)
     assert cal.status == jaxcal.RESULTS.degenerate
     names = cal.unobservable_names()
     assert "t_X.z" in names or "t_Z.z" in names, names
     _assert_all_finite(cal)
-    if dtype == jnp.float32:
-        return
     # Under jit: no warning, but the status says it.
     with warnings.catch_warnings():
         warnings.simplefilter("error")

@@ -1,5 +1,6 @@
 """Li, Wang & Wu (2010), Kronecker-product method: one linear system for R_X, R_Z, t_X, t_Z."""
 
+import jax
 import jax.numpy as jnp
 from jax.scipy.linalg import cho_solve
 from jaxtyping import Array, Float
@@ -77,8 +78,10 @@ def _solve_normal_equations(W, S1, N_zz, N_zt, N_tt, b_z, b_t):
     # unless N_tt is near singular (rotations sharing an axis, pure translations), where it
     # made the Schur complement indefinite and the factorisation NaN (8 identical poses,
     # float64: errors of 2e-5 in entries of order 10).
-    cond_tt = jnp.sqrt(jnp.sum(N_tt**2) * jnp.sum(N_tt_inv**2))
-    roundoff = 2.0 * jnp.finfo(W.dtype).eps * cond_tt * jnp.sqrt(jnp.sum(N_zt**2) * jnp.sum(G**2))
+    # (A ridge size, not differentiated: the square roots are 0 for zero translations.)
+    sizes = jax.lax.stop_gradient((N_tt, N_tt_inv, N_zt, G))
+    norms = [jnp.sqrt(jnp.sum(M**2)) for M in sizes]
+    roundoff = 2.0 * jnp.finfo(W.dtype).eps * norms[0] * norms[1] * norms[2] * norms[3]
     factor_z = ridged_cholesky(0.5 * (schur + schur.T), roundoff)
 
     def solve(r_x, r_z, q):  # q = N_tt^-1 r_t

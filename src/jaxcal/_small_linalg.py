@@ -27,20 +27,35 @@ RIDGE = 1e-10
 
 
 def relative_ridge(dtype) -> float:
-    """``max(RIDGE, 16 eps)``: in float32 a ridge of ``1e-10`` is lost to round-off and a
+    """``max(RIDGE, 16 eps)``: in float32 a ridge of ``1e-10`` is lost to round-off, and a
     singular normal matrix (degenerate poses) made the factorisation, and the solvers,
     return NaN."""
     return max(RIDGE, 16.0 * float(jnp.finfo(dtype).eps))
 
 
 def ridged_cholesky(N: Float[Array, "k k"], roundoff=0.0) -> tuple[Array, bool]:
-    """Cholesky factor (for ``cho_solve``) of ``N + delta I``, ``delta = r max(diag N) +
-    roundoff`` with ``r`` the :func:`relative_ridge`: finite for a singular positive
-    semi-definite ``N`` whose entries are exact to ``roundoff`` (the caller's bound on
-    their rounding errors, when they come from a cancelling difference)."""
-    delta = relative_ridge(N.dtype) * jnp.max(jnp.diagonal(N)) + roundoff
-    delta = delta + jnp.finfo(N.dtype).tiny
-    return cho_factor(N + delta * jnp.eye(N.shape[0], dtype=N.dtype))
+    """Cholesky factor (for ``cho_solve``) of ``N + delta I``, ``delta = RIDGE max(diag N) +
+    roundoff``: finite for a singular positive semi-definite ``N`` whose entries are exact to
+    ``roundoff`` (the caller's bound on their rounding errors, when they come from a
+    cancelling difference).
+
+    In float32, where ``RIDGE`` is below round-off, a factorisation that fails (NaN) is
+    repeated with the :func:`relative_ridge` (16 eps) instead; a ridge that large always
+    biased ill-conditioned but valid problems (Zhuang's near ``R_Z`` = 180 degrees: 8e-3 rad
+    instead of 4e-4), so it is used only where it is needed. The second factorisation depends
+    on the first (two batched LAPACK kernels at once can deadlock XLA:CPU).
+    """
+    dtype = N.dtype
+    scale = jnp.max(jnp.diagonal(N))
+    eye = jnp.eye(N.shape[0], dtype=dtype)
+    base = roundoff + jnp.finfo(dtype).tiny
+    factor = cho_factor(N + (RIDGE * scale + base) * eye)
+    robust = relative_ridge(dtype)
+    if robust > RIDGE:
+        failed = ~jnp.all(jnp.isfinite(factor[0]))
+        delta = jnp.where(failed, robust, RIDGE) * scale + base
+        factor = cho_factor(N + delta * eye)
+    return factor
 
 
 def solve_normal_equations(N: Float[Array, "k k"], b: Float[Array, " k"]) -> Float[Array, " k"]:
