@@ -272,13 +272,15 @@ def test_translation_pair_inverse():
 
     R = jaxcal.random_rotation(jax.random.key(5), (6,))
     w = jnp.linspace(0.5, 2.0, 6)
-    for M in (jnp.sum(w[:, None, None] * R, axis=0), jnp.sum(w) * R[0]):
-        W = jnp.sum(w)
+    # Singular N: the ridged matrix has condition ~1 / RIDGE, so both inverses are exact only
+    # to ~1e10 eps (measured 6e-7 of the largest entry apart); well posed: round-off.
+    W = jnp.sum(w)
+    for M, tol in ((jnp.sum(w[:, None, None] * R, axis=0), 1e-12), (W * R[0], 1e-4)):
         N = np.block([[W * np.eye(3), -np.asarray(M)], [-np.asarray(M).T, W * np.eye(3)]])
         expected = np.linalg.inv(N + RIDGE * float(W) * np.eye(6))
         got = np.asarray(translation_pair_inverse(W, M))
-        np.testing.assert_allclose(got, expected, rtol=0, atol=1e-6 * np.abs(expected).max())
         assert np.all(np.isfinite(got))
+        np.testing.assert_allclose(got, expected, rtol=0, atol=tol * np.abs(expected).max())
 
 
 # ------------------------------------------------------------------------- gradients
