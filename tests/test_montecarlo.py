@@ -192,20 +192,27 @@ def test_errors_decrease_with_n(study):
 
 
 def test_chunking_does_not_change_results(study):
-    """10 trials in 2 chunks of 5 vs 3 chunks of 4 (and the 8-trial study is their prefix)."""
+    """10 trials in 2 chunks of 5 vs 3 chunks of 4 (and the 8-trial study is their prefix).
+
+    Equal to round-off, not bit for bit: XLA rounds the batched Kronecker solve's reductions
+    differently per batch shape (measured 3.7e-12 relative at n = 4 once its translations'
+    6 x 6 system was inverted in closed form), and the refinement starts from it.
+    """
     methods = ("kronecker", "refined")
     kw = dict(n_poses=(4,), trials=10, methods=methods, progress=False)
     fives = run_study(_key(), chunk_size=5, **kw)
     fours = run_study(_key(), chunk_size=4, **kw)
     assert fives.info["chunk_size"] == 5 and fours.info["chunk_size"] == 4
-    _same(fives, fours, atol=1e-12, rtol=1e-12)
+    tol = {"kronecker": 1e-10, "refined": 1e-9}
+    for method in methods:
+        _same(fives, fours, atol=tol[method], rtol=tol[method], methods=(method,))
     for metric in STUDY_METRICS:
         for method in methods:
             np.testing.assert_allclose(
                 fives.get(metric, "AB", 4, method)[:TRIALS],
                 study.get(metric, "AB", 4, method),
-                atol=1e-12,
-                rtol=1e-12,
+                atol=tol[method],
+                rtol=tol[method],
             )
 
 
