@@ -177,7 +177,11 @@ def test_log_residual_lm_on_rounded_rotations():
     g0 = gradient(X, Z)
     Xr, Zr, _, result = jax.jit(partial(_refine._solve_round, max_steps=100))(An, Bn, X, Z, W, ones)
     assert result == optx.RESULTS.successful
-    assert float(jnp.max(jnp.abs(gradient(Xr, Zr)))) < 1e-9 * float(jnp.max(jnp.abs(g0)))
+    # The LM stops on its step and loss tolerances (1e-8), not on the gradient: measured
+    # 4.9e-10 and 1.2e-8 of the start's gradient from two Kronecker starts 1e-13 apart (25
+    # and 50 steps), 2.8e-10 from the truth; with the unprojected rotations (the Jacobian
+    # then wrong by ~1e-6) it ends at 2.8e-5 from either start.
+    assert float(jnp.max(jnp.abs(gradient(Xr, Zr)))) < 1e-7 * float(jnp.max(jnp.abs(g0)))
 
 
 def _unit(seed):
