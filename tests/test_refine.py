@@ -324,9 +324,9 @@ def _single_axis_problem(key, n=12):
 
 
 def _assert_all_finite(cal):
-    for field in ("X", "Z", "E", "covariance", "information_eigenvalues", "noise_std"):
+    fields = ("X", "Z", "E", "covariance", "information_eigenvalues", "noise_std", "frame_held_out")
+    for field in fields:
         assert np.all(np.isfinite(np.asarray(getattr(cal, field)))), field
-    assert np.all(np.isfinite(np.asarray(cal.frame_held_out))), "frame_held_out"
 
 
 @pytest.mark.parametrize("dtype", [jnp.float64, jnp.float32])

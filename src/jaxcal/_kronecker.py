@@ -6,7 +6,13 @@ from jax.scipy.linalg import cho_solve
 from jaxtyping import Array, Float
 
 from ._se3 import make_pose
-from ._small_linalg import matmul, matvec, ridged_cholesky, translation_pair_inverse
+from ._small_linalg import (
+    matmul,
+    matvec,
+    ridged_cholesky,
+    translation_pair_inverse,
+    translation_pair_matrix,
+)
 from ._so3 import project_to_so3
 from ._solution import LinearSolution, solve_batched, translation_scale
 from ._translation import translations_given_rotation
@@ -28,7 +34,8 @@ def _normal_equation_blocks(A, B, w, scale):
     ``W = sum w``, ``S1 = sum w R_B^T (x) R_A^T`` and ``b = (0, b_z, b_t)``; every block is a
     sum over poses of small products, read here from one ``(13, 18)`` product
     ``sum_i w_i p_i q_i^T`` with ``p_i = (vec R_B^T, t_B, 1)`` and
-    ``q_i = (vec R_A^T, t_B, t_A, R_A^T t_A)``. Returns ``(W, S1, N_zz, N_zt, N_tt, b_z, b_t)``.
+    ``q_i = (vec R_A^T, t_B, t_A, R_A^T t_A)``. Returns ``(W, S1, N_zz, N_zt, S_A, b_z, b_t)``
+    with ``S_A = sum w R_A``, which gives ``N_tt = [[W I, -S_A^T], [-S_A, W I]]``.
     """
     n = A.shape[0]
     RA, tA, RB, tB = A[:, :3, :3], A[:, :3, 3] / scale, B[:, :3, :3], B[:, :3, 3] / scale
@@ -49,13 +56,12 @@ def _normal_equation_blocks(A, B, w, scale):
     S4 = (sum_tB[:, None, None] * eye3[None]).reshape(9, 3)  # (sum w t_B) (x) I
     N_zz = W * jnp.eye(9, dtype=dt) + jnp.kron(S2, eye3)
     N_zt = jnp.concatenate([-S3, S4], axis=1)
-    N_tt = jnp.block([[W * eye3, -SA.T], [-SA, W * eye3]])
     b_z = M[9:12, 12:15].reshape(9)  # sum w t_B (x) t_A
     b_t = jnp.concatenate([-M[12, 15:18], M[12, 12:15]])
-    return W, S1, N_zz, N_zt, N_tt, b_z, b_t
+    return W, S1, N_zz, N_zt, SA, b_z, b_t
 
 
-def _solve_normal_equations(W, S1, N_zz, N_zt, N_tt, b_z, b_t):
+def _solve_normal_equations(W, S1, N_zz, N_zt, SA, b_z, b_t):
     """``(x, z, t)`` solving the block system of :func:`_normal_equation_blocks`.
 
     ``x`` is eliminated exactly (its block is ``W I``: ``x = (r_x + S1 z) / W``), then ``t``
@@ -70,7 +76,8 @@ def _solve_normal_equations(W, S1, N_zz, N_zt, N_tt, b_z, b_t):
     """
     W_inv = 1.0 / jnp.where(W > 0, W, 1.0)
     S1T = S1.T
-    N_tt_inv = translation_pair_inverse(W, -N_tt[3:, :3].T)
+    N_tt = translation_pair_matrix(W, SA.T)
+    N_tt_inv = translation_pair_inverse(W, SA.T)
     G = matmul(N_tt_inv, N_zt.T)  # N_tt^-1 N_zt^T (6, 9)
     q = matvec(N_tt_inv, b_t)
     schur = N_zz - matmul(S1T, S1) * W_inv - matmul(N_zt, G)

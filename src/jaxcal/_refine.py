@@ -71,6 +71,7 @@ from ._se3 import (
     se3_log,
     se3_right_jacobian,
 )
+from ._small_linalg import relative_ridge
 from ._so3 import hat
 from ._solution import prepare_pose_pairs, translation_scale
 from ._validate import drop_unused_poses
@@ -617,7 +618,7 @@ def linearised_statistics(
     Hs = 0.5 * (H + H.T)
     # 1e-12 is lost to round-off in float32, where a singular H (degenerate poses) then
     # gave a NaN covariance: at least 16 eps there.
-    relative = max(1e-12, 16.0 * float(jnp.finfo(dtype).eps))
+    relative = relative_ridge(dtype, base=1e-12)
     ridge = relative * jnp.max(jnp.diagonal(Hs)) + jnp.finfo(dtype).tiny
     L = jnp.linalg.cholesky(Hs + ridge * jnp.eye(12, dtype=dtype))
     H_inv = jax.scipy.linalg.cho_solve((L, True), jnp.eye(12, dtype=dtype))

@@ -7,6 +7,8 @@ except the 6 x 6 translation systems ``[[W I, -M], [-M^T, W I]]``, inverted in c
 (:func:`translation_pair_inverse`).
 """
 
+from collections.abc import Callable
+
 import jax.numpy as jnp
 from jax.scipy.linalg import cho_factor, cho_solve
 from jaxtyping import Array, Float
@@ -26,11 +28,11 @@ def matmul(M: Float[Array, "p q"], P: Float[Array, "q r"]) -> Float[Array, "p r"
 RIDGE = 1e-10
 
 
-def relative_ridge(dtype) -> float:
-    """``max(RIDGE, 16 eps)``: in float32 a ridge of ``1e-10`` is lost to round-off, and a
+def relative_ridge(dtype, base: float = RIDGE) -> float:
+    """``max(base, 16 eps)``: in float32 a ridge of ``1e-10`` is lost to round-off, and a
     singular normal matrix (degenerate poses) made the factorisation, and the solvers,
     return NaN."""
-    return max(RIDGE, 16.0 * float(jnp.finfo(dtype).eps))
+    return max(base, 16.0 * float(jnp.finfo(dtype).eps))
 
 
 def ridged_cholesky(N: Float[Array, "k k"], roundoff=0.0) -> tuple[Array, bool]:
@@ -68,9 +70,17 @@ def solve_normal_equations(N: Float[Array, "k k"], b: Float[Array, " k"]) -> Flo
     null direction of a singular ``N`` the solution stays bounded instead of NaN.
     """
     factor = ridged_cholesky(N)
-    x = cho_solve(factor, b)
+    return refined_solve(lambda r: cho_solve(factor, r), N, b)
+
+
+def refined_solve(
+    apply_inverse: Callable[[Array], Array], N: Float[Array, "k k"], b: Float[Array, " k"]
+) -> Float[Array, " k"]:
+    """``x = P b`` followed by two steps of iterative refinement ``x += P (b - N x)``, where
+    ``apply_inverse`` applies ``P``, an approximate (ridged) inverse of ``N``."""
+    x = apply_inverse(b)
     for _ in range(2):
-        x = x + cho_solve(factor, b - matvec(N, x))
+        x = x + apply_inverse(b - matvec(N, x))
     return x
 
 
@@ -87,6 +97,13 @@ def _symmetric_3x3_inverse(C: Float[Array, "3 3"]) -> Float[Array, "3 3"]:
     )
     det = a * adj[0, 0] + b * adj[0, 1] + c * adj[0, 2]
     return adj / jnp.maximum(det, jnp.finfo(C.dtype).tiny)
+
+
+def translation_pair_matrix(W: Float[Array, ""], M: Float[Array, "3 3"]) -> Float[Array, "6 6"]:
+    """``N = [[W I, -M], [-M^T, W I]]``, the normal matrix inverted by
+    :func:`translation_pair_inverse`."""
+    eye = jnp.eye(3, dtype=M.dtype)
+    return jnp.block([[W * eye, -M], [-M.T, W * eye]])
 
 
 def translation_pair_inverse(W: Float[Array, ""], M: Float[Array, "3 3"]) -> Float[Array, "6 6"]:

@@ -3,7 +3,13 @@
 import jax.numpy as jnp
 from jaxtyping import Array, Float
 
-from ._small_linalg import matmul, matvec, translation_pair_inverse
+from ._small_linalg import (
+    matmul,
+    matvec,
+    refined_solve,
+    translation_pair_inverse,
+    translation_pair_matrix,
+)
 
 
 def translations_given_rotation(
@@ -30,12 +36,9 @@ def translations_given_rotation(
     # shapes ran slower under vmap.
     c = (jnp.sum(R_Z[None] * tB[:, None, :], axis=-1) - tA) * w[:, None]
     SR = matmul(jnp.sum(w[:, None, None] * RA, axis=0).T, R_Z)
-    eye = jnp.eye(3, dtype=A.dtype)
-    N = jnp.block([[total * eye, -SR], [-SR.T, total * eye]])
+    N = translation_pair_matrix(total, SR)
     rhs_x = jnp.sum(RA * c[:, :, None], axis=(0, 1))
     rhs = jnp.concatenate([rhs_x, -matvec(R_Z.T, jnp.sum(c, axis=0))])
     N_inv = translation_pair_inverse(total, SR)
-    t = matvec(N_inv, rhs)
-    for _ in range(2):
-        t = t + matvec(N_inv, rhs - matvec(N, t))
+    t = refined_solve(lambda r: matvec(N_inv, r), N, rhs)
     return t[:3], matvec(R_Z, t[3:])
