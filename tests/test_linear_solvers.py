@@ -217,6 +217,26 @@ def test_float32(name):
     print(f"\n{name} float32: " + ", ".join(f"{k} {v:.1e}" for k, v in worst.items()))
 
 
+@pytest.mark.parametrize("n", [3, 4])
+def test_kronecker_float32_few_poses(n):
+    """float32 Kronecker with 3 and 4 poses of the paper's distribution, noise-free.
+
+    Normal equations square the condition numbers (eq. (19)'s rows: up to 7e4 at n = 3;
+    the translations' rows: 8e2), which in float32 lost every digit on ~1% of such problems:
+    rotation errors up to 1 rad, ``t_X`` off by 38% (with the Kronecker rounding ridge always
+    on, n = 4 reached 0.5 rad); float32 solves both by QR. Measured on these 1000 problems
+    (max over X and Z, rotation rad / translation relative to max(|t|, 100 mm)):
+    n = 3 1.0e-5 / 1.8e-3, n = 4 1.3e-6 / 3.7e-5.
+    """
+    prob = jaxcal.simulate_batch(jax.random.key(5), 1000, n, noise=jaxcal.NO_NOISE)
+    sol = JIT["kronecker"](prob.A.astype(jnp.float32), prob.B.astype(jnp.float32))
+    assert sol.X.dtype == jnp.float32
+    errs = solution_errors(sol.X, sol.Z, prob.X, prob.Z, scale=100.0)
+    worst = {k: float(np.max(v)) for k, v in errs.items()}
+    assert max(worst["rot_X"], worst["rot_Z"]) < 1e-4, worst
+    assert max(worst["trans_X"], worst["trans_Z"]) < 1e-2, worst
+
+
 def _degenerate_batch(per_case=4, n=8):
     """Noise-free problems whose poses do not determine ``X, Z``: rotations about one axis,
     one rotation with pure translations, and ``n`` identical poses (``per_case`` each)."""

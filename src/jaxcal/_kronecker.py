@@ -7,6 +7,7 @@ from jaxtyping import Array, Float
 
 from ._se3 import make_pose
 from ._small_linalg import (
+    lstsq_by_qr,
     matmul,
     matvec,
     ridged_cholesky,
@@ -70,9 +71,10 @@ def _solve_normal_equations(W, S1, N_zz, N_zt, SA, b_z, b_t):
     ``N_zz - S1^T S1 / W - N_zt N_tt^-1 N_zt^T`` for ``z`` (LAPACK Cholesky with a relative
     ridge, :func:`ridged_cholesky`; both finite for degenerate poses); the solution gets two
     steps of iterative refinement against the full ``N``, which remove the ridges' bias
-    below round-off for a well-conditioned ``N``. The one LAPACK factorisation is the only
-    batched LAPACK kernel until the caller's ``eigh``, which depends on its result (two at
-    once can deadlock XLA:CPU, see _xla_workaround.py).
+    below round-off for a well-conditioned ``N``. The factorisations (one, repeated with
+    larger ridges where it fails) are the only batched LAPACK kernels until the caller's
+    ``eigh``, each depending on the one before (two at once can deadlock XLA:CPU, see
+    _xla_workaround.py).
     """
     W_inv = 1.0 / jnp.where(W > 0, W, 1.0)
     S1T = S1.T
@@ -81,10 +83,11 @@ def _solve_normal_equations(W, S1, N_zz, N_zt, SA, b_z, b_t):
     G = matmul(N_tt_inv, N_zt.T)  # N_tt^-1 N_zt^T (6, 9)
     q = matvec(N_tt_inv, b_t)
     schur = N_zz - matmul(S1T, S1) * W_inv - matmul(N_zt, G)
-    # The rounding error of N_zt G is of order eps cond(N_tt) ||N_zt|| ||G||: below the ridge
-    # unless N_tt is near singular (rotations sharing an axis, pure translations), where it
-    # made the Schur complement indefinite and the factorisation NaN (8 identical poses,
-    # float64: errors of 2e-5 in entries of order 10).
+    # The rounding error of N_zt G is of order eps cond(N_tt) ||N_zt|| ||G||: where N_tt is
+    # near singular (rotations sharing an axis, pure translations) it made the Schur
+    # complement indefinite and the factorisation NaN (8 identical poses, float64: errors of
+    # 2e-5 in entries of order 10). The bound is pessimistic, so it is the ridge of a last
+    # factorisation, only where the plain ridges fail (ridged_cholesky).
     # (A ridge size, not differentiated: the square roots are 0 for zero translations.)
     sizes = jax.lax.stop_gradient((N_tt, N_tt_inv, N_zt, G))
     norms = [jnp.sqrt(jnp.sum(M**2)) for M in sizes]
@@ -105,11 +108,51 @@ def _solve_normal_equations(W, S1, N_zz, N_zt, SA, b_z, b_t):
     return x, z, t
 
 
+def _system_rows(A, B, w, scale):
+    """``(M, r)`` of eq. (19), ``M u = r``, rows weighted by ``sqrt(w_i)``: ``(12 n, 24)`` and
+    ``(12 n,)``, pose ``i`` giving the 9 rotation and 3 translation rows of
+    :func:`_normal_equation_blocks`."""
+    n, dt = A.shape[0], A.dtype
+    RA, tA, RB, tB = A[:, :3, :3], A[:, :3, 3] / scale, B[:, :3, :3], B[:, :3, 3] / scale
+    eye = jnp.eye(3, dtype=dt)
+    # (I (x) R_A)[3a + i, 3b + j] = I[a, b] R_A[i, j]
+    kA = (eye[None, :, None, :, None] * RA[:, None, :, None, :]).reshape(n, 9, 9)
+    # (R_B^T (x) I)[3a + i, 3b + j] = R_B[b, a] I[i, j]
+    RBt = jnp.swapaxes(RB, -1, -2)
+    kB = (RBt[:, :, None, :, None] * eye[None, None, :, None, :]).reshape(n, 9, 9)
+    # (t_B^T (x) I)[i, 3b + j] = t_B[b] I[i, j]
+    ktB = (tB[:, None, :, None] * eye[None, :, None, :]).reshape(n, 3, 9)
+    rotation = jnp.concatenate([kA, -kB, jnp.zeros((n, 9, 6), dt)], axis=2)
+    minus_eye = jnp.broadcast_to(-eye, (n, 3, 3))
+    translation = jnp.concatenate([jnp.zeros((n, 3, 9), dt), -ktB, RA, minus_eye], axis=2)
+    sqrt_w = jnp.sqrt(w)
+    M = jnp.concatenate([rotation, translation], axis=1) * sqrt_w[:, None, None]
+    r = jnp.concatenate([jnp.zeros((n, 9), dt), -tA], axis=1) * sqrt_w[:, None]
+    return M.reshape(12 * n, 24), r.reshape(12 * n)
+
+
+def _solve_by_qr(A, B, w, scale):
+    """``(x, z, t)``: the least-squares solution of eq. (19) by QR of its rows
+    (:func:`lstsq_by_qr`; used in float32).
+
+    The normal equations square the system's condition number, which for few poses reaches
+    1e4-1e5 (n = 3): in float32 that lost every digit on about 1% of noise-free problems
+    (rotation errors up to 1 rad; 1e-5 rad by QR). Costs about 3.5x the normal equations on
+    CPU (float32, n = 20; 5x in float64), so float64 keeps those.
+    """
+    u = lstsq_by_qr(*_system_rows(A, B, w, scale))
+    return u[:9], u[9:18], u[18:]
+
+
 def _unprojected_solution(A, B, w):
     """The least-squares ``(vec R_X, vec R_Z, t_X, t_Z)`` of eq. (19) before projection, in
-    the input's length unit (translations normalised for the solve, see below)."""
+    the input's length unit (translations normalised for the solve, see below). float64:
+    normal equations; float32: QR of the rows (:func:`_solve_by_qr`)."""
     s = translation_scale(A, B, w)
-    x, z, t = _solve_normal_equations(*_normal_equation_blocks(A, B, w, s))
+    if A.dtype == jnp.float64:
+        x, z, t = _solve_normal_equations(*_normal_equation_blocks(A, B, w, s))
+    else:
+        x, z, t = _solve_by_qr(A, B, w, s)
     return x, z, t * s
 
 

@@ -10,7 +10,7 @@ except the 6 x 6 translation systems ``[[W I, -M], [-M^T, W I]]``, inverted in c
 from collections.abc import Callable
 
 import jax.numpy as jnp
-from jax.scipy.linalg import cho_factor, cho_solve
+from jax.scipy.linalg import cho_factor, cho_solve, solve_triangular
 from jaxtyping import Array, Float
 
 
@@ -35,28 +35,38 @@ def relative_ridge(dtype, base: float = RIDGE) -> float:
     return max(base, 16.0 * float(jnp.finfo(dtype).eps))
 
 
-def ridged_cholesky(N: Float[Array, "k k"], roundoff=0.0) -> tuple[Array, bool]:
-    """Cholesky factor (for ``cho_solve``) of ``N + delta I``, ``delta = RIDGE max(diag N) +
-    roundoff``: finite for a singular positive semi-definite ``N`` whose entries are exact to
-    ``roundoff`` (the caller's bound on their rounding errors, when they come from a
-    cancelling difference).
+def ridged_cholesky(N: Float[Array, "k k"], roundoff=None) -> tuple[Array, bool]:
+    """Cholesky factor (for ``cho_solve``) of ``N + delta I`` for a symmetric positive
+    semi-definite ``N``, finite also when ``N`` is singular or, by rounding, slightly
+    indefinite.
 
-    In float32, where ``RIDGE`` is below round-off, a factorisation that fails (NaN) is
-    repeated with the :func:`relative_ridge` (16 eps) instead; a ridge that large always
-    biased ill-conditioned but valid problems (Zhuang's near ``R_Z`` = 180 degrees: 8e-3 rad
-    instead of 4e-4), so it is used only where it is needed. The second factorisation depends
-    on the first (two batched LAPACK kernels at once can deadlock XLA:CPU).
+    ``delta = RIDGE max(diag N)`` first. Where that factorisation fails (NaN) it is
+    repeated with a larger ridge, in turn: in float32, where ``RIDGE`` is below round-off,
+    the :func:`relative_ridge` (16 eps); then, if the caller gives ``roundoff`` (its bound
+    on the rounding errors of ``N``'s entries, when they come from a cancelling
+    difference), the relative ridge plus ``roundoff``. Each larger ridge only where the
+    smaller failed: a 16-eps ridge used always biased ill-conditioned but valid problems
+    (Zhuang's near ``R_Z`` = 180 degrees, float32: 8e-3 rad instead of 4e-4), and the
+    Kronecker rounding bound, used always, was larger than needed on most well-posed
+    float32 problems with few poses (noise-free, n = 4: 99th percentile rotation error
+    7.8e-2 instead of 1.4e-5). Each factorisation depends on the previous one (two batched
+    LAPACK kernels at once can deadlock XLA:CPU).
     """
     dtype = N.dtype
     scale = jnp.max(jnp.diagonal(N))
     eye = jnp.eye(N.shape[0], dtype=dtype)
-    base = roundoff + jnp.finfo(dtype).tiny
-    factor = cho_factor(N + (RIDGE * scale + base) * eye)
+    tiny = jnp.finfo(dtype).tiny
+    first = RIDGE * scale + tiny
+    larger = []
     robust = relative_ridge(dtype)
     if robust > RIDGE:
+        larger.append(robust * scale + tiny)
+    if roundoff is not None:
+        larger.append(robust * scale + roundoff + tiny)
+    factor = cho_factor(N + first * eye)
+    for delta in larger:
         failed = ~jnp.all(jnp.isfinite(factor[0]))
-        delta = jnp.where(failed, robust, RIDGE) * scale + base
-        factor = cho_factor(N + delta * eye)
+        factor = cho_factor(N + jnp.where(failed, delta, first) * eye)
     return factor
 
 
@@ -129,3 +139,21 @@ def translation_pair_inverse(W: Float[Array, ""], M: Float[Array, "3 3"]) -> Flo
     top = jnp.concatenate([eye + matmul(mC, m.T), mC], axis=1)
     bottom = jnp.concatenate([mC.T, C_inv], axis=1)
     return jnp.concatenate([top, bottom], axis=0) / V
+
+
+def lstsq_by_qr(M: Float[Array, "m k"], r: Float[Array, " m"]) -> Float[Array, " k"]:
+    """``u`` minimising ``|M u - r|^2 + lambda^2 |u|^2`` from the QR factorisation of
+    ``[[M, r], [lambda I, 0]]`` (the last column of ``R`` holds ``Q^T r``), without forming
+    ``M^T M``, whose condition number is the square of ``M``'s: float32 cannot spare it.
+
+    ``lambda = 16 eps`` times the RMS column norm of ``M`` keeps ``R`` invertible for a
+    rank-deficient ``M`` (degenerate poses), a bias of order ``lambda^2``, far below round-off,
+    for a well-posed one.
+    """
+    m, k = M.shape
+    dtype = M.dtype
+    lam = 16.0 * jnp.finfo(dtype).eps * jnp.sqrt(jnp.sum(M**2) / k)
+    top = jnp.concatenate([M, r[:, None]], axis=1)
+    ridge = jnp.concatenate([lam * jnp.eye(k, dtype=dtype), jnp.zeros((k, 1), dtype)], axis=1)
+    R = jnp.linalg.qr(jnp.concatenate([top, ridge], axis=0), mode="r")
+    return solve_triangular(R[:k, :k], R[:k, k], lower=False)
