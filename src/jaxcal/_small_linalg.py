@@ -38,31 +38,28 @@ def relative_ridge(dtype, base: float = RIDGE) -> float:
 def ridged_cholesky(N: Float[Array, "k k"], roundoff=None) -> tuple[Array, bool]:
     """Cholesky factor (for ``cho_solve``) of ``N + delta I`` for a symmetric positive
     semi-definite ``N``, finite also when ``N`` is singular or, by rounding, slightly
-    indefinite.
+    indefinite: the smallest ridge of a short ladder that factors.
 
-    ``delta = RIDGE max(diag N)`` first. Where that factorisation fails (NaN) it is
-    repeated with a larger ridge, in turn: in float32, where ``RIDGE`` is below round-off,
-    the :func:`relative_ridge` (16 eps); then, if the caller gives ``roundoff`` (its bound
-    on the rounding errors of ``N``'s entries, when they come from a cancelling
-    difference), the relative ridge plus ``roundoff``. Each larger ridge only where the
-    smaller failed: a 16-eps ridge used always biased ill-conditioned but valid problems
-    (Zhuang's near ``R_Z`` = 180 degrees, float32: 8e-3 rad instead of 4e-4), and the
-    Kronecker rounding bound, used always, was larger than needed on most well-posed
-    float32 problems with few poses (noise-free, n = 4: 99th percentile rotation error
-    7.8e-2 instead of 1.4e-5). Each factorisation depends on the previous one (two batched
-    LAPACK kernels at once can deadlock XLA:CPU).
+    ``delta = min(RIDGE, 16 eps) max(diag N)`` first. Where that factorisation fails (NaN)
+    it is repeated with the :func:`relative_ridge` ``max(RIDGE, 16 eps)``, then, if the
+    caller gives ``roundoff`` (its bound on the rounding errors of ``N``'s entries, when they
+    come from a cancelling difference), with the relative ridge plus ``roundoff``. Each
+    larger ridge only where the smaller failed, because a ridge biases ill-conditioned but
+    valid problems beyond what iterative refinement removes: Zhuang's (noise-free, float64,
+    n = 3-8) had rotation errors up to 7e-5 with the ridge 1e-10, 2e-10 with 16 eps; in
+    float32 16 eps, used always, gave 8e-3 rad instead of 4e-4 near ``R_Z`` = 180 degrees;
+    the Kronecker rounding bound, used always, gave noise-free float64 errors of 6e-5 at
+    n = 3. Each factorisation depends on the previous one (two batched LAPACK kernels at once
+    can deadlock XLA:CPU).
     """
     dtype = N.dtype
     scale = jnp.max(jnp.diagonal(N))
     eye = jnp.eye(N.shape[0], dtype=dtype)
     tiny = jnp.finfo(dtype).tiny
-    first = RIDGE * scale + tiny
-    larger = []
-    robust = relative_ridge(dtype)
-    if robust > RIDGE:
-        larger.append(robust * scale + tiny)
-    if roundoff is not None:
-        larger.append(robust * scale + roundoff + tiny)
+    eps16 = 16.0 * float(jnp.finfo(dtype).eps)
+    first = min(RIDGE, eps16) * scale + tiny
+    robust = relative_ridge(dtype) * scale + tiny
+    larger = [robust] if roundoff is None else [robust, robust + roundoff]
     factor = cho_factor(N + first * eye)
     for delta in larger:
         failed = ~jnp.all(jnp.isfinite(factor[0]))
