@@ -199,3 +199,39 @@ def test_from_opencv_errors():
         jaxcal.from_opencv(np.zeros((4, 2, 2)), t, R, t)
     with pytest.raises(ValueError, match="t_base2gripper must hold 3-vectors"):
         jaxcal.from_opencv(R, t, R, np.zeros((4, 2)))
+
+
+def _rotation_only(seed, batch=()):
+    """Noise-free poses with every translation of ``A`` zero (``B = Z^-1 A X``)."""
+    p = random_problem(seed, batch, 6)
+    A = np.array(p.A)
+    A[..., :3, 3] = 0.0
+    B = np.linalg.inv(np.asarray(p.Z))[..., None, :, :] @ A @ np.asarray(p.X)[..., None, :, :]
+    return A, B, p
+
+
+def test_kronecker_refuses_zero_robot_translations():
+    """Eq. (19)'s right-hand side is ``-t_A``: with every ``t_A = 0`` its solution is 0 and the
+    projected rotations arbitrary, so ``kronecker`` raises (naming the problem); the other
+    solvers recover the rotations exactly; a single nonzero ``t_A`` row passes."""
+    A, B, p = _rotation_only(41)
+    with pytest.raises(ValueError, match="translations of A are .* zero"):
+        jaxcal.kronecker(A, B)
+    for name in ("dual_quaternion", "shah", "zhuang"):
+        X, Z = SOLVERS[name](A, B)
+        np.testing.assert_allclose(X[:3, :3], p.X[:3, :3], atol=1e-10, err_msg=name)
+        np.testing.assert_allclose(Z[:3, :3], p.Z[:3, :3], atol=1e-10, err_msg=name)
+    # What the check prevents: arbitrary rotations, silently (unchecked, as inside jit).
+    X, _ = jaxcal.kronecker(A, B, check=False)
+    assert np.max(np.abs(np.asarray(X)[:3, :3] - np.asarray(p.X)[:3, :3])) > 0.1
+    # Batched: the message names the problem.
+    Ab, Bb, pb = _rotation_only(42, (3,))
+    q = random_problem(43, (3,), 6)
+    Ab[0], Bb[0] = np.asarray(q.A[0]), np.asarray(q.B[0])
+    with pytest.raises(ValueError, match=r"problem \(1,\)"):
+        jaxcal.kronecker(Ab, Bb)
+    # A zero-weight pose may hold anything; the weighted poses here have real translations.
+    A2, B2 = np.array(q.A[1]), np.array(q.B[1])
+    A2[0] = np.nan
+    X2, _ = jaxcal.kronecker(A2, B2, weights=np.array([0.0, 1, 1, 1, 1, 1]))
+    assert np.isfinite(np.asarray(X2)).all()

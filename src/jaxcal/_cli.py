@@ -613,6 +613,10 @@ def _calibrate_poses(
         weights = None
         if excluded:
             weights = jnp.ones(n, jnp.float64).at[jnp.asarray(excluded)].set(0.0)
+        if args.method == "kronecker" and not refine:
+            from ._kronecker import check_robot_translations
+
+            check_robot_translations(A, B, weights)
         cal = calibrate_with_settings(args.method, refine, args.loss, *noise)(
             jnp.asarray(A, jnp.float64), jnp.asarray(B, jnp.float64), weights
         )

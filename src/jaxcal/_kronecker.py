@@ -2,6 +2,7 @@
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 from jax.scipy.linalg import cho_solve
 from jaxtyping import Array, Float
 
@@ -15,8 +16,9 @@ from ._small_linalg import (
     translation_pair_matrix,
 )
 from ._so3 import project_to_so3
-from ._solution import LinearSolution, solve_batched, translation_scale
+from ._solution import LinearSolution, prepare_pose_pairs, solve_batched, translation_scale
 from ._translation import translations_given_rotation
+from ._validate import is_traced
 
 
 def _unvec(v):
@@ -193,7 +195,59 @@ def kronecker(
     ``A``, ``B``: ``(..., n, 4, 4)`` with ``n >= 3``; leading axes are a batch. ``weights``
     (``(..., n)``, default all 1): relative per-pose weights of the rows (a pose of weight 0
     is left out; the study pads problems to one ``n`` this way). With ``check`` (default)
-    the poses and weights are validated outside ``jit`` (``ValueError``); inside ``jit``
-    nothing is checked and non-finite input gives non-finite output.
+    the poses and weights are validated outside ``jit`` (``ValueError``), and so is the
+    size of the ``A`` translations, which alone fix the scale of the rotation blocks
+    (:func:`check_robot_translations`: rotation-only data, ``t_A = 0``, is refused); inside
+    ``jit`` nothing is checked and non-finite input gives non-finite output.
+
+    float64 solves the normal equations (fast; rotation errors on noise-free data of the
+    paper's distribution up to 1e-6 at n = 3 in one of 1000, 1e-13 at n >= 4), float32 the
+    QR factorisation of the rows (the normal equations square a condition number of up to
+    7e4; see :func:`_solve_by_qr`).
     """
-    return solve_batched(_kronecker_single, A, B, check, weights)
+    if check:
+        A, B, w = prepare_pose_pairs(A, B, True, weights)
+        check_robot_translations(A, B, w)
+    return solve_batched(_kronecker_single, A, B, False, weights)
+
+
+#: :func:`kronecker` refuses poses whose ``A`` translations have an RMS length below this
+#: fraction of :func:`translation_scale` (see :func:`check_robot_translations`).
+MIN_ROBOT_TRANSLATION = 1e-4
+
+
+def check_robot_translations(A, B, weights=None) -> None:
+    """Raise ``ValueError`` if the translations of ``A`` are too small to fix the scale of
+    eq. (19).
+
+    Its right-hand side is ``-t_A``: the rotation rows are homogeneous, and only the
+    translation rows ``-(t_B^T (x) I) vec R_Z + R_A t_X - t_Z = -t_A`` give ``vec R_X,
+    vec R_Z`` their size. With every ``t_A = 0`` (rotation-only data) the least-squares
+    solution is 0 and the rotations arbitrary (``X`` entries off by 1.2); with ``t_A`` small
+    against the other translations the ridges shrink the rotation blocks and bias them
+    (noise-free, n = 3-50, RMS ``|t_A|`` at 1e-4 of :func:`translation_scale`: rotation errors
+    up to 8e-7 rad in float64; at 1e-5, 3e-5). The other solvers do not depend on ``t_A``.
+    Does nothing for traced values (inside ``jit``).
+    """
+    if is_traced(A, B, weights):
+        return
+    A, B = np.asarray(A, np.float64), np.asarray(B, np.float64)
+    w = np.ones(A.shape[:-2]) if weights is None else np.broadcast_to(weights, A.shape[:-2])
+    used = w > 0  # poses of weight 0 may hold anything (nan for a missing detection)
+    sq_A = np.where(used, np.sum(A[..., :3, 3] ** 2, axis=-1), 0.0)
+    sq_B = np.where(used, np.sum(B[..., :3, 3] ** 2, axis=-1), 0.0)
+    total = np.maximum(np.sum(w, axis=-1), np.finfo(np.float64).tiny)
+    ms_A = np.sum(w * sq_A, axis=-1) / total
+    ms = 0.5 * (ms_A + np.sum(w * sq_B, axis=-1) / total)
+    ratio = np.sqrt(ms_A / np.where(ms > 0, ms, 1.0))
+    bad = np.argwhere(np.atleast_1d(ratio < MIN_ROBOT_TRANSLATION))
+    if bad.size:
+        where = f" (problem {tuple(int(i) for i in bad[0])})" if A.ndim > 3 else ""
+        value = float(np.atleast_1d(ratio)[tuple(bad[0])])
+        raise ValueError(
+            f"kronecker: the translations of A{where} are (nearly) all zero: their RMS length is "
+            f"{value:.1e} of the problem's translation scale (below {MIN_ROBOT_TRANSLATION:g}). "
+            "The Kronecker system (eq. 19) takes the size of its rotation blocks from t_A "
+            "alone, so its rotations would be arbitrary or biased; use dual_quaternion, shah, "
+            "zhuang or calibrate, which do not depend on t_A."
+        )
