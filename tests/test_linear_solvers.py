@@ -237,6 +237,21 @@ def test_kronecker_float32_few_poses(n):
     assert max(worst["trans_X"], worst["trans_Z"]) < 1e-2, worst
 
 
+@pytest.mark.parametrize("n", [3, 4])
+def test_zhuang_float64_few_poses(n):
+    """Zhuang in float64 with 3 and 4 poses of the paper's distribution, noise-free, ``R_Z``
+    away from 180 degrees: its normal equations' first ridge of 1e-10 left rotation errors up
+    to 7.1e-5 rad (n = 3) and 4.2e-5 (n = 4); the ridge ladder tries 16 eps first. Measured on
+    these 1000 problems: 2.4e-10 and 1.7e-10."""
+    prob = jaxcal.simulate_batch(jax.random.key(5), 1000, n, noise=jaxcal.NO_NOISE)
+    sol = JIT["zhuang"](prob.A, prob.B)
+    mask = zhuang_ok(prob.Z)
+    errs = solution_errors(sol.X, sol.Z, prob.X, prob.Z, scale=100.0)
+    worst = {k: float(np.max(v[mask])) for k, v in errs.items()}
+    assert max(worst["rot_X"], worst["rot_Z"]) < 1e-8, worst
+    assert max(worst["trans_X"], worst["trans_Z"]) < 1e-7, worst
+
+
 def _degenerate_batch(per_case=4, n=8):
     """Noise-free problems whose poses do not determine ``X, Z``: rotations about one axis,
     one rotation with pure translations, and ``n`` identical poses (``per_case`` each)."""

@@ -4,11 +4,13 @@ Under ``vmap`` on CPU a batched ``dot`` of tiny matrices runs slower than the sa
 written as a multiply and a sum, which XLA fuses with the operations around it; the
 normal equations are solved by LAPACK's Cholesky with a ridge and iterative refinement,
 except the 6 x 6 translation systems ``[[W I, -M], [-M^T, W I]]``, inverted in closed form
-(:func:`translation_pair_inverse`).
+(:func:`translation_pair_inverse`). In float32, where squaring a condition number costs too
+many digits, least-squares rows are factored by QR instead (:func:`lstsq_by_qr`).
 """
 
 from collections.abc import Callable
 
+import jax
 import jax.numpy as jnp
 from jax.scipy.linalg import cho_factor, cho_solve, solve_triangular
 from jaxtyping import Array, Float
@@ -149,7 +151,8 @@ def lstsq_by_qr(M: Float[Array, "m k"], r: Float[Array, " m"]) -> Float[Array, "
     """
     m, k = M.shape
     dtype = M.dtype
-    lam = 16.0 * jnp.finfo(dtype).eps * jnp.sqrt(jnp.sum(M**2) / k)
+    # A ridge size, not differentiated (the square root's derivative is infinite at 0).
+    lam = 16.0 * jnp.finfo(dtype).eps * jnp.sqrt(jax.lax.stop_gradient(jnp.sum(M**2)) / k)
     top = jnp.concatenate([M, r[:, None]], axis=1)
     ridge = jnp.concatenate([lam * jnp.eye(k, dtype=dtype), jnp.zeros((k, 1), dtype)], axis=1)
     R = jnp.linalg.qr(jnp.concatenate([top, ridge], axis=0), mode="r")
