@@ -149,7 +149,7 @@ def lstsq_by_qr(M: Float[Array, "m k"], r: Float[Array, " m"]) -> Float[Array, "
     rank-deficient ``M`` (degenerate poses), a bias of order ``lambda^2``, far below round-off,
     for a well-posed one.
     """
-    m, k = M.shape
+    k = M.shape[1]
     dtype = M.dtype
     # A ridge size, not differentiated (the square root's derivative is infinite at 0).
     lam = 16.0 * jnp.finfo(dtype).eps * jnp.sqrt(jax.lax.stop_gradient(jnp.sum(M**2)) / k)
