@@ -27,10 +27,10 @@ def translations_given_rotation(
     normal equations ``[[W I, -S^T R_Z], [-R_Z^T S, W I]]`` (``W = sum_i w_i``,
     ``S = sum_i w_i R_A_i``), formed as sums over poses and inverted in closed form
     (:func:`translation_pair_inverse`, with a ridge), then two steps of iterative refinement
-    against the exact matrix (float64; float32 solves the rows by QR, see
-    :func:`_translations_by_qr`). No LAPACK kernel: it used to be a Cholesky, which had to wait
-    for the caller's (two batched LAPACK kernels at once can deadlock XLA:CPU, see
-    _xla_workaround.py).
+    against the exact matrix. In float64 no LAPACK kernel: it used to be a Cholesky, which had
+    to wait for the caller's (two batched LAPACK kernels at once can deadlock XLA:CPU, see
+    _xla_workaround.py). float32 solves the rows by QR instead (:func:`_translations_by_qr`),
+    a LAPACK kernel that depends on the caller's ``R_Z``, so it runs after the caller's.
     """
     RA, tA, tB = A[:, :3, :3], A[:, :3, 3], B[:, :3, 3]
     if A.dtype != jnp.float64:
