@@ -437,7 +437,7 @@ def test_kronecker_solves_the_papers_tall_system(weighted):
     A, B = prob.A[0], prob.B[0]
     n = A.shape[0]
     w = jnp.linspace(0.5, 2.0, n) if weighted else jnp.ones(n)
-    x, z, t = jax.jit(_unprojected_solution)(A, B, w)
+    x, z, t, _ = jax.jit(_unprojected_solution)(A, B, w)
     s = float(translation_scale(A, B, w))
     An, Bn, wn = np.asarray(A), np.asarray(B), np.asarray(w)
     eye3, rows, rhs = np.eye(3), [], []

@@ -17,7 +17,11 @@ from ._small_linalg import (
 )
 from ._so3 import project_to_so3
 from ._solution import LinearSolution, prepare_pose_pairs, solve_batched, translation_scale
-from ._translation import translations_given_rotation
+from ._translation import (
+    translation_moments,
+    translations_from_moments,
+    translations_given_rotation,
+)
 from ._validate import is_traced
 
 
@@ -28,40 +32,37 @@ def _unvec(v):
 
 def _normal_equation_blocks(A, B, w, scale):
     """The blocks of the normal equations ``N u = b`` of the paper's eq. (19), all
-    translations divided by ``scale``.
+    translations divided by ``scale``, and the poses' :class:`TranslationMoments` (input
+    units; the translations given ``R_Z`` are solved from them).
 
     With column-major ``vec`` and unknowns ``u = (x, z, t) = (vec R_X, vec R_Z, (t_X, t_Z))``,
     pose ``i`` contributes the rows ``[I (x) R_A, -(R_B^T (x) I), 0, 0] u = 0`` (rotation,
     9 rows) and ``[0, -(t_B^T (x) I), R_A, -I] u = -t_A`` (translation, 3 rows), weighted by
     ``w_i``. Then ``N = [[W I, -S1, 0], [-S1^T, N_zz, N_zt], [0, N_zt^T, N_tt]]`` with
-    ``W = sum w``, ``S1 = sum w R_B^T (x) R_A^T`` and ``b = (0, b_z, b_t)``; every block is a
-    sum over poses of small products, read here from one ``(13, 18)`` product
-    ``sum_i w_i p_i q_i^T`` with ``p_i = (vec R_B^T, t_B, 1)`` and
-    ``q_i = (vec R_A^T, t_B, t_A, R_A^T t_A)``. Returns ``(W, S1, N_zz, N_zt, S_A, b_z, b_t)``
-    with ``S_A = sum w R_A``, which gives ``N_tt = [[W I, -S_A^T], [-S_A, W I]]``.
+    ``W = sum w``, ``S1 = sum w R_B^T (x) R_A^T`` and ``b = (0, b_z, b_t)``. Every block is a
+    sum over poses of small products: ``S1``, ``sum w t_B (x) R_A`` and ``sum w t_B (x) t_A``
+    are read from one ``(3, 4, 3, 4)`` contraction ``sum_i w_i B_i[:3, :] (x) A_i[:3, :]``
+    of the poses as stored (gathering them into feature matrices first cost more than the
+    product), the rest from the moments and ``sum w t_B t_B^T``. Returns
+    ``((W, S1, N_zz, N_zt, S_A, b_z, b_t), moments)`` with ``S_A = sum w R_A``, which gives
+    ``N_tt = [[W I, -S_A^T], [-S_A, W I]]``.
     """
-    n = A.shape[0]
-    RA, tA, RB, tB = A[:, :3, :3], A[:, :3, 3] / scale, B[:, :3, :3], B[:, :3, 3] / scale
     dt = A.dtype
-    # The row-major flattening of R is vec(R^T): entry 3 j + i holds R[j, i].
-    pT = jnp.concatenate([RB.reshape(n, 9).T, tB.T, jnp.ones((1, n), dt)], axis=0) * w[None, :]
-    RAt_tA = jnp.sum(RA * tA[:, :, None], axis=1)
-    q = jnp.concatenate([RA.reshape(n, 9), tB, tA, RAt_tA], axis=1)
-    M = pT @ q
-    # S1[3a + c, 3b + d] = sum w R_B[b, a] R_A[d, c] = M[3b + a, 3d + c]
-    S1 = jnp.transpose(M[:9, :9].reshape(3, 3, 3, 3), (1, 3, 0, 2)).reshape(9, 9)
-    S3 = M[9:12, :9].reshape(9, 3)  # sum w (t_B (x) I) R_A: S3[3a + c, e] = sum w t_B[a] R_A[c, e]
-    S2 = M[9:12, 9:12]  # sum w t_B t_B^T
-    SA = M[12, :9].reshape(3, 3)  # sum w R_A
-    sum_tB = M[12, 9:12]
-    W = jnp.sum(w)
+    inv = 1.0 / scale
+    P = jnp.einsum("nij,nkl->ijkl", B[:, :3, :] * w[:, None, None], A[:, :3, :])
+    m = translation_moments(A, B, w, tB_RA=P[:, 3, :, :3])
+    tB = B[:, :3, 3]
+    # S1[3a + c, 3b + d] = sum w R_B[b, a] R_A[d, c] = P[b, a, d, c]
+    S1 = jnp.transpose(P[:, :3, :, :3], (1, 3, 0, 2)).reshape(9, 9)
+    S3 = m.tB_RA.reshape(9, 3) * inv  # S3[3a + c, e] = sum w t_B[a] R_A[c, e]
+    S2 = jnp.einsum("n,na,nb->ab", w, tB, tB) * inv**2  # sum w t_B t_B^T
     eye3 = jnp.eye(3, dtype=dt)
-    S4 = (sum_tB[:, None, None] * eye3[None]).reshape(9, 3)  # (sum w t_B) (x) I
-    N_zz = W * jnp.eye(9, dtype=dt) + jnp.kron(S2, eye3)
+    S4 = (m.sum_tB[:, None, None] * eye3[None]).reshape(9, 3) * inv  # (sum w t_B) (x) I
+    N_zz = m.W * jnp.eye(9, dtype=dt) + jnp.kron(S2, eye3)
     N_zt = jnp.concatenate([-S3, S4], axis=1)
-    b_z = M[9:12, 12:15].reshape(9)  # sum w t_B (x) t_A
-    b_t = jnp.concatenate([-M[12, 15:18], M[12, 12:15]])
-    return W, S1, N_zz, N_zt, SA, b_z, b_t
+    b_z = P[:, 3, :, 3].reshape(9) * inv**2  # sum w t_B (x) t_A
+    b_t = jnp.concatenate([-m.RAt_tA, m.sum_tA]) * inv
+    return (m.W, S1, N_zz, N_zt, m.S_A, b_z, b_t), m
 
 
 def _solve_normal_equations(W, S1, N_zz, N_zt, SA, b_z, b_t):
@@ -69,7 +70,7 @@ def _solve_normal_equations(W, S1, N_zz, N_zt, SA, b_z, b_t):
 
     ``x`` is eliminated exactly (its block is ``W I``: ``x = (r_x + S1 z) / W``), then ``t``
     through the 6 x 6 ``N_tt = [[W I, -S_A^T], [-S_A, W I]]`` (inverted in closed form with a
-    relative ridge, :func:`translation_pair_inverse`), leaving the 9 x 9 Schur complement
+    ridge of ``16 eps W``, :func:`translation_pair_inverse`), leaving the 9 x 9 Schur complement
     ``N_zz - S1^T S1 / W - N_zt N_tt^-1 N_zt^T`` for ``z`` (LAPACK Cholesky with a relative
     ridge, :func:`ridged_cholesky`; both finite for degenerate poses); the solution gets two
     steps of iterative refinement against the full ``N``, which remove the ridges' bias
@@ -148,22 +149,27 @@ def _solve_by_qr(A, B, w, scale):
 
 def _unprojected_solution(A, B, w):
     """The least-squares ``(vec R_X, vec R_Z, t_X, t_Z)`` of eq. (19) before projection, in
-    the input's length unit (translations normalised for the solve, see below). float64:
-    normal equations; float32: QR of the rows (:func:`_solve_by_qr`)."""
+    the input's length unit (translations normalised for the solve, see below), and the
+    poses' :class:`TranslationMoments` (float64; ``None`` in float32). float64: normal
+    equations; float32: QR of the rows (:func:`_solve_by_qr`)."""
     s = translation_scale(A, B, w)
     if A.dtype == jnp.float64:
-        x, z, t = _solve_normal_equations(*_normal_equation_blocks(A, B, w, s))
+        blocks, moments = _normal_equation_blocks(A, B, w, s)
+        x, z, t = _solve_normal_equations(*blocks)
     else:
-        x, z, t = _solve_by_qr(A, B, w, s)
-    return x, z, t * s
+        (x, z, t), moments = _solve_by_qr(A, B, w, s), None
+    return x, z, t * s, moments
 
 
 def _kronecker_single(A, B, w):
-    x, z, _ = _unprojected_solution(A, B, w)
+    x, z, _, moments = _unprojected_solution(A, B, w)
     # One eigh for both (two batched LAPACK eigh at once can deadlock XLA:CPU, see
     # _xla_workaround.py).
     R_X, R_Z = project_to_so3(jnp.stack([_unvec(x), _unvec(z)]))
-    t_X, t_Z = translations_given_rotation(A, B, R_Z, w)
+    if moments is None:
+        t_X, t_Z = translations_given_rotation(A, B, R_Z, w)
+    else:
+        t_X, t_Z = translations_from_moments(moments, R_Z)
     return make_pose(R_X, t_X), make_pose(R_Z, t_Z)
 
 

@@ -1,5 +1,7 @@
 """Translations of ``A_i X = Z B_i`` by linear least squares once ``R_Z`` is known."""
 
+from typing import NamedTuple
+
 import jax.numpy as jnp
 from jaxtyping import Array, Float
 
@@ -11,6 +13,63 @@ from ._small_linalg import (
     translation_pair_inverse,
     translation_pair_matrix,
 )
+
+
+class TranslationMoments(NamedTuple):
+    """The weighted sums over the poses that the translation rows need (input length units).
+
+    ``W = sum w``, ``S_A = sum w R_A``, ``sum_tA = sum w t_A``, ``sum_tB = sum w t_B``,
+    ``tB_RA[a, c, e] = sum w t_B[a] R_A[c, e]`` and ``RAt_tA = sum w R_A^T t_A``.
+    """
+
+    W: Float[Array, ""]
+    S_A: Float[Array, "3 3"]
+    sum_tA: Float[Array, "3"]
+    sum_tB: Float[Array, "3"]
+    tB_RA: Float[Array, "3 3 3"]
+    RAt_tA: Float[Array, "3"]
+
+
+def translation_moments(
+    A: Float[Array, "n 4 4"],
+    B: Float[Array, "n 4 4"],
+    w: Float[Array, " n"],
+    tB_RA: Float[Array, "3 3 3"] | None = None,
+) -> TranslationMoments:
+    """:class:`TranslationMoments` of the poses, each sum one contraction over the poses
+    (``tB_RA``: already computed by the caller, the Kronecker solver's pose product)."""
+    RA, tA, tB = A[:, :3, :3], A[:, :3, 3], B[:, :3, 3]
+    # Multiplies and sums (see _small_linalg): as einsums these ran 1.5x slower under vmap.
+    wRA = w[:, None, None] * RA
+    if tB_RA is None:
+        tB_RA = jnp.sum(tB[:, :, None, None] * wRA[:, None], axis=0)
+    return TranslationMoments(
+        W=jnp.sum(w),
+        S_A=jnp.sum(wRA, axis=0),
+        sum_tA=jnp.sum(w[:, None] * tA, axis=0),
+        sum_tB=jnp.sum(w[:, None] * tB, axis=0),
+        tB_RA=tB_RA,
+        RAt_tA=jnp.sum(wRA * tA[:, :, None], axis=(0, 1)),
+    )
+
+
+def translations_from_moments(
+    m: TranslationMoments, R_Z: Float[Array, "3 3"]
+) -> tuple[Float[Array, "3"], Float[Array, "3"]]:
+    """``(t_X, t_Z)`` of :func:`translations_given_rotation` from the poses' moments.
+
+    With ``c_i = R_Z t_B_i - t_A_i`` the normal equations in ``(t_X, u = R_Z^T t_Z)`` are
+    ``[[W I, -S^T], [-S, W I]] (t_X, u) = (sum w R_A^T c, -R_Z^T sum w c)`` with
+    ``S = R_Z^T S_A``, and both right-hand sides are contractions of the moments with
+    ``R_Z``: ``sum w R_A^T R_Z t_B = sum_{a,c} R_Z[c, a] tB_RA[a, c, :]``.
+    """
+    SR = matmul(m.S_A.T, R_Z)
+    rhs_x = jnp.einsum("ca,ace->e", R_Z, m.tB_RA) - m.RAt_tA
+    rhs_u = matvec(R_Z.T, m.sum_tA) - m.sum_tB
+    N = translation_pair_matrix(m.W, SR)
+    N_inv = translation_pair_inverse(m.W, SR)
+    t = refined_solve(lambda r: matvec(N_inv, r), N, jnp.concatenate([rhs_x, rhs_u]))
+    return t[:3], matvec(R_Z, t[3:])
 
 
 def translations_given_rotation(
@@ -25,27 +84,18 @@ def translations_given_rotation(
     ``R_X`` does not appear in them. Solved in the unknowns ``(t_X, u = R_Z^T t_Z)`` (an
     orthogonal change of variables: the same solution and conditioning) through the 6 x 6
     normal equations ``[[W I, -S^T R_Z], [-R_Z^T S, W I]]`` (``W = sum_i w_i``,
-    ``S = sum_i w_i R_A_i``), formed as sums over poses and inverted in closed form
-    (:func:`translation_pair_inverse`, with a ridge), then two steps of iterative refinement
-    against the exact matrix. In float64 no LAPACK kernel: it used to be a Cholesky, which had
-    to wait for the caller's (two batched LAPACK kernels at once can deadlock XLA:CPU, see
-    _xla_workaround.py). float32 solves the rows by QR instead (:func:`_translations_by_qr`),
-    a LAPACK kernel that depends on the caller's ``R_Z``, so it runs after the caller's.
+    ``S = sum_i w_i R_A_i``), formed from sums over the poses that do not involve ``R_Z``
+    (:func:`translation_moments`, :func:`translations_from_moments`) and inverted in closed
+    form (:func:`translation_pair_inverse`, with a ridge), then two steps of iterative
+    refinement against the exact matrix. In float64 no LAPACK kernel: it used to be a
+    Cholesky, which had to wait for the caller's (two batched LAPACK kernels at once can
+    deadlock XLA:CPU, see _xla_workaround.py). float32 solves the rows by QR instead
+    (:func:`_translations_by_qr`), a LAPACK kernel that depends on the caller's ``R_Z``, so
+    it runs after the caller's.
     """
-    RA, tA, tB = A[:, :3, :3], A[:, :3, 3], B[:, :3, 3]
     if A.dtype != jnp.float64:
-        return _translations_by_qr(RA, tA, tB, R_Z, w)
-    total = jnp.sum(w)
-    # Products as multiplies and sums (see _small_linalg): batched dots of these tiny
-    # shapes ran slower under vmap.
-    c = (jnp.sum(R_Z[None] * tB[:, None, :], axis=-1) - tA) * w[:, None]
-    SR = matmul(jnp.sum(w[:, None, None] * RA, axis=0).T, R_Z)
-    N = translation_pair_matrix(total, SR)
-    rhs_x = jnp.sum(RA * c[:, :, None], axis=(0, 1))
-    rhs = jnp.concatenate([rhs_x, -matvec(R_Z.T, jnp.sum(c, axis=0))])
-    N_inv = translation_pair_inverse(total, SR)
-    t = refined_solve(lambda r: matvec(N_inv, r), N, rhs)
-    return t[:3], matvec(R_Z, t[3:])
+        return _translations_by_qr(A[:, :3, :3], A[:, :3, 3], B[:, :3, 3], R_Z, w)
+    return translations_from_moments(translation_moments(A, B, w), R_Z)
 
 
 def _translations_by_qr(RA, tA, tB, R_Z, w):
