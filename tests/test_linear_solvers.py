@@ -252,6 +252,22 @@ def test_zhuang_float64_few_poses(n):
     assert max(worst["trans_X"], worst["trans_Z"]) < 1e-7, worst
 
 
+def test_kronecker_float64_few_poses():
+    """Kronecker in float64 with 3 poses of the paper's distribution, noise-free. These 1000
+    problems hold one whose rotations nearly share an axis (lambda_min of the translations'
+    normal matrix 3e-7 W): the 6 x 6 inverse's ridge of 1e-10 W, always on, biased the
+    9 x 9 Schur complement there, leaving the rotations 1.1e-3 rad off and t_X 2.7 times its
+    length; with 16 eps W where that matrix is not singular, measured 6.7e-9 rad and 1.6e-5
+    relative (the normal equations' squared condition number, 3e11)."""
+    prob = jaxcal.simulate_batch(jax.random.key(3), 1000, 3, noise=jaxcal.NO_NOISE)
+    sol = JIT["kronecker"](prob.A, prob.B)
+    errs = solution_errors(sol.X, sol.Z, prob.X, prob.Z)
+    worst = {k: float(np.max(v)) for k, v in errs.items()}
+    print(worst)
+    assert max(worst["rot_X"], worst["rot_Z"]) < 1e-7, worst
+    assert max(worst["trans_X"], worst["trans_Z"]) < 1e-3, worst
+
+
 def _degenerate_batch(per_case=4, n=8):
     """Noise-free problems whose poses do not determine ``X, Z``: rotations about one axis,
     one rotation with pure translations, and ``n`` identical poses (``per_case`` each)."""
@@ -302,20 +318,36 @@ def test_degenerate_poses_give_finite_values_and_gradients(name, dtype):
 
 def test_translation_pair_inverse():
     """The closed-form inverse of ``[[W I, -M], [-M^T, W I]] + delta I`` (the translations'
-    normal matrix) against numpy, well posed and singular (a single rotation)."""
+    normal matrix) against numpy: well posed and nearly singular with the ridge
+    ``16 eps W``, singular (a single rotation) with ``RIDGE W``."""
     from jaxcal._small_linalg import RIDGE, translation_pair_inverse
 
     R = jaxcal.random_rotation(jax.random.key(5), (6,))
     w = jnp.linspace(0.5, 2.0, 6)
-    # Singular N: the ridged matrix has condition ~1 / RIDGE, so both inverses are exact only
-    # to ~1e10 eps (measured 6e-7 of the largest entry apart); well posed: round-off.
     W = jnp.sum(w)
-    for M, tol in ((jnp.sum(w[:, None, None] * R, axis=0), 1e-12), (W * R[0], 1e-4)):
+    eps16 = 16.0 * np.finfo(np.float64).eps
+    # Nearly singular: rotations about axes 1e-4 apart, lambda_min(N) = 1e-8 W.
+    angles = jnp.linspace(0.3, 2.5, 6)[:, None]
+    tilt = 1e-4 * jax.random.normal(jax.random.key(6), (6, 3))
+    R_near = jaxcal.so3_exp(angles * (jnp.asarray([[0.0, 0.0, 1.0]]) + tilt))
+    # Singular N: the ridged matrix has condition ~1 / RIDGE, so both inverses are exact only
+    # to ~1e10 eps (measured 6e-7 of the largest entry apart). Nearly singular: condition
+    # 1e8, numpy's inverse exact to ~2e-8 (measured 1.5e-9 apart; with the singular case's
+    # ridge they would differ by 1e-2). Well posed: round-off.
+    cases = (
+        (jnp.sum(w[:, None, None] * R, axis=0), eps16, 1e-12),
+        (jnp.sum(w[:, None, None] * R_near, axis=0), eps16, 1e-8),
+        (W * R[0], RIDGE, 1e-4),
+    )
+    for M, ridge, tol in cases:
         N = np.block([[W * np.eye(3), -np.asarray(M)], [-np.asarray(M).T, W * np.eye(3)]])
-        expected = np.linalg.inv(N + RIDGE * float(W) * np.eye(6))
+        print(f"lambda_min(N) / W = {np.linalg.eigvalsh(N)[0] / float(W):.1e}")
+        expected = np.linalg.inv(N + ridge * float(W) * np.eye(6))
         got = np.asarray(translation_pair_inverse(W, M))
         assert np.all(np.isfinite(got))
-        np.testing.assert_allclose(got, expected, rtol=0, atol=tol * np.abs(expected).max())
+        err = np.abs(got - expected).max() / np.abs(expected).max()
+        print(f"ridge {ridge:.1e}: {err:.1e} of the largest entry from numpy")
+        assert err < tol
 
 
 # ------------------------------------------------------------------------- gradients

@@ -93,8 +93,8 @@ def refined_solve(
     return x
 
 
-def _symmetric_3x3_inverse(C: Float[Array, "3 3"]) -> Float[Array, "3 3"]:
-    """Inverse of a symmetric positive definite 3 x 3 matrix by its adjugate."""
+def _symmetric_3x3_adjugate(C: Float[Array, "3 3"]) -> tuple[Array, Array]:
+    """``(adj C, det C)`` of a symmetric 3 x 3 matrix by cofactors."""
     a, b, c = C[0, 0], C[0, 1], C[0, 2]
     d, e, f = C[1, 1], C[1, 2], C[2, 2]
     adj = jnp.stack(
@@ -104,8 +104,12 @@ def _symmetric_3x3_inverse(C: Float[Array, "3 3"]) -> Float[Array, "3 3"]:
             jnp.stack([b * e - c * d, b * c - a * e, a * d - b * b]),
         ]
     )
-    det = a * adj[0, 0] + b * adj[0, 1] + c * adj[0, 2]
-    return adj / jnp.maximum(det, jnp.finfo(C.dtype).tiny)
+    return adj, a * adj[0, 0] + b * adj[0, 1] + c * adj[0, 2]
+
+
+#: :func:`translation_pair_inverse` takes its larger ridge where the smallest eigenvalue of
+#: ``I - m^T m`` is below this (float64: 16 eps keeps ``C^-1`` to ``eps / 1e-9 = 2e-7`` above).
+NEAR_SINGULAR = 1e-9
 
 
 def translation_pair_matrix(W: Float[Array, ""], M: Float[Array, "3 3"]) -> Float[Array, "6 6"]:
@@ -124,16 +128,34 @@ def translation_pair_inverse(W: Float[Array, ""], M: Float[Array, "3 3"]) -> Flo
     rotations share an axis (then the translation along it is unobservable). With
     ``V = W + delta`` and ``m = M / V``, ``(N + delta I)^-1 = [[I + m C^-1 m^T, m C^-1],
     [C^-1 m^T, C^-1]] / V`` for the 3 x 3 Schur complement ``C = I - m^T m >= 2 delta / V``,
-    inverted by its adjugate (array operations, no LAPACK). The ridge
-    ``delta = r W`` (:func:`relative_ridge`) keeps ``C`` well above its round-off in float32
-    and float64, so the result is finite for degenerate poses; callers refine against ``N``.
+    inverted by its adjugate (array operations, no LAPACK). The ridge is ``delta = 16 eps W``,
+    or the :func:`relative_ridge` ``max(1e-10, 16 eps) W`` where ``C``'s smallest eigenvalue
+    (without ridge) is below :data:`NEAR_SINGULAR`: the small one keeps ``C >= 32 eps``, so
+    ``C^-1`` is finite for singular ``N`` but, there, only to a few percent; the larger one
+    leaves it exact to ~1e-6 for singular ``N`` (degenerate poses), and callers refine
+    against ``N``. The larger ridge, used always, biased nearly singular problems beyond
+    what refinement removes: in float64 the Kronecker solve's Schur complement (which holds
+    ``N_zt (N + delta I)^-1 N_zt^T``) had its smallest eigenvalue 9x too large on noise-free
+    problems whose rotations nearly share an axis (n = 3, ``lambda_min(C) = 7e-7``), leaving
+    rotations 1e-3 rad off (now 6e-9).
     """
     dtype = M.dtype
-    rho = relative_ridge(dtype)
-    V = jnp.where(W > 0, W, 1.0) * (1.0 + rho)
-    m = M / V
     eye = jnp.eye(3, dtype=dtype)
-    C_inv = _symmetric_3x3_inverse(eye - matmul(m.T, m))
+    W_safe = jnp.where(W > 0, W, 1.0)
+    tiny = jnp.finfo(dtype).tiny
+    # Eigenvalues l1 <= l2 <= l3 of I - m0^T m0 (in [0, 1]): l1 ~ det / e2 with
+    # e2 = tr(adj) = l1 l2 + l1 l3 + l2 l3 >= l2 l3; e2 < T^2 means l2 < T as well. Below
+    # T = NEAR_SINGULAR the 16 eps ridge would leave C^-1 to round-off. (A ridge size, not
+    # differentiated.)
+    m0 = jax.lax.stop_gradient(M / W_safe)
+    adj0, det0 = _symmetric_3x3_adjugate(eye - matmul(m0.T, m0))
+    e2 = jnp.trace(adj0)
+    singular = (det0 < NEAR_SINGULAR * e2) | (e2 < NEAR_SINGULAR**2)
+    rho = jnp.where(singular, relative_ridge(dtype), 16.0 * float(jnp.finfo(dtype).eps))
+    V = W_safe * (1.0 + rho)
+    m = M / V
+    adj, det = _symmetric_3x3_adjugate(eye - matmul(m.T, m))
+    C_inv = adj / jnp.maximum(det, tiny)
     mC = matmul(m, C_inv)
     top = jnp.concatenate([eye + matmul(mC, m.T), mC], axis=1)
     bottom = jnp.concatenate([mC.T, C_inv], axis=1)
