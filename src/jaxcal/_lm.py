@@ -15,11 +15,14 @@ precision, and the accepted step meets optimistix's Cauchy termination at once.
 """
 
 import equinox as eqx
+import equinox.internal as eqxi
 import jax
 import jax.numpy as jnp
 import lineax as lx
 import optimistix as optx
 from jax.custom_derivatives import SymbolicZero
+
+from ._small_linalg import ridged_cholesky
 
 #: Loss changes below this many epsilons of the loss count as round-off.
 ROUNDOFF = 64.0
@@ -56,11 +59,35 @@ class RoundoffTrustRegion(optx.ClassicalTrustRegion):
         return step_size, accept | stalled, result, new_state
 
 
+class LadderCholesky(lx.Cholesky):
+    """:class:`lineax.Cholesky` that, outside float64, factors with the smallest ridge of
+    :func:`jaxcal._small_linalg.ridged_cholesky`'s ladder that succeeds.
+
+    The damped normal matrix ``J^T J + lambda I`` of a degenerate problem (rotations about
+    one axis) is singular up to ``lambda``, and once the trust region has grown ``lambda``
+    falls below float32's round-off of ``J^T J``: the factorisation was NaN and the status
+    read as a failed linear solve (on some CPUs; float32's rounding depends on the
+    vectorisation). float64 keeps the plain factorisation (its round-off is below any
+    ``lambda`` the trust region reaches here, and ``calibrate`` reports such problems as
+    degenerate).
+    """
+
+    def init(self, operator, options):
+        matrix = operator.as_matrix()
+        if matrix.dtype == jnp.float64:
+            return super().init(operator, options)
+        if not lx.is_positive_semidefinite(operator):
+            raise ValueError("LadderCholesky needs a positive semi-definite operator")
+        factor, lower = ridged_cholesky(matrix)
+        assert lower is False
+        return factor, eqxi.Static(False)
+
+
 def levenberg_marquardt(rtol: float, atol: float) -> optx.LevenbergMarquardt:
-    """``optimistix.LevenbergMarquardt`` (RMS norm, Cholesky of the normal equations) with
-    :class:`RoundoffTrustRegion` as its search."""
+    """``optimistix.LevenbergMarquardt`` (RMS norm, Cholesky of the normal equations,
+    :class:`LadderCholesky`) with :class:`RoundoffTrustRegion` as its search."""
     solver = optx.LevenbergMarquardt(
-        rtol=rtol, atol=atol, norm=optx.rms_norm, linear_solver=lx.Normal(lx.Cholesky())
+        rtol=rtol, atol=atol, norm=optx.rms_norm, linear_solver=lx.Normal(LadderCholesky())
     )
     return eqx.tree_at(lambda s: s.search, solver, RoundoffTrustRegion())
 
