@@ -67,9 +67,9 @@ class LadderCholesky(lx.Cholesky):
     one axis) is singular up to ``lambda``, and once the trust region has grown ``lambda``
     falls below float32's round-off of ``J^T J``: the factorisation was NaN and the status
     read as a failed linear solve (on some CPUs; float32's rounding depends on the
-    vectorisation). float64 keeps the plain factorisation (its round-off is below any
-    ``lambda`` the trust region reaches here, and ``calibrate`` reports such problems as
-    degenerate).
+    vectorisation). float64 keeps the plain factorisation, which leaves every well-posed
+    step as it was: its LM meets the same NaN on that problem and stops with finite values,
+    and ``calibrate`` reports the problem as degenerate (a flag reliable in float64 only).
     """
 
     def init(self, operator, options):
