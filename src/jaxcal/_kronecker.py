@@ -207,9 +207,9 @@ def kronecker(
     ``jit`` nothing is checked and non-finite input gives non-finite output.
 
     float64 solves the normal equations (fast; rotation errors on noise-free data of the
-    paper's distribution up to 1e-6 at n = 3 in one of 1000, 1e-13 at n >= 4), float32 the
-    QR factorisation of the rows (the normal equations square a condition number of up to
-    7e4; see :func:`_solve_by_qr`).
+    paper's distribution up to 6e-9 at n = 3 in 5000 problems, 99.9% below 4e-10, 3e-13 at
+    n >= 4: they square condition numbers of up to 6e5), float32 the QR factorisation of the
+    rows (see :func:`_solve_by_qr`).
     """
     if check:
         A, B, w = prepare_pose_pairs(A, B, True, weights)
