@@ -17,11 +17,7 @@ from ._small_linalg import (
 )
 from ._so3 import project_to_so3
 from ._solution import LinearSolution, prepare_pose_pairs, solve_batched, translation_scale
-from ._translation import (
-    translation_moments,
-    translations_from_moments,
-    translations_given_rotation,
-)
+from ._translation import translation_moments, translations_given_rotation
 from ._validate import is_traced
 
 
@@ -166,10 +162,7 @@ def _kronecker_single(A, B, w):
     # One eigh for both (two batched LAPACK eigh at once can deadlock XLA:CPU, see
     # _xla_workaround.py).
     R_X, R_Z = project_to_so3(jnp.stack([_unvec(x), _unvec(z)]))
-    if moments is None:
-        t_X, t_Z = translations_given_rotation(A, B, R_Z, w)
-    else:
-        t_X, t_Z = translations_from_moments(moments, R_Z)
+    t_X, t_Z = translations_given_rotation(A, B, R_Z, w, moments)
     return make_pose(R_X, t_X), make_pose(R_Z, t_Z)
 
 

@@ -73,12 +73,11 @@ class LadderCholesky(lx.Cholesky):
     """
 
     def init(self, operator, options):
-        matrix = operator.as_matrix()
-        if matrix.dtype == jnp.float64:
+        if _dtype(operator.in_structure()) == jnp.float64:
             return super().init(operator, options)
         if not lx.is_positive_semidefinite(operator):
             raise ValueError("LadderCholesky needs a positive semi-definite operator")
-        factor, lower = ridged_cholesky(matrix)
+        factor, lower = ridged_cholesky(operator.as_matrix())
         assert lower is False
         return factor, eqxi.Static(False)
 

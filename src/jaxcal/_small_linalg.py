@@ -151,7 +151,7 @@ def translation_pair_inverse(W: Float[Array, ""], M: Float[Array, "3 3"]) -> Flo
     adj0, det0 = _symmetric_3x3_adjugate(eye - matmul(m0.T, m0))
     e2 = jnp.trace(adj0)
     singular = (det0 < NEAR_SINGULAR * e2) | (e2 < NEAR_SINGULAR**2)
-    rho = jnp.where(singular, relative_ridge(dtype), 16.0 * float(jnp.finfo(dtype).eps))
+    rho = jnp.where(singular, relative_ridge(dtype), relative_ridge(dtype, base=0.0))
     V = W_safe * (1.0 + rho)
     m = M / V
     adj, det = _symmetric_3x3_adjugate(eye - matmul(m.T, m))

@@ -77,6 +77,7 @@ def translations_given_rotation(
     B: Float[Array, "n 4 4"],
     R_Z: Float[Array, "3 3"],
     w: Float[Array, " n"],
+    moments: TranslationMoments | None = None,
 ) -> tuple[Float[Array, "3"], Float[Array, "3"]]:
     """``(t_X, t_Z)`` minimising ``sum_i w_i |R_A_i t_X - t_Z - (R_Z t_B_i - t_A_i)|^2``.
 
@@ -91,11 +92,14 @@ def translations_given_rotation(
     Cholesky, which had to wait for the caller's (two batched LAPACK kernels at once can
     deadlock XLA:CPU, see _xla_workaround.py). float32 solves the rows by QR instead
     (:func:`_translations_by_qr`), a LAPACK kernel that depends on the caller's ``R_Z``, so
-    it runs after the caller's.
+    it runs after the caller's. ``moments``: the poses' :func:`translation_moments` if the
+    caller has them (float64 only).
     """
     if A.dtype != jnp.float64:
         return _translations_by_qr(A[:, :3, :3], A[:, :3, 3], B[:, :3, 3], R_Z, w)
-    return translations_from_moments(translation_moments(A, B, w), R_Z)
+    if moments is None:
+        moments = translation_moments(A, B, w)
+    return translations_from_moments(moments, R_Z)
 
 
 def _translations_by_qr(RA, tA, tB, R_Z, w):
