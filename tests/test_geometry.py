@@ -414,6 +414,24 @@ def test_nearest_rotation_matches_svd():
     np.testing.assert_allclose(projected, _svd_nearest(np.sign(det)[:, None, None] * M), atol=1e-11)
 
 
+def test_nearest_rotation_float32_and_near_rotations():
+    """float32 against the float64 SVD, and near-rotations (what the solvers project) to
+    round-off in both precisions; the result is a rotation to the dtype's round-off."""
+    rng = np.random.default_rng(8)
+    M = rng.normal(size=(2000, 3, 3))
+    R32 = np.asarray(_nearest_values(jnp.asarray(M, jnp.float32))[0], dtype=np.float64)
+    err = np.abs(R32 - _svd_nearest(M)).max(axis=(1, 2))
+    print(f"float32, random M: median {np.median(err):.1e}, max {err.max():.1e}")
+    assert np.median(err) < 1e-6 and err.max() < 1e-4
+    R = np.asarray(jaxcal.random_rotation(jax.random.key(9), (2000,)))
+    near = 2.7 * R + 1e-3 * rng.normal(size=R.shape)
+    for dtype, tol in ((jnp.float64, 1e-13), (jnp.float32, 5e-6)):
+        got = np.asarray(_nearest_values(jnp.asarray(near, dtype))[0], dtype=np.float64)
+        assert np.abs(got - _svd_nearest(near)).max() < tol
+        orth = np.abs(np.swapaxes(got, -1, -2) @ got - np.eye(3)).max()
+        assert orth < (1e-14 if dtype == jnp.float64 else 1e-6)
+
+
 @jax.jit
 def _rotation_stats(R):
     return jnp.linalg.det(R), jaxcal.rotation_angle(R)

@@ -350,6 +350,31 @@ def test_translation_pair_inverse():
         assert err < tol
 
 
+def test_translation_moments_from_pose_product():
+    """The moments read from the poses' product ``sum w B (x) A`` (the Kronecker solver's
+    path) equal the direct sums (Shah's and Zhuang's), weights included."""
+    from jaxcal._translation import pose_product, translation_moments
+
+    prob = random_problem(21, (), 7)
+    A, B = jnp.asarray(prob.A), jnp.asarray(prob.B)
+    w = jnp.linspace(0.0, 2.0, 7)
+    direct = translation_moments(A, B, w)
+    via_product = translation_moments(A, B, w, pose_product(A, B, w))
+    for name, a, b in zip(direct._fields, direct, via_product, strict=True):
+        np.testing.assert_allclose(
+            np.asarray(b), np.asarray(a), rtol=1e-13, atol=1e-11, err_msg=name
+        )
+    RA, tA, tB = np.asarray(A)[:, :3, :3], np.asarray(A)[:, :3, 3], np.asarray(B)[:, :3, 3]
+    wn = np.asarray(w)
+    np.testing.assert_allclose(np.asarray(direct.S_A), np.einsum("n,nij->ij", wn, RA), rtol=1e-13)
+    np.testing.assert_allclose(
+        np.asarray(direct.tB_RA), np.einsum("n,na,nce->ace", wn, tB, RA), rtol=1e-13, atol=1e-11
+    )
+    np.testing.assert_allclose(
+        np.asarray(direct.RAt_tA), np.einsum("n,nce,nc->e", wn, RA, tA), rtol=1e-13, atol=1e-11
+    )
+
+
 # ------------------------------------------------------------------------- gradients
 
 

@@ -3,8 +3,9 @@
 ``jnp.linalg.eigh``'s derivative divides by every eigenvalue gap ``w_i - w_j``. The solvers
 only use the top (or bottom) ``k`` eigenvectors, whose derivative needs only the gaps
 between the selected and the other eigenvalues; the gaps among the unselected ones (which
-are often exactly zero, e.g. the three equal eigenvalues of Horn's matrix for an exact
-rotation) would turn an exact zero cotangent into ``0 * inf = nan``. The JVP below uses
+are often exactly zero on noise-free data: repeated eigenvalues of the solvers' normal
+matrices) would turn an exact zero cotangent into ``0 * inf = nan``. (The nearest rotation,
+Horn's top eigenvector, has its own routine and derivative: ``_so3.nearest_rotation``.) The JVP below uses
 only the cross gaps, and leaves the rotation inside the selected subspace at zero: callers
 must use the subspace in a basis-invariant way when ``k > 1``.
 """

@@ -17,7 +17,7 @@ from ._small_linalg import (
 )
 from ._so3 import project_to_so3
 from ._solution import LinearSolution, prepare_pose_pairs, solve_batched, translation_scale
-from ._translation import translation_moments, translations_given_rotation
+from ._translation import pose_product, translation_moments, translations_given_rotation
 from ._validate import is_traced
 
 
@@ -37,26 +37,26 @@ def _normal_equation_blocks(A, B, w, scale):
     ``w_i``. Then ``N = [[W I, -S1, 0], [-S1^T, N_zz, N_zt], [0, N_zt^T, N_tt]]`` with
     ``W = sum w``, ``S1 = sum w R_B^T (x) R_A^T`` and ``b = (0, b_z, b_t)``. Every block is a
     sum over poses of small products: ``S1``, ``sum w t_B (x) R_A`` and ``sum w t_B (x) t_A``
-    are read from one ``(3, 4, 3, 4)`` contraction ``sum_i w_i B_i[:3, :] (x) A_i[:3, :]``
-    of the poses as stored (gathering them into feature matrices first cost more than the
-    product), the rest from the moments and ``sum w t_B t_B^T``. Returns
+    are read from one contraction of the poses as stored, :func:`pose_product` (gathering
+    them into feature matrices first cost more than the product), and so are the moments
+    but one; the rest is ``sum w t_B t_B^T``. Returns
     ``((W, S1, N_zz, N_zt, S_A, b_z, b_t), moments)`` with ``S_A = sum w R_A``, which gives
     ``N_tt = [[W I, -S_A^T], [-S_A, W I]]``.
     """
     dt = A.dtype
     inv = 1.0 / scale
-    P = jnp.einsum("nij,nkl->ijkl", B[:, :3, :] * w[:, None, None], A[:, :3, :])
-    m = translation_moments(A, B, w, tB_RA=P[:, 3, :, :3])
+    P = pose_product(A, B, w)
+    m = translation_moments(A, B, w, P)
     tB = B[:, :3, 3]
     # S1[3a + c, 3b + d] = sum w R_B[b, a] R_A[d, c] = P[b, a, d, c]
-    S1 = jnp.transpose(P[:, :3, :, :3], (1, 3, 0, 2)).reshape(9, 9)
+    S1 = jnp.transpose(P[:3, :3, :3, :3], (1, 3, 0, 2)).reshape(9, 9)
     S3 = m.tB_RA.reshape(9, 3) * inv  # S3[3a + c, e] = sum w t_B[a] R_A[c, e]
     S2 = jnp.einsum("n,na,nb->ab", w, tB, tB) * inv**2  # sum w t_B t_B^T
     eye3 = jnp.eye(3, dtype=dt)
     S4 = (m.sum_tB[:, None, None] * eye3[None]).reshape(9, 3) * inv  # (sum w t_B) (x) I
     N_zz = m.W * jnp.eye(9, dtype=dt) + jnp.kron(S2, eye3)
     N_zt = jnp.concatenate([-S3, S4], axis=1)
-    b_z = P[:, 3, :, 3].reshape(9) * inv**2  # sum w t_B (x) t_A
+    b_z = P[:3, 3, :3, 3].reshape(9) * inv**2  # sum w t_B (x) t_A
     b_t = jnp.concatenate([-m.RAt_tA, m.sum_tA]) * inv
     return (m.W, S1, N_zz, N_zt, m.S_A, b_z, b_t), m
 

@@ -9,7 +9,6 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Float, PRNGKeyArray
 
-from ._eigh import eigh_extreme
 from ._quaternion import (
     quaternion_canonical,
     quaternion_from_matrix,
@@ -113,18 +112,144 @@ def _horn_matrix(M):
     return jnp.stack([jnp.stack(r, axis=-1) for r in rows], axis=-2)
 
 
+#: Newton steps for the largest eigenvalue of Horn's matrix. From the upper bound the
+#: iterates decrease monotonically; a near-rotation ``M`` (what the solvers project) needs 2,
+#: and on 100 000 random normal ``M`` the worst relative error was 1.7e-5 after 12 steps,
+#: 1e-13 (round-off) after 15. Where the top eigenvalue is double (``M`` of rank <= 1, whose
+#: nearest rotation is not unique) convergence is linear, and the result any rotation.
+_HORN_NEWTON_STEPS = 20
+
+
+def _matmul3(P, Q):
+    """``P Q`` for stacks of small matrices as a multiply and a sum (fused under ``vmap``)."""
+    return jnp.sum(P[..., :, :, None] * Q[..., None, :, :], axis=-2)
+
+
+def _horn_top_eigenvalue(K: Float[Array, "*batch 4 4"]) -> Float[Array, "*batch"]:
+    """Largest eigenvalue of a traceless symmetric 4 x 4 ``K``.
+
+    Newton's method on ``det(K - l I) = l^4 + e2 l^2 - e3 l + e4``, whose coefficients
+    follow from the power sums ``p_k = tr K^k`` (Newton's identities with ``p_1 = 0``:
+    ``e2 = -p2 / 2``, ``e3 = p3 / 3``, ``e4 = p2^2 / 8 - p4 / 4``), started at the upper
+    bound ``sqrt(3 p2 / 4)`` (``l_1^2 = (l_2 + l_3 + l_4)^2 <= 3 (p2 - l_1^2)``), which is
+    exact for a scaled rotation. The polynomial is convex right of its largest root, so the
+    iterates decrease to it monotonically.
+    """
+    K2 = _matmul3(K, K)
+    p2 = jnp.sum(K * K, axis=(-2, -1))
+    p3 = jnp.sum(K2 * K, axis=(-2, -1))
+    p4 = jnp.sum(K2 * K2, axis=(-2, -1))
+    e2, e3, e4 = -0.5 * p2, p3 / 3.0, 0.125 * p2 * p2 - 0.25 * p4
+
+    def newton_step(_, lam):
+        lam2 = lam * lam
+        p = (lam2 + e2) * lam2 - e3 * lam + e4
+        dp = (4.0 * lam2 + 2.0 * e2) * lam - e3
+        positive = dp > 0
+        return lam - jnp.where(positive, p / jnp.where(positive, dp, 1.0), 0.0)
+
+    # A loop, not unrolled: unrolled steps and cofactors doubled the solvers' compile times.
+    return jax.lax.fori_loop(0, _HORN_NEWTON_STEPS, newton_step, jnp.sqrt(0.75 * p2))
+
+
+def _symmetric_adjugate4(T: Float[Array, "*batch 4 4"]) -> Float[Array, "*batch 4 4"]:
+    """Adjugate of symmetric 4 x 4 matrices by cofactors (array operations, no LAPACK
+    kernel): ``adj[i, j] = (-1)^(i + j) det(T without row j and column i)``, symmetric, so
+    only ``i <= j`` is computed."""
+    t = [[T[..., i, j] for j in range(4)] for i in range(4)]
+
+    def minor(i, j):  # determinant of T without row i and column j
+        r = [k for k in range(4) if k != i]
+        c = [k for k in range(4) if k != j]
+        a = [[t[x][y] for y in c] for x in r]
+        return (
+            a[0][0] * (a[1][1] * a[2][2] - a[1][2] * a[2][1])
+            - a[0][1] * (a[1][0] * a[2][2] - a[1][2] * a[2][0])
+            + a[0][2] * (a[1][0] * a[2][1] - a[1][1] * a[2][0])
+        )
+
+    upper = {(i, j): (-1) ** (i + j) * minor(j, i) for i in range(4) for j in range(i, 4)}
+    rows = [[upper[min(i, j), max(i, j)] for j in range(4)] for i in range(4)]
+    return jnp.stack([jnp.stack(r, axis=-1) for r in rows], axis=-2)
+
+
+def _adjugate_top_column(adj: Float[Array, "*batch 4 4"]) -> Float[Array, "*batch 4"]:
+    """The column of ``adj`` with the largest diagonal entry, divided by its largest entry."""
+    diag = jnp.abs(jnp.diagonal(adj, axis1=-2, axis2=-1))
+    pick = jax.nn.one_hot(jnp.argmax(diag, axis=-1), 4, dtype=adj.dtype)
+    q = jnp.sum(adj * pick[..., None, :], axis=-1)
+    size = jnp.max(jnp.abs(q), axis=-1, keepdims=True)
+    return q / jnp.where(size > 0, size, 1.0)
+
+
+def _horn_top_quaternion(M: Float[Array, "*batch 3 3"]) -> Float[Array, "*batch 4"]:
+    """Top eigenvector of Horn's matrix ``K(M)`` (not normalised; 0 only for ``M = 0``).
+
+    With ``l`` the top eigenvalue, ``adj(K - l I) = prod_{j > 1} (l_j - l) q q^T`` for the
+    unit eigenvector ``q``: its column of largest diagonal entry (``|q_k| >= 1/2``) is ``q``
+    up to scale. The ``q`` it gives is only as good as ``l``, and ``l`` from the polynomial
+    (:func:`_horn_top_eigenvalue`) carries its coefficients' round-off; so this is done
+    twice, the second time with the Rayleigh quotient of the first ``q`` (error quadratic in
+    ``q``'s; one Rayleigh quotient iteration from an accurate shift). On 100 000 random
+    normal ``M`` the worst entry error against the SVD went from 2.5e-12 to 3.1e-13 in
+    float64 (LAPACK ``eigh``: 2.2e-13), from 5.1e-4 to 1.4e-5 in float32 (``eigh``: 3.4e-5).
+    (Rayleigh quotient iteration from the upper bound instead of Newton's ``l`` converged to
+    another eigenvector on over 1% of them.)
+    """
+    K = _horn_matrix(M)
+    eye = jnp.broadcast_to(jnp.eye(4, dtype=M.dtype), K.shape)
+
+    def rayleigh_step(_, carry):
+        lam, _ = carry
+        q = _adjugate_top_column(_symmetric_adjugate4(K - lam[..., None, None] * eye))
+        Kq = jnp.sum(K * q[..., None, :], axis=-1)
+        q2 = jnp.sum(q * q, axis=-1)
+        return jnp.sum(q * Kq, axis=-1) / jnp.where(q2 > 0, q2, 1.0), q
+
+    # A loop of two (compiled once): the cofactors, written out, are most of the compile time.
+    start = (_horn_top_eigenvalue(K), jnp.zeros(K.shape[:-1], dtype=M.dtype))
+    return jax.lax.fori_loop(0, 2, rayleigh_step, start)[1]
+
+
+@jax.custom_jvp
 def nearest_rotation(M: Float[Array, "*batch 3 3"]) -> Float[Array, "*batch 3 3"]:
     """The rotation ``R`` in SO(3) closest to ``M`` in Frobenius norm (max ``tr(R^T M)``).
 
     Equals ``U diag(1, 1, det(U V^T)) V^T`` from the SVD ``M = U S V^T``, but is computed as
-    the top eigenvector of Horn's symmetric 4 x 4 matrix ``K(M)`` with ``q^T K q = tr(R(q)^T M)``.
-    Its eigenvalue gap is ``2 (s_1 + s_2)``-like and never zero for a matrix of rank >= 2,
-    whereas the SVD's derivative divides by ``s_i^2 - s_j^2``, which is exactly zero for a
-    scaled rotation (the noise-free case). Sign of ``M`` is respected: use
-    :func:`project_to_so3` for the "fix the determinant sign first" convention.
+    ``R(q)`` for the top eigenvector ``q`` of Horn's symmetric 4 x 4 matrix ``K(M)``, with
+    ``q^T K q = tr(R(q)^T M)``: its eigenvalue by Newton's method on the characteristic
+    polynomial, ``q`` from the adjugate of ``K - l I`` (array operations only: under ``vmap``
+    on CPU they cost a tenth of a batched LAPACK ``eigh``). The eigenvalue gap is
+    ``2 (s_2 + s_3)`` (``2 (s_2 - s_3)`` for ``det M < 0``), never zero for a matrix of rank
+    >= 2, whereas the SVD's derivative divides by ``s_i^2 - s_j^2``, exactly zero for a scaled
+    rotation (the noise-free case). The derivative is the polar decomposition's:
+    ``dR = R hat(w)`` with ``(tr(H) I - H) w = vee(R^T dM - dM^T R)``, ``H = R^T M``
+    (symmetric at the optimum), set to 0 where that matrix is singular (rank <= 1, where the
+    nearest rotation is not unique). Sign of ``M`` is respected: use :func:`project_to_so3`
+    for the "fix the determinant sign first" convention.
     """
-    _, q = eigh_extreme(_horn_matrix(M), 1, True)
-    return quaternion_to_matrix(q[..., 0])
+    return quaternion_to_matrix(_horn_top_quaternion(M))
+
+
+@nearest_rotation.defjvp
+def _nearest_rotation_jvp(primals, tangents):
+    (M,), (dM,) = primals, tangents
+    R = quaternion_to_matrix(_horn_top_quaternion(M))
+    Rt = jnp.swapaxes(R, -1, -2)
+    H = _matmul3(Rt, M)
+    H = 0.5 * (H + jnp.swapaxes(H, -1, -2))
+    trace = jnp.trace(H, axis1=-2, axis2=-1)
+    G = trace[..., None, None] * jnp.broadcast_to(jnp.eye(3, dtype=M.dtype), H.shape) - H
+    g = [G[..., i, :] for i in range(3)]
+    cols = [jnp.cross(g[(i + 1) % 3], g[(i + 2) % 3]) for i in range(3)]  # adj G's columns
+    G_adj = jnp.stack(cols, axis=-1)
+    G_det = jnp.sum(g[0] * cols[0], axis=-1)
+    scale = jnp.abs(trace) ** 3
+    ok = jnp.abs(G_det) > 64.0 * jnp.finfo(M.dtype).eps * scale
+    inv_det = jnp.where(ok, 1.0 / jnp.where(ok, G_det, 1.0), 0.0)
+    a = vee(_matmul3(Rt, dM) - _matmul3(jnp.swapaxes(dM, -1, -2), R))
+    omega = jnp.sum(G_adj * a[..., None, :], axis=-1) * inv_det[..., None]
+    return R, _matmul3(R, hat(omega))
 
 
 def det3(M: Float[Array, "*batch 3 3"]) -> Float[Array, "*batch"]:

@@ -30,26 +30,48 @@ class TranslationMoments(NamedTuple):
     RAt_tA: Float[Array, "3"]
 
 
+def pose_product(
+    A: Float[Array, "n 4 4"], B: Float[Array, "n 4 4"], w: Float[Array, " n"]
+) -> Float[Array, "4 4 4 4"]:
+    """``P[i, j, k, l] = sum_n w_n B_n[i, j] A_n[k, l]``, one contraction of the poses as
+    stored. Their bottom rows ``(0, 0, 0, 1)`` make it hold the plain sums as well:
+    ``P[3, 3] = sum w A``, ``P[:, :, 3, 3] = sum w B``. (Under ``vmap`` on CPU, n = 20, the
+    full contraction ran in 0.7 us per problem, that of the ``(3, 4)`` slices the Kronecker
+    blocks need in 1.8-2.0 us: slicing copies.)"""
+    return jnp.einsum("nij,nkl->ijkl", B * w[:, None, None], A)
+
+
 def translation_moments(
     A: Float[Array, "n 4 4"],
     B: Float[Array, "n 4 4"],
     w: Float[Array, " n"],
-    tB_RA: Float[Array, "3 3 3"] | None = None,
+    P: Float[Array, "4 4 4 4"] | None = None,
 ) -> TranslationMoments:
-    """:class:`TranslationMoments` of the poses, each sum one contraction over the poses
-    (``tB_RA``: already computed by the caller, the Kronecker solver's pose product)."""
+    """:class:`TranslationMoments` of the poses, each sum one contraction over the poses,
+    or read from their :func:`pose_product` ``P`` where the caller has it (all but
+    ``RAt_tA``, a product of ``A`` with itself). Without ``P`` the direct sums are used:
+    computing ``P`` for the moments alone took twice as long (3.0 against 1.5 us per
+    problem under ``vmap``, n = 20)."""
     RA, tA, tB = A[:, :3, :3], A[:, :3, 3], B[:, :3, 3]
     # Multiplies and sums (see _small_linalg): as einsums these ran 1.5x slower under vmap.
     wRA = w[:, None, None] * RA
-    if tB_RA is None:
-        tB_RA = jnp.sum(tB[:, :, None, None] * wRA[:, None], axis=0)
+    RAt_tA = jnp.sum(wRA * tA[:, :, None], axis=(0, 1))
+    if P is not None:
+        return TranslationMoments(
+            W=P[3, 3, 3, 3],
+            S_A=P[3, 3, :3, :3],
+            sum_tA=P[3, 3, :3, 3],
+            sum_tB=P[:3, 3, 3, 3],
+            tB_RA=P[:3, 3, :3, :3],
+            RAt_tA=RAt_tA,
+        )
     return TranslationMoments(
         W=jnp.sum(w),
         S_A=jnp.sum(wRA, axis=0),
         sum_tA=jnp.sum(w[:, None] * tA, axis=0),
         sum_tB=jnp.sum(w[:, None] * tB, axis=0),
-        tB_RA=tB_RA,
-        RAt_tA=jnp.sum(wRA * tA[:, :, None], axis=(0, 1)),
+        tB_RA=jnp.sum(tB[:, :, None, None] * wRA[:, None], axis=0),
+        RAt_tA=RAt_tA,
     )
 
 
