@@ -5,9 +5,9 @@ only use the top (or bottom) ``k`` eigenvectors, whose derivative needs only the
 between the selected and the other eigenvalues; the gaps among the unselected ones (which
 are often exactly zero on noise-free data: repeated eigenvalues of the solvers' normal
 matrices) would turn an exact zero cotangent into ``0 * inf = nan``. (The nearest rotation,
-Horn's top eigenvector, has its own routine and derivative: ``_so3.nearest_rotation``.) The JVP below uses
-only the cross gaps, and leaves the rotation inside the selected subspace at zero: callers
-must use the subspace in a basis-invariant way when ``k > 1``.
+Horn's top eigenvector, has its own routine and derivative: ``_so3.nearest_rotation``.) The
+JVP below uses only the cross gaps, and leaves the rotation inside the selected subspace at
+zero: callers must use the subspace in a basis-invariant way when ``k > 1``.
 """
 
 from functools import partial

@@ -71,9 +71,9 @@ def _solve_normal_equations(W, S1, N_zz, N_zt, SA, b_z, b_t):
     ridge, :func:`ridged_cholesky`; both finite for degenerate poses); the solution gets two
     steps of iterative refinement against the full ``N``, which remove the ridges' bias
     below round-off for a well-conditioned ``N``. The factorisations (one, repeated with
-    larger ridges where it fails) are the only batched LAPACK kernels until the caller's
-    ``eigh``, each depending on the one before (two at once can deadlock XLA:CPU, see
-    _xla_workaround.py).
+    larger ridges where it fails) are the solve's only batched LAPACK kernels (the nearest
+    rotations and the translations after it use none), each depending on the one before
+    (two at once can deadlock XLA:CPU, see _xla_workaround.py).
     """
     W_inv = 1.0 / jnp.where(W > 0, W, 1.0)
     S1T = S1.T
@@ -159,9 +159,7 @@ def _unprojected_solution(A, B, w):
 
 def _kronecker_single(A, B, w):
     x, z, _, moments = _unprojected_solution(A, B, w)
-    # One eigh for both (two batched LAPACK eigh at once can deadlock XLA:CPU, see
-    # _xla_workaround.py).
-    R_X, R_Z = project_to_so3(jnp.stack([_unvec(x), _unvec(z)]))
+    R_X, R_Z = project_to_so3(jnp.stack([_unvec(x), _unvec(z)]))  # array operations only
     t_X, t_Z = translations_given_rotation(A, B, R_Z, w, moments)
     return make_pose(R_X, t_X), make_pose(R_Z, t_Z)
 

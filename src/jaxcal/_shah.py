@@ -27,8 +27,9 @@ def shah_rotations(
     _, v = eigh_extreme(K.T @ K, 1, True)
     v = v[:, 0]
     u = K @ v
-    # One eigh for both (two batched LAPACK eigh at once can deadlock XLA:CPU, see
-    # _xla_workaround.py).
+    # The projections use no LAPACK kernel: the eigh above stays the only one until the
+    # float32 translations' QR, which depends on R_Z (two batched LAPACK kernels at once can
+    # deadlock XLA:CPU, see _xla_workaround.py).
     R_X, R_Z = project_to_so3(jnp.stack([_unvec(v), _unvec(u)]))
     return R_X, R_Z
 

@@ -5,17 +5,17 @@ while loops around LAPACK custom calls) was seen to hang forever on a 2-core mac
 XLA worker idle, the main thread waiting in ``block_until_ready`` (native stacks taken with
 gdb). Other JAX users report the same wedge on vmap graphs, avoided by single-threaded Eigen
 (``--xla_cpu_multi_thread_eigen=false``). That flag alone did not stop it here: the native
-stacks of a later hang showed two batched LAPACK ``syevd`` (``eigh``) kernels running at once,
-each blocked in ``ParallelBatchMap`` waiting for the pool they occupy. jaxcal's refinement
-therefore inverts its information matrix by Cholesky (no ``eigh`` beside another), and the
-linear solvers chain their LAPACK kernels by data dependencies (the Kronecker and Shah
-methods project both rotations in one ``eigh``; the translations' normal matrix depends on
-``R_Z``): a batched Zhuang solve whose 6 x 6 ``potrf`` ran beside Shah's ``eigh`` hung on
-every run (native stacks: ``lapack_dpotrf_ffi`` and ``lapack_dsyevd_ffi``, both in
-``ParallelBatchMap``). Importing
-jaxcal therefore appends that flag to ``XLA_FLAGS``, unless the flag is already set (either
-way) or ``JAXCAL_KEEP_XLA_FLAGS=1``. It takes effect only if no JAX computation has run yet
-in the process (XLA reads its flags when the CPU backend starts), so import jaxcal first.
+stacks of a later hang showed two batched LAPACK ``syevd`` (``eigh``) kernels running at
+once, each blocked in ``ParallelBatchMap`` waiting for the pool they occupy. jaxcal's
+refinement therefore inverts its information matrix by Cholesky (no ``eigh`` beside
+another), and the linear solvers chain their LAPACK kernels by data dependencies (the
+nearest rotations use none; the translations' normal matrix depends on ``R_Z``): a batched
+Zhuang solve whose 6 x 6 ``potrf`` ran beside Shah's ``eigh`` hung on every run (native
+stacks: ``lapack_dpotrf_ffi`` and ``lapack_dsyevd_ffi``, both in ``ParallelBatchMap``).
+Importing jaxcal therefore appends that flag to ``XLA_FLAGS``, unless the flag is already
+set (either way) or ``JAXCAL_KEEP_XLA_FLAGS=1``. It takes effect only if no JAX computation
+has run yet in the process (XLA reads its flags when the CPU backend starts), so import
+jaxcal first.
 """
 
 import os
