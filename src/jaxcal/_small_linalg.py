@@ -21,9 +21,11 @@ def matvec(M: Float[Array, "p q"], x: Float[Array, " q"]) -> Float[Array, " p"]:
     return jnp.sum(M * x[None, :], axis=-1)
 
 
-def matmul(M: Float[Array, "p q"], P: Float[Array, "q r"]) -> Float[Array, "p r"]:
-    """``M P`` as a multiply and a sum."""
-    return jnp.sum(M[:, :, None] * P[None, :, :], axis=1)
+def matmul(
+    M: Float[Array, "*batch p q"], P: Float[Array, "*batch q r"]
+) -> Float[Array, "*batch p r"]:
+    """``M P`` as a multiply and a sum (for stacks of matrices too)."""
+    return jnp.sum(M[..., :, :, None] * P[..., None, :, :], axis=-2)
 
 
 #: Ridge of the normal equations relative to their largest diagonal entry (see below).
@@ -93,18 +95,19 @@ def refined_solve(
     return x
 
 
-def _symmetric_3x3_adjugate(C: Float[Array, "3 3"]) -> tuple[Array, Array]:
-    """``(adj C, det C)`` of a symmetric 3 x 3 matrix by cofactors."""
-    a, b, c = C[0, 0], C[0, 1], C[0, 2]
-    d, e, f = C[1, 1], C[1, 2], C[2, 2]
+def symmetric_3x3_adjugate(C: Float[Array, "*batch 3 3"]) -> tuple[Array, Array]:
+    """``(adj C, det C)`` of symmetric 3 x 3 matrices by cofactors."""
+    a, b, c = C[..., 0, 0], C[..., 0, 1], C[..., 0, 2]
+    d, e, f = C[..., 1, 1], C[..., 1, 2], C[..., 2, 2]
     adj = jnp.stack(
         [
-            jnp.stack([d * f - e * e, c * e - b * f, b * e - c * d]),
-            jnp.stack([c * e - b * f, a * f - c * c, b * c - a * e]),
-            jnp.stack([b * e - c * d, b * c - a * e, a * d - b * b]),
-        ]
+            jnp.stack([d * f - e * e, c * e - b * f, b * e - c * d], axis=-1),
+            jnp.stack([c * e - b * f, a * f - c * c, b * c - a * e], axis=-1),
+            jnp.stack([b * e - c * d, b * c - a * e, a * d - b * b], axis=-1),
+        ],
+        axis=-2,
     )
-    return adj, a * adj[0, 0] + b * adj[0, 1] + c * adj[0, 2]
+    return adj, a * adj[..., 0, 0] + b * adj[..., 0, 1] + c * adj[..., 0, 2]
 
 
 #: :func:`translation_pair_inverse` takes its larger ridge where the smallest eigenvalue of
@@ -148,13 +151,13 @@ def translation_pair_inverse(W: Float[Array, ""], M: Float[Array, "3 3"]) -> Flo
     # T = NEAR_SINGULAR the 16 eps ridge would leave C^-1 to round-off. (A ridge size, not
     # differentiated.)
     m0 = jax.lax.stop_gradient(M / W_safe)
-    adj0, det0 = _symmetric_3x3_adjugate(eye - matmul(m0.T, m0))
+    adj0, det0 = symmetric_3x3_adjugate(eye - matmul(m0.T, m0))
     e2 = jnp.trace(adj0)
     singular = (det0 < NEAR_SINGULAR * e2) | (e2 < NEAR_SINGULAR**2)
     rho = jnp.where(singular, relative_ridge(dtype), relative_ridge(dtype, base=0.0))
     V = W_safe * (1.0 + rho)
     m = M / V
-    adj, det = _symmetric_3x3_adjugate(eye - matmul(m.T, m))
+    adj, det = symmetric_3x3_adjugate(eye - matmul(m.T, m))
     C_inv = adj / jnp.maximum(det, tiny)
     mC = matmul(m, C_inv)
     top = jnp.concatenate([eye + matmul(mC, m.T), mC], axis=1)

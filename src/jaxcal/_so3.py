@@ -14,6 +14,7 @@ from ._quaternion import (
     quaternion_from_matrix,
     quaternion_to_matrix,
 )
+from ._small_linalg import matmul, symmetric_3x3_adjugate
 
 # Below this squared angle the trigonometric ratios are replaced by Taylor series whose
 # truncation error is below float64 round-off (theta^6 / 5040 < 2e-16 for theta^2 < 1e-4).
@@ -120,11 +121,6 @@ def _horn_matrix(M):
 _HORN_NEWTON_STEPS = 20
 
 
-def _matmul3(P, Q):
-    """``P Q`` for stacks of small matrices as a multiply and a sum (fused under ``vmap``)."""
-    return jnp.sum(P[..., :, :, None] * Q[..., None, :, :], axis=-2)
-
-
 def _horn_top_eigenvalue(K: Float[Array, "*batch 4 4"]) -> Float[Array, "*batch"]:
     """Largest eigenvalue of a traceless symmetric 4 x 4 ``K``.
 
@@ -135,7 +131,7 @@ def _horn_top_eigenvalue(K: Float[Array, "*batch 4 4"]) -> Float[Array, "*batch"
     exact for a scaled rotation. The polynomial is convex right of its largest root, so the
     iterates decrease to it monotonically.
     """
-    K2 = _matmul3(K, K)
+    K2 = matmul(K, K)
     p2 = jnp.sum(K * K, axis=(-2, -1))
     p3 = jnp.sum(K2 * K, axis=(-2, -1))
     p4 = jnp.sum(K2 * K2, axis=(-2, -1))
@@ -236,20 +232,17 @@ def _nearest_rotation_jvp(primals, tangents):
     (M,), (dM,) = primals, tangents
     R = quaternion_to_matrix(_horn_top_quaternion(M))
     Rt = jnp.swapaxes(R, -1, -2)
-    H = _matmul3(Rt, M)
+    H = matmul(Rt, M)
     H = 0.5 * (H + jnp.swapaxes(H, -1, -2))
     trace = jnp.trace(H, axis1=-2, axis2=-1)
     G = trace[..., None, None] * jnp.broadcast_to(jnp.eye(3, dtype=M.dtype), H.shape) - H
-    g = [G[..., i, :] for i in range(3)]
-    cols = [jnp.cross(g[(i + 1) % 3], g[(i + 2) % 3]) for i in range(3)]  # adj G's columns
-    G_adj = jnp.stack(cols, axis=-1)
-    G_det = jnp.sum(g[0] * cols[0], axis=-1)
+    G_adj, G_det = symmetric_3x3_adjugate(G)
     scale = jnp.abs(trace) ** 3
     ok = jnp.abs(G_det) > 64.0 * jnp.finfo(M.dtype).eps * scale
     inv_det = jnp.where(ok, 1.0 / jnp.where(ok, G_det, 1.0), 0.0)
-    a = vee(_matmul3(Rt, dM) - _matmul3(jnp.swapaxes(dM, -1, -2), R))
+    a = vee(matmul(Rt, dM) - matmul(jnp.swapaxes(dM, -1, -2), R))
     omega = jnp.sum(G_adj * a[..., None, :], axis=-1) * inv_det[..., None]
-    return R, _matmul3(R, hat(omega))
+    return R, matmul(R, hat(omega))
 
 
 def det3(M: Float[Array, "*batch 3 3"]) -> Float[Array, "*batch"]:
