@@ -124,6 +124,27 @@ def test_roundoff_trust_region_stops_at_the_optimum():
     np.testing.assert_allclose(again.E, r.E, rtol=1e-12)
 
 
+def test_roundoff_trust_region_whitened_residuals():
+    """Whitened residuals (loss evaluated to ~eps / sigma relative, not eps): steps below the
+    solver's tolerance on ``y`` whose predicted reduction is round-off are accepted, so a
+    restart at the optimum stops at once instead of rejecting step after step."""
+    p = jaxcal.simulate_batch(jax.random.key(0), 200, 10, condition="AB")
+    X0, Z0 = jaxcal.kronecker(p.A, p.B)
+    kw = dict(weighting="given", rotation_sigma=0.005, translation_sigma=0.5, check=False)
+    fn = jax.jit(jax.vmap(lambda *a: jaxcal.refine(*a, **kw)))
+    r = fn(p.A, p.B, X0, Z0)
+    r_truth = fn(p.A, p.B, p.X, p.Z)
+    # Measured: at most 10 steps (before this rule: up to 28).
+    assert int(jnp.max(r.num_steps)) <= 12
+    np.testing.assert_allclose(r.objective, r_truth.objective, rtol=1e-10)
+    again = fn(p.A, p.B, r.X, r.Z)
+    # Measured: 2 steps on every problem (before: up to 23, a quarter of them more than 3).
+    assert int(jnp.max(again.num_steps)) <= 3
+    np.testing.assert_allclose(again.objective, r.objective, rtol=1e-12)
+    scale = float(jnp.max(jnp.abs(r.X[..., :3, 3])))
+    np.testing.assert_allclose(again.X, r.X, rtol=0, atol=1e-9 * scale)
+
+
 @pytest.mark.parametrize("seed", [0, 1])
 def test_log_jacobian_matches_autodiff(seed):
     """The closed-form Jacobian of the whitened ``log(E_i)`` residuals equals ``jax.jacfwd``

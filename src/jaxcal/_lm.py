@@ -10,8 +10,16 @@ problem runs until the slowest stops, so a few such problems set the cost of the
 
 :class:`RoundoffTrustRegion` additionally accepts a step (keeping the step size) when the
 model predicts a reduction below :data:`ROUNDOFF` (in units of the dtype's epsilon) of the
-loss and the loss did not grow by more than that: the iterate is then stationary to working
-precision, and the accepted step meets optimistix's Cauchy termination at once.
+loss and either the loss did not grow by more than that or the step is below the solver's
+own termination tolerance on ``y`` (``|dy| < atol + rtol |y|``, RMS): the iterate is then
+stationary to working precision, and the accepted step meets optimistix's Cauchy
+termination at once (or one step later). The second case is for whitened residuals: their
+loss is evaluated to about ``eps / sigma`` relative (``sigma`` the noise scale in the
+problem's normalised units), not ``eps``. Measured (``weighting="given"``, n = 10, noise
+1 mm / 0.3 deg): restarted at its own optimum, the LM rejected up to 21 steps in a row, each
+raising the loss by ~1e-12 (~100 eps of it) and shrinking the step by 4, until the step was
+1e-19; with the step-size case every restart stops after 2 steps, and from the linear start
+the slowest of 200 problems took 10 steps instead of 28.
 """
 
 import equinox as eqx
@@ -37,8 +45,13 @@ class RoundoffTrustRegion(optx.ClassicalTrustRegion):
 
     Its step size also keeps the dtype of ``y``: optimistix's starts as ``jnp.array(1.0)``
     and is multiplied by array constants, float64 when x64 is enabled, which made the damped
-    system of a float32 problem mixed-precision (lineax refused it).
+    system of a float32 problem mixed-precision (lineax refused it). ``rtol``, ``atol``: the
+    solver's termination tolerances on ``y`` (steps below them count as round-off when the
+    model predicts no reduction; 0 turns that case off).
     """
+
+    rtol: float = 0.0
+    atol: float = 0.0
 
     def init(self, y, f_info_struct):
         state = super().init(y, f_info_struct)
@@ -53,7 +66,12 @@ class RoundoffTrustRegion(optx.ClassicalTrustRegion):
         tol = ROUNDOFF * jnp.finfo(f_min.dtype).eps * jnp.abs(f_min)
         y_diff = jax.tree_util.tree_map(lambda a, b: a - b, y_eval, y)
         predicted = self.predict_reduction(y_diff, f_info)
-        stalled = (f_eval_info.as_min() - f_min <= tol) & (predicted >= -tol) & ~accept
+        noise = f_eval_info.as_min() - f_min <= tol
+        if self.atol > 0 or self.rtol > 0:  # optimistix's Cauchy test on y
+            scale = jax.tree_util.tree_map(lambda a: self.atol + self.rtol * jnp.abs(a), y_eval)
+            relative = jax.tree_util.tree_map(lambda d, c: d / c, y_diff, scale)
+            noise = noise | (optx.rms_norm(relative) < 1)
+        stalled = noise & (predicted >= -tol) & ~accept
         step_size = jnp.where(stalled, state.step_size, step_size)
         new_state = eqx.tree_at(lambda s: s.step_size, new_state, step_size)
         return step_size, accept | stalled, result, new_state
@@ -88,7 +106,8 @@ def levenberg_marquardt(rtol: float, atol: float) -> optx.LevenbergMarquardt:
     solver = optx.LevenbergMarquardt(
         rtol=rtol, atol=atol, norm=optx.rms_norm, linear_solver=lx.Normal(LadderCholesky())
     )
-    return eqx.tree_at(lambda s: s.search, solver, RoundoffTrustRegion())
+    search = RoundoffTrustRegion(rtol=rtol, atol=atol)
+    return eqx.tree_at(lambda s: s.search, solver, search)
 
 
 def _is_zero(t) -> bool:
