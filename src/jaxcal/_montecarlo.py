@@ -41,6 +41,14 @@ Compilation and batching
       once has hung). With the closed-form Jacobian of the log residuals, ``"refined"``,
       300 problems per n: ``vmap`` 5.5 / 11.1 ms per problem at n = 5 / 30, ``map`` 1.9 /
       4.5 ms, so it stays mapped. (Not measured on a GPU: ``vmap`` there is a guess.)
+      Since the LM also accepts round-off steps of whitened residuals (``jaxcal._lm``),
+      ``"refined"``, 3 x 256 problems per n, one CPU device: ``vmap`` 2.44 / 8.00 ms per
+      problem at n = 5 / 30, groups of 1: 3.31 / 5.91, groups of 8: 1.51 / 4.09, groups of
+      32: 1.57 / 5.92. On one CPU device ``map_batch_size=8`` is thus 1.4-2.2x faster; the
+      default stays 1, with which a study gives the same results on any number of devices
+      bit for bit (groups of 8 moved an error by 1.5e-7 relative against groups of 1, the
+      LM's tolerance) and the devices of one process can run at once (groups of 8 are
+      vmapped: batched LAPACK kernels, see below).
 
     In ``"map"`` mode a problem's result does not depend on how the trials are chunked or
     split across devices (the groups of ``map_batch_size`` always start at multiples of it):
