@@ -106,39 +106,32 @@ def test_paper_jacobian_matches_autodiff(seed):
         np.testing.assert_allclose(J, J_auto, rtol=0, atol=1e-12 * float(jnp.max(jnp.abs(J))))
 
 
-def test_roundoff_trust_region_stops_at_the_optimum():
+@pytest.mark.parametrize("weighting", ["paper", "given"])
+def test_roundoff_trust_region_stops_at_the_optimum(weighting):
     """At the optimum the LM terminates within a few steps instead of shrinking its trust
     region through dozens of round-off rejections, and reaches the minimum refined from the
-    truth."""
-    p = jaxcal.simulate_batch(jax.random.key(99), 200, 20)
+    truth. ``"given"``: whitened residuals, whose loss is evaluated to ~eps / sigma relative
+    (not eps), need the second case: steps below the solver's tolerance on ``y`` whose
+    predicted reduction is round-off are accepted."""
+    if weighting == "paper":
+        p = jaxcal.simulate_batch(jax.random.key(99), 200, 20)
+        kw = dict(weighting="paper")
+        # Measured on a batch of 1000 such problems: 5-6 steps each (before: median 14, up
+        # to 58).
+        most_steps = 10
+    else:
+        p = jaxcal.simulate_batch(jax.random.key(0), 200, 10, condition="AB")
+        kw = dict(weighting="given", rotation_sigma=0.005, translation_sigma=0.5)
+        most_steps = 12  # measured: at most 10 (before the step-size case: up to 28)
     X0, Z0 = jaxcal.kronecker(p.A, p.B)
-    fn = jax.jit(jax.vmap(lambda *a: jaxcal.refine(*a, weighting="paper", check=False)))
+    fn = jax.jit(jax.vmap(lambda *a: jaxcal.refine(*a, **kw, check=False)))
     r = fn(p.A, p.B, X0, Z0)
     r_truth = fn(p.A, p.B, p.X, p.Z)
-    # Measured on a batch of 1000 such problems: 5-6 steps each (before: median 14, up to 58).
-    assert int(jnp.max(r.num_steps)) <= 10
-    np.testing.assert_allclose(r.E, r_truth.E, rtol=1e-10)
-    # Restarting at the optimum: one accepted round-off step, then the Cauchy termination.
-    again = fn(p.A, p.B, r.X, r.Z)
-    assert int(jnp.max(again.num_steps)) <= 3
-    np.testing.assert_allclose(again.E, r.E, rtol=1e-12)
-
-
-def test_roundoff_trust_region_whitened_residuals():
-    """Whitened residuals (loss evaluated to ~eps / sigma relative, not eps): steps below the
-    solver's tolerance on ``y`` whose predicted reduction is round-off are accepted, so a
-    restart at the optimum stops at once instead of rejecting step after step."""
-    p = jaxcal.simulate_batch(jax.random.key(0), 200, 10, condition="AB")
-    X0, Z0 = jaxcal.kronecker(p.A, p.B)
-    kw = dict(weighting="given", rotation_sigma=0.005, translation_sigma=0.5, check=False)
-    fn = jax.jit(jax.vmap(lambda *a: jaxcal.refine(*a, **kw)))
-    r = fn(p.A, p.B, X0, Z0)
-    r_truth = fn(p.A, p.B, p.X, p.Z)
-    # Measured: at most 10 steps (before this rule: up to 28).
-    assert int(jnp.max(r.num_steps)) <= 12
+    assert int(jnp.max(r.num_steps)) <= most_steps
     np.testing.assert_allclose(r.objective, r_truth.objective, rtol=1e-10)
+    # Restarting at the optimum: one accepted round-off step, then the Cauchy termination
+    # ("given" before the step-size case: up to 23 steps, a quarter of the problems > 3).
     again = fn(p.A, p.B, r.X, r.Z)
-    # Measured: 2 steps on every problem (before: up to 23, a quarter of them more than 3).
     assert int(jnp.max(again.num_steps)) <= 3
     np.testing.assert_allclose(again.objective, r.objective, rtol=1e-12)
     scale = float(jnp.max(jnp.abs(r.X[..., :3, 3])))
