@@ -128,12 +128,14 @@ def test_roundoff_trust_region_stops_at_the_optimum(weighting):
     r = fn(p.A, p.B, X0, Z0)
     r_truth = fn(p.A, p.B, p.X, p.Z)
     assert int(jnp.max(r.num_steps)) <= most_steps
-    np.testing.assert_allclose(r.objective, r_truth.objective, rtol=1e-10)
+    # The minimised quantity: the paper's E itself, or the whitened objective.
+    field = "E" if weighting == "paper" else "objective"
+    np.testing.assert_allclose(getattr(r, field), getattr(r_truth, field), rtol=1e-10)
     # Restarting at the optimum: one accepted round-off step, then the Cauchy termination
     # ("given" before the step-size case: up to 23 steps, a quarter of the problems > 3).
     again = fn(p.A, p.B, r.X, r.Z)
     assert int(jnp.max(again.num_steps)) <= 3
-    np.testing.assert_allclose(again.objective, r.objective, rtol=1e-12)
+    np.testing.assert_allclose(getattr(again, field), getattr(r, field), rtol=1e-12)
     scale = float(jnp.max(jnp.abs(r.X[..., :3, 3])))
     np.testing.assert_allclose(again.X, r.X, rtol=0, atol=1e-9 * scale)
 
