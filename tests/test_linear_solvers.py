@@ -316,6 +316,24 @@ def test_degenerate_poses_give_finite_values_and_gradients(name, dtype):
         assert np.all(np.isfinite(np.asarray(g)))
 
 
+def test_array_cholesky_against_numpy():
+    """``upper_cholesky`` and ``cholesky_solve`` (the LAPACK-free factorisation of the fused
+    LM loop) against numpy on a 12 x 12 SPD matrix of condition ~1e6; NaN, as LAPACK's,
+    for an indefinite one."""
+    from jaxcal._small_linalg import cholesky_solve, upper_cholesky
+
+    rng = np.random.default_rng(7)
+    Q, _ = np.linalg.qr(rng.normal(size=(12, 12)))
+    N = (Q * np.logspace(0, 6, 12)) @ Q.T
+    b = rng.normal(size=12)
+    R = np.asarray(jax.jit(upper_cholesky)(jnp.asarray(N)))
+    np.testing.assert_allclose(R, np.linalg.cholesky(N).T, rtol=0, atol=1e-12 * np.abs(R).max())
+    x = np.asarray(jax.jit(cholesky_solve)(jnp.asarray(R), jnp.asarray(b)))
+    expected = np.linalg.solve(N, b)
+    assert np.abs(x - expected).max() < 1e-9 * np.abs(expected).max()
+    assert np.isnan(np.asarray(upper_cholesky(jnp.asarray(N - 2.0 * np.eye(12))))).any()
+
+
 def test_translation_pair_inverse():
     """The closed-form inverse of ``[[W I, -M], [-M^T, W I]] + delta I`` (the translations'
     normal matrix) against numpy: well posed and nearly singular with the ridge

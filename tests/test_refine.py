@@ -1,6 +1,7 @@
 """Levenberg-Marquardt refinement and ``calibrate``: accuracy, covariance honesty (NEES),
 robust losses, degeneracy detection, jit/vmap and implicit-function-theorem gradients."""
 
+import os
 import warnings
 
 import jax
@@ -119,6 +120,66 @@ def test_vmap_and_jit_match_batched(noisy_batch):
     np.testing.assert_allclose(vm.Z, batched.Z, atol=1e-7)
     one = jaxcal.refine(A[2], B[2], X0[2], Z0[2])
     np.testing.assert_allclose(one.X, batched.X[2], atol=1e-9)
+
+
+def test_fused_loops_for_one_problem_outside_vmap():
+    """The LM loops take their fused form (jaxcal._lm.FusedNormalCholesky) for one problem
+    on CPU, not for a batch, not under vmap, and as fused_loops_as says."""
+    from jaxcal._jit_options import fused_loops, fused_loops_as
+
+    one, batch = jnp.zeros((5, 4, 4)), jnp.zeros((3, 5, 4, 4))
+    assert fused_loops(one) == (jax.default_backend() == "cpu")
+    assert not fused_loops(batch)
+    seen = []
+    jax.vmap(lambda a: seen.append(fused_loops(a)) or a)(batch)
+    assert seen == [False]
+    with fused_loops_as(False):
+        assert not fused_loops(one)
+    with fused_loops_as(True):
+        assert fused_loops(batch)
+
+
+def test_xla_flags_leave_the_users_options(monkeypatch):
+    """Importing jaxcal appends its XLA flags, each unless the user set its option."""
+    from jaxcal import _xla_workaround as w
+
+    monkeypatch.delenv("JAXCAL_KEEP_XLA_FLAGS", raising=False)
+    monkeypatch.setenv("XLA_FLAGS", "--xla_backend_extra_options=mine=1")
+    assert w.apply_workaround()
+    flags = os.environ["XLA_FLAGS"].split()
+    assert flags[0] == "--xla_backend_extra_options=mine=1"
+    assert w.SMALL_LOOP_FLAG not in flags and w.FLAG in flags and w.NO_YNN_FLAG in flags
+    assert not w.apply_workaround()  # all set now
+    monkeypatch.setenv("XLA_FLAGS", "")
+    monkeypatch.setenv("JAXCAL_KEEP_XLA_FLAGS", "1")
+    assert not w.apply_workaround() and os.environ["XLA_FLAGS"] == ""
+
+
+@pytest.mark.skipif(jax.default_backend() != "cpu", reason="an XLA:CPU compilation property")
+@pytest.mark.parametrize("weighting", ["paper", "auto"])
+def test_lm_loop_of_one_problem_compiles_as_one_kernel(weighting):
+    """With jaxcal's XLA flags the LM's while loop of one problem holds no LAPACK call and no
+    product XLA:CPU gives to Eigen, and XLA compiles it as one kernel (a call marked
+    ``xla_cpu_small_call``; jaxcal._xla_workaround): 1.7-2.4x faster under lax.map."""
+    from jaxcal._xla_workaround import FLAGS
+
+    flags = os.environ.get("XLA_FLAGS", "")
+    if any(flag not in flags for _, flag in FLAGS):
+        pytest.skip("jaxcal's XLA flags are not set in this process")
+    prob = jaxcal.simulate_problem(jax.random.key(3), 10)
+    X0, Z0 = jaxcal.kronecker(prob.A, prob.B)
+    f = jax.jit(lambda *a: jaxcal.refine(*a, weighting=weighting, noise_frame="X.source"))
+    text = f.lower(prob.A, prob.B, X0, Z0).compile().as_text()
+    calls = [line for line in text.splitlines() if 'xla_cpu_small_call="true"' in line]
+    assert any('jit(least_squares)/while"' in line for line in calls)
+    # and its result is the vmapped (unfused) program's to round-off
+    vm = jax.jit(jax.vmap(lambda *a: jaxcal.refine(*a, weighting=weighting, check=False)))
+    one, batched = (
+        jaxcal.refine(prob.A, prob.B, X0, Z0, weighting=weighting),
+        vm(prob.A[None], prob.B[None], X0[None], Z0[None]),
+    )
+    np.testing.assert_allclose(one.X, batched.X[0], rtol=0, atol=1e-9)
+    np.testing.assert_allclose(one.Z, batched.Z[0], rtol=0, atol=1e-8)
 
 
 @pytest.mark.parametrize(("weighting", "rtol"), [("paper", 1e-3), ("given", 1e-3), ("auto", 1e-2)])

@@ -9,7 +9,7 @@ import numpy as np
 import optimistix as optx
 from jaxtyping import Array, Bool, Float, Int
 
-from ._jit_options import compile_options, filter_jit_with
+from ._jit_options import compile_options, filter_jit_with, fused_loops, fused_loops_as
 from ._refine import NOISE_FRAMES, Loss, Weighting, refine
 from ._residuals import pose_residuals
 from ._solution import prepare_pose_pairs, translation_scale
@@ -193,7 +193,8 @@ def calibrate(
     # is traced, with their messages).
     top_level = compile_options(A, B, pose_weights)
     calibrate_jitted = filter_jit_with(_calibrate_jitted, top_level)
-    cal = calibrate_jitted(A, B, pose_weights, method, weights is not None, **options)
+    fused = fused_loops(A, B, pose_weights)
+    cal = calibrate_jitted(A, B, pose_weights, method, weights is not None, fused, **options)
     if warn and not is_traced(A, B, cal.X) and bool(jnp.any(cal.status == RESULTS.degenerate)):
         names = (
             cal.unobservable_names()
@@ -209,13 +210,18 @@ def calibrate(
     return cal
 
 
-def _calibrate_jitted(A, B, pose_weights, method: str, weighted: bool, **options) -> Calibration:
-    """:func:`calibrate` after validation (one jitted program per method and options)."""
+def _calibrate_jitted(
+    A, B, pose_weights, method: str, weighted: bool, fused: bool, **options
+) -> Calibration:
+    """:func:`calibrate` after validation (one jitted program per method and options;
+    ``fused``: the LM loops' form, decided where ``calibrate`` was called, see
+    :func:`jaxcal._jit_options.fused_loops`)."""
     from . import LINEAR_METHODS
 
     As, Bs = drop_unused_poses(A, B, pose_weights) if weighted else (A, B)
     X0, Z0 = LINEAR_METHODS[method](As, Bs, weights=pose_weights, check=False)
-    ref = refine(As, Bs, X0, Z0, weights=pose_weights, check=False, **options)
+    with fused_loops_as(fused):
+        ref = refine(As, Bs, X0, Z0, weights=pose_weights, check=False, **options)
     res = pose_residuals(A, B, ref.X, ref.Z)
     s = jnp.vectorize(translation_scale, signature="(n,4,4),(n,4,4),(n)->()")(As, Bs, pose_weights)
     rel, mask, degenerate = _unobservable(ref.information, s)

@@ -14,8 +14,10 @@ single calls). Other backends keep XLA's defaults. Inside a caller's ``jit`` the
 options apply: these are top-level compile options.
 """
 
+import contextvars
 import os
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 from functools import cache
 
 import equinox as eqx
@@ -46,3 +48,41 @@ def compile_options(A, *arrays) -> tuple[tuple[str, object], ...]:
 def filter_jit_with(fn: Callable, options: tuple[tuple[str, object], ...]) -> Callable:
     """``equinox.filter_jit(fn)`` compiled with ``options`` (one wrapper per set)."""
     return eqx.filter_jit(fn, compiler_options=dict(options) or None)
+
+
+#: Set by :func:`fused_loops_as` (a caller that knows better than the arrays it passes).
+_FUSED_LOOPS: contextvars.ContextVar[bool | None] = contextvars.ContextVar(
+    "jaxcal_fused_loops", default=None
+)
+
+
+def under_vmap(*arrays) -> bool:
+    """Whether any of ``arrays`` is a ``jax.vmap`` tracer (as seen where it was passed; a
+    ``jit`` inside ``vmap`` traces its body with plain tracers). ``False`` where JAX's
+    private ``BatchTracer`` is not importable."""
+    try:
+        from jax._src.interpreters.batching import BatchTracer
+    except ImportError:  # pragma: no cover
+        return False
+    return any(isinstance(x, BatchTracer) for x in jax.tree_util.tree_leaves(arrays))
+
+
+def fused_loops(A, *arrays) -> bool:
+    """Whether the LM loops for the poses ``A`` take their fused form (see
+    :class:`jaxcal._lm.FusedNormalCholesky`): on CPU, for one problem (``A`` of shape
+    ``(n, 4, 4)``) not under ``vmap``; or what :func:`fused_loops_as` set."""
+    override = _FUSED_LOOPS.get()
+    if override is not None:
+        return override
+    return jax.default_backend() == "cpu" and A.ndim == 3 and not under_vmap(A, *arrays)
+
+
+@contextmanager
+def fused_loops_as(value: bool) -> Iterator[None]:
+    """Make :func:`fused_loops` return ``value`` inside the block (for a program traced
+    inside a ``jit`` that was called under ``vmap``: see :func:`under_vmap`)."""
+    token = _FUSED_LOOPS.set(value)
+    try:
+        yield
+    finally:
+        _FUSED_LOOPS.reset(token)

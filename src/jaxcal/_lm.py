@@ -25,12 +25,13 @@ the slowest of 200 problems took 10 steps instead of 28.
 import equinox as eqx
 import equinox.internal as eqxi
 import jax
+import jax.flatten_util as jfu
 import jax.numpy as jnp
 import lineax as lx
 import optimistix as optx
 from jax.custom_derivatives import SymbolicZero
 
-from ._small_linalg import ridged_cholesky
+from ._small_linalg import cholesky_solve, ridged_cholesky, upper_cholesky
 
 #: Loss changes below this many epsilons of the loss count as round-off.
 ROUNDOFF = 64.0
@@ -91,30 +92,83 @@ class LadderCholesky(lx.Cholesky):
     """
 
     def init(self, operator, options):
-        if _dtype(operator.in_structure()) == jnp.float64:
-            return super().init(operator, options)
         if not lx.is_positive_semidefinite(operator):
             raise ValueError("LadderCholesky needs a positive semi-definite operator")
-        factor, lower = ridged_cholesky(operator.as_matrix())
+        return self.factor(operator.as_matrix())
+
+    def factor(self, N):
+        """The state of :meth:`init` for the matrix ``N``."""
+        if N.dtype == jnp.float64:
+            return super().init(lx.MatrixLinearOperator(N, lx.positive_semidefinite_tag), {})
+        factor, lower = ridged_cholesky(N)
         assert lower is False
         return factor, eqxi.Static(False)
 
 
-def levenberg_marquardt(rtol: float, atol: float) -> optx.LevenbergMarquardt:
-    """``optimistix.LevenbergMarquardt`` (RMS norm, Cholesky of the normal equations,
-    :class:`LadderCholesky`) with :class:`RoundoffTrustRegion` as its search."""
+class FusedCholesky(LadderCholesky):
+    """:class:`LadderCholesky` whose float64 factorisation and solves are array operations
+    (:func:`jaxcal._small_linalg.upper_cholesky`, :func:`~jaxcal._small_linalg.cholesky_solve`)
+    instead of LAPACK custom calls (see :class:`FusedNormalCholesky`)."""
+
+    def factor(self, N):
+        if N.dtype == jnp.float64:
+            return upper_cholesky(N), eqxi.Static(False)
+        return super().factor(N)
+
+    def compute(self, state, vector, options):
+        factor, _ = state
+        if factor.dtype != jnp.float64:
+            return super().compute(state, vector, options)
+        flat, unflatten = jfu.ravel_pytree(vector)
+        return unflatten(cholesky_solve(factor, flat)), lx.RESULTS.successful, {}
+
+
+class FusedNormalCholesky(lx.Normal):
+    """``lineax.Normal(FusedCholesky())`` whose normal matrix ``M^T M`` (``M`` the damped
+    ``[J; sqrt(lambda) I]``) is a multiply and a sum instead of a ``dot``.
+
+    XLA:CPU compiles a while loop as one kernel (no per-operation dispatch) when it holds
+    no custom call and no matrix product large enough for Eigen (measured with jax 0.10.2:
+    ``(6, 6) x (6, 6)`` and batched ``(n, 6, 6) x (n, 6, 6)`` products qualify, ``(8, 8) x
+    (8, 8)`` and ``(6n, 6) x (6, 6)`` do not) and its buffers are below the byte threshold
+    :mod:`jaxcal._xla_workaround` sets. The LM's loop of one problem then qualifies, with
+    :func:`dense_jacobian`'s ``fused`` form of ``J dy``. Under ``vmap`` these forms are
+    slower than LAPACK and dots: batched programs keep :class:`LadderCholesky`.
+    """
+
+    inner_solver: lx.AbstractLinearSolver = FusedCholesky()
+
+    def init(self, operator, options):
+        if operator.out_size() < operator.in_size():
+            raise ValueError("FusedNormalCholesky needs a tall operator (least squares)")
+        lin_op = lx.materialise(operator)
+        M = lin_op.as_matrix()
+        inner_state = self.inner_solver.factor(jnp.sum(M[:, :, None] * M[:, None, :], axis=0))
+        return inner_state, eqxi.Static(True), lx.conj(lin_op.transpose()), options
+
+
+def levenberg_marquardt(rtol: float, atol: float, fused: bool = False) -> optx.LevenbergMarquardt:
+    """``optimistix.LevenbergMarquardt`` (RMS norm, Cholesky of the normal equations:
+    :class:`LadderCholesky`, or with ``fused`` :class:`FusedNormalCholesky`) with
+    :class:`RoundoffTrustRegion` as its search."""
+    linear_solver = FusedNormalCholesky() if fused else lx.Normal(LadderCholesky())
     solver = optx.LevenbergMarquardt(
-        rtol=rtol, atol=atol, norm=optx.rms_norm, linear_solver=lx.Normal(LadderCholesky())
+        rtol=rtol, atol=atol, norm=optx.rms_norm, linear_solver=linear_solver
     )
     search = RoundoffTrustRegion(rtol=rtol, atol=atol)
     return eqx.tree_at(lambda s: s.search, solver, search)
+
+
+def _sum_product(J, dy):
+    """``J @ dy`` for a flat ``dy`` as a multiply and a sum (``J`` of any rank)."""
+    return jnp.sum(J * jnp.expand_dims(dy, tuple(range(J.ndim - 1))), axis=-1)
 
 
 def _is_zero(t) -> bool:
     return isinstance(t, SymbolicZero)
 
 
-def dense_jacobian(fn, jacobian=None):
+def dense_jacobian(fn, jacobian=None, fused: bool = False):
     """``fn(y, args)`` whose JVP in ``y`` is a product with its Jacobian, formed once.
 
     optimistix linearises the residual at every step and lineax's ``Normal(Cholesky())``
@@ -126,6 +180,9 @@ def dense_jacobian(fn, jacobian=None):
     higher derivatives differentiate ``jacfwd(fn)``, so they stay exact. ``jacobian(y, args)
     -> (fn(y, args), J)`` replaces ``jacfwd`` by a cheaper exact form (higher derivatives
     then differentiate it, so it must be ``fn``'s Jacobian for every ``y`` and ``args``).
+    ``fused``: ``J dy`` as a multiply and a sum (lineax materialises the linearisation by
+    pushing basis vectors through it, which makes ``J dy`` a product XLA:CPU gives to Eigen;
+    see :class:`FusedNormalCholesky`).
     """
 
     @jax.custom_jvp
@@ -147,7 +204,7 @@ def dense_jacobian(fn, jacobian=None):
                 J, out = jax.jacfwd(with_primal, has_aux=True)(y, args)
             else:
                 out, J = jacobian(y, args)
-            tangent = J @ dy
+            tangent = _sum_product(J, dy) if fused else J @ dy
         leaves = jax.tree_util.tree_leaves(dargs, is_leaf=_is_zero)
         if not all(_is_zero(t) for t in leaves):
             dargs = jax.tree_util.tree_map(

@@ -60,7 +60,7 @@ import numpy as np
 import optimistix as optx
 from jaxtyping import Array, Float, Int
 
-from ._jit_options import compile_options, filter_jit_with
+from ._jit_options import compile_options, filter_jit_with, fused_loops
 from ._lm import dense_jacobian, levenberg_marquardt
 from ._se3 import (
     _blocks,
@@ -71,7 +71,7 @@ from ._se3 import (
     se3_log,
     se3_right_jacobian,
 )
-from ._small_linalg import relative_ridge
+from ._small_linalg import matvec, relative_ridge, upper_cholesky
 from ._so3 import hat
 from ._solution import prepare_pose_pairs, translation_scale
 from ._validate import drop_unused_poses
@@ -265,7 +265,7 @@ def orthonormal_rotations(T: Float[Array, "*batch 4 4"], iterations: int = 3):
     return T.at[..., :3, :3].set(R)
 
 
-def _log_residuals_and_jacobian(y, args):
+def _log_residuals_and_jacobian(y, args, fused: bool = False):
     """``(r, dr/dy)`` of :func:`_residuals` for a per-pose whitening ``W`` (n, 6, 6).
 
     With ``X = X_c exp(dx)``, ``Z = Z_c exp(dz)`` and ``xi_i = log(E_i)``: a change ``d`` of
@@ -276,7 +276,8 @@ def _log_residuals_and_jacobian(y, args):
     ``L_i = J_r(xi_i)^-1``, all in closed form (:func:`se3_right_jacobian`,
     :func:`se3_inverse_right_jacobian`; ``jax.jacfwd`` through the loop took 7x longer to
     run, measured on 1000 problems x 20 poses). Exact for every ``y`` when the data's
-    rotations are (see :func:`orthonormal_rotations`).
+    rotations are (see :func:`orthonormal_rotations`). ``fused``: the products grouped for
+    an LM loop compiled as one kernel (:func:`_solve_round`).
     """
     A, B, Xc, Zc, W, sqrt_w = args
     E = loop_errors(A, B, Xc @ se3_exp(y[:6]), Zc @ se3_exp(y[6:]))
@@ -284,9 +285,17 @@ def _log_residuals_and_jacobian(y, args):
     L = se3_inverse_right_jacobian(xi)  # (n, 6, 6)
     Jx, Jz = se3_right_jacobian(y.reshape(2, 6))
     Ad_z = adjoint(se3_inverse(B @ E))
-    J_log = jnp.concatenate([L @ Jx, -(L @ Ad_z) @ Jz], axis=-1)  # (n, 6, 12)
     r = jnp.einsum("nij,nj->ni", W, xi) * sqrt_w[:, None]
-    return r, (W @ J_log) * sqrt_w[:, None, None]
+    if not fused:
+        J_log = jnp.concatenate([L @ Jx, -(L @ Ad_z) @ Jz], axis=-1)  # (n, 6, 12)
+        return r, (W @ J_log) * sqrt_w[:, None, None]
+    # The same as products of (n, 6, 6) stacks only: with Jx, Jz unbatched XLA forms
+    # (6n, 6) x (6, 6) and (n, 6, 6) x (n, 6, 12) products, which it runs through Eigen
+    # (see jaxcal._lm.FusedNormalCholesky).
+    Jx, Jz = (jnp.broadcast_to(J, L.shape) for J in (Jx, Jz))
+    WL = W @ L
+    J_w = jnp.concatenate([WL @ Jx, -(WL @ Ad_z) @ Jz], axis=-1)
+    return r, J_w * sqrt_w[:, None, None]
 
 
 def paper_system(A, B, entry_weights, sqrt_w) -> Float[Array, "25 25"]:
@@ -301,32 +310,17 @@ def paper_system(A, B, entry_weights, sqrt_w) -> Float[Array, "25 25"]:
     ``A_i X - Z B_i = Z B_i (E_i - I)`` with ``Z B_i`` rigid.)
 
     float64: Cholesky of ``M^T M`` summed pose by pose (:func:`paper_gram`; with
-    :func:`_upper_cholesky` 2x faster than the QR of ``M`` on CPU, vmapped), with a ridge
-    of ``1e-13`` of its trace so that an exactly consistent (noise-free) system, whose
-    ``M^T M`` is singular, stays factorable; the ridge adds
+    :func:`~jaxcal._small_linalg.upper_cholesky` 2x faster than the QR of ``M`` on CPU,
+    vmapped), with a ridge of ``1e-13`` of its trace so that an exactly consistent
+    (noise-free) system, whose ``M^T M`` is singular, stays factorable; the ridge adds
     ``1e-13 tr(M^T M) (|t_X|^2 + |t_Z|^2 + 7)`` to the objective. float32: the QR of ``M``
     (forming ``M^T M`` squares the condition number, which float32 cannot spare).
     """
     if A.dtype == jnp.float64:
         G = paper_gram(A, B, entry_weights, sqrt_w)
         ridge = 1e-13 * jnp.trace(G) + jnp.finfo(A.dtype).tiny
-        return _upper_cholesky(G + ridge * jnp.eye(25, dtype=A.dtype))
+        return upper_cholesky(G + ridge * jnp.eye(25, dtype=A.dtype))
     return jnp.linalg.qr(_paper_matrix(A, B, entry_weights, sqrt_w), mode="r")
-
-
-def _upper_cholesky(G: Float[Array, "k k"]) -> Float[Array, "k k"]:
-    """Upper-triangular ``R`` with ``R^T R = G`` (positive definite), row by row in plain
-    array operations: a batched LAPACK Cholesky here, beside the initialiser's, deadlocked
-    XLA:CPU under ``vmap`` (two batched LAPACK kernels at once, see _xla_workaround.py)."""
-    k = G.shape[-1]
-    idx = jnp.arange(k)
-
-    def row(j, R):
-        v = G[j] - R[:, j] @ R  # G[j, :] minus the rows already done (zero rows beyond)
-        pivot = jnp.sqrt(v[j])
-        return R.at[j].set(jnp.where(idx >= j, v / pivot, 0.0))
-
-    return jax.lax.fori_loop(0, k, row, jnp.zeros_like(G))
 
 
 def _paper_matrix(A, B, entry_weights, sqrt_w) -> Float[Array, "12n 25"]:
@@ -376,34 +370,47 @@ def paper_gram(A, B, entry_weights, sqrt_w) -> Float[Array, "25 25"]:
     )
 
 
-def _paper_residuals(y, args):
+def _paper_residuals(y, args, fused: bool = False):
     """``R [x; z; 1]`` of :func:`paper_system` at ``X = Xc exp(y[:6])``, ``Z = Zc exp(y[6:])``,
     as ``r_c + R_24 [x - x_c; z - z_c]``: the increments ``X_c (exp(y) - I)`` are exact to
     relative precision, so loss differences between iterates carry no round-off of ``r_c``."""
     R, r_c, Xc, Zc = args
     dX = Xc[:3, :3] @ se3_exp_minus_identity(y[:6])[:3]
     dZ = Zc[:3, :3] @ se3_exp_minus_identity(y[6:])[:3]
-    return r_c + R[:, :24] @ jnp.concatenate([dX.reshape(12), dZ.reshape(12)])
+    d = jnp.concatenate([dX.reshape(12), dZ.reshape(12)])
+    # fused: a multiply and a sum, whose Jacobian is no (25, 24) x (24, 12) product (see
+    # jaxcal._lm.FusedNormalCholesky).
+    return r_c + (matvec(R[:, :24], d) if fused else R[:, :24] @ d)
 
 
-# The LM's residuals, linearised once per step (see dense_jacobian).
+# The LM's residuals, linearised once per step (see dense_jacobian), and their forms for an
+# LM loop compiled as one kernel (see _solve_round).
 _dense_residuals = dense_jacobian(_residuals, _log_residuals_and_jacobian)
 _dense_paper_residuals = dense_jacobian(_paper_residuals)
+_fused_dense_residuals = dense_jacobian(
+    _residuals, partial(_log_residuals_and_jacobian, fused=True), fused=True
+)
+_fused_dense_paper_residuals = dense_jacobian(partial(_paper_residuals, fused=True), fused=True)
 
 
-def _solve_round(A, B, Xc, Zc, W, sqrt_w, max_steps: int):
+def _solve_round(A, B, Xc, Zc, W, sqrt_w, max_steps: int, fused: bool = False):
     """One LM solve around ``(Xc, Zc)`` with fixed whitening ``W`` and pose weights.
 
     The paper's weighting (``W`` an entry-weight vector) solves the 25-residual form of
     :func:`paper_system`; the whitened ``log(E_i)`` residuals are solved as they are.
+    ``fused`` (one problem, not vmapped): the LM's loop without LAPACK kernels and large
+    matrix products, which XLA:CPU compiles as one kernel (see
+    :class:`jaxcal._lm.FusedNormalCholesky`); the same numbers to round-off.
     """
-    solver = levenberg_marquardt(*_tolerances(A.dtype))
+    solver = levenberg_marquardt(*_tolerances(A.dtype), fused=fused)
     if W.ndim == 1:
         R = paper_system(A, B, W, sqrt_w)
         v_c = jnp.concatenate([Xc[:3].reshape(12), Zc[:3].reshape(12), jnp.ones(1, A.dtype)])
-        fn, args = _dense_paper_residuals, (R, R @ v_c, Xc, Zc)
+        fn = _fused_dense_paper_residuals if fused else _dense_paper_residuals
+        args = (R, R @ v_c, Xc, Zc)
     else:
-        fn, args = _dense_residuals, (A, B, Xc, Zc, W, sqrt_w)
+        fn = _fused_dense_residuals if fused else _dense_residuals
+        args = (A, B, Xc, Zc, W, sqrt_w)
     sol = optx.least_squares(
         fn, solver, jnp.zeros(12, A.dtype), args=args, max_steps=max_steps, throw=False
     )
@@ -425,6 +432,7 @@ def _refine_single(
     rounds: int,
     max_steps: int,
     frame: int | None,
+    fused: bool,
 ):
     dtype = A.dtype
     # Relative pose weights, scaled to mean 1 over the poses in use: the noise scales'
@@ -495,7 +503,7 @@ def _refine_single(
             if loss != "squared":
                 robust = _robust_weights(u, loss, loss_scale)
             w = p * robust
-            X, Z, num, result = _solve_round(An, Bn, X, Z, W, jnp.sqrt(w), max_steps)
+            X, Z, num, result = _solve_round(An, Bn, X, Z, W, jnp.sqrt(w), max_steps, fused)
             return (X, Z, robust, steps + num), result
 
         init = (X0n, Z0n, jnp.ones(n, dtype), jnp.zeros((), jnp.int32))
@@ -702,6 +710,7 @@ def refine(
         rounds=int(rounds),
         max_steps=int(max_steps),
         frame=None if noise_frame is None else NOISE_FRAMES.index(noise_frame),
+        fused=fused_loops(A, B, X0, Z0),
     )
 
 
@@ -713,6 +722,7 @@ def _refine_jitted(A, B, X0, Z0, pose_weights, sigmas, weighted: bool, **options
     batch = A.shape[:-3]
     X0 = jnp.broadcast_to(X0, (*batch, 4, 4))
     Z0 = jnp.broadcast_to(Z0, (*batch, 4, 4))
+    options["fused"] = options["fused"] and not batch  # vmapped loops keep LAPACK and dots
     fn = partial(_refine_single, sigmas=sigmas, **options)
     for _ in batch:
         fn = jax.vmap(fn)

@@ -95,6 +95,43 @@ def refined_solve(
     return x
 
 
+def upper_cholesky(G: Float[Array, "k k"]) -> Float[Array, "k k"]:
+    """Upper-triangular ``R`` with ``R^T R = G`` (positive definite), row by row in plain
+    array operations (NaN where ``G`` is not positive definite, as LAPACK's).
+
+    No LAPACK kernel: a batched LAPACK Cholesky beside the initialiser's deadlocked XLA:CPU
+    under ``vmap`` (two batched LAPACK kernels at once, see _xla_workaround.py), and a while
+    loop without custom calls can be compiled by XLA:CPU as one kernel (see
+    :class:`jaxcal._lm.FusedNormalCholesky`).
+    """
+    k = G.shape[-1]
+    idx = jnp.arange(k)
+
+    def row(j, R):
+        v = G[j] - R[:, j] @ R  # G[j, :] minus the rows already done (zero rows beyond)
+        pivot = jnp.sqrt(v[j])
+        return R.at[j].set(jnp.where(idx >= j, v / pivot, 0.0))
+
+    return jax.lax.fori_loop(0, k, row, jnp.zeros_like(G))
+
+
+def cholesky_solve(R: Float[Array, "k k"], b: Float[Array, " k"]) -> Float[Array, " k"]:
+    """``x`` with ``R^T R x = b`` for the factor ``R`` of :func:`upper_cholesky`: forward and
+    back substitution in array operations (no LAPACK ``trsm``)."""
+    k = R.shape[-1]
+
+    def forward(j, z):  # R^T z = b
+        return z.at[j].set((b[j] - R[:, j] @ z) / R[j, j])
+
+    z = jax.lax.fori_loop(0, k, forward, jnp.zeros_like(b))
+
+    def backward(i, x):  # R x = z
+        j = k - 1 - i
+        return x.at[j].set((z[j] - R[j] @ x) / R[j, j])
+
+    return jax.lax.fori_loop(0, k, backward, jnp.zeros_like(b))
+
+
 def symmetric_3x3_adjugate(C: Float[Array, "*batch 3 3"]) -> tuple[Array, Array]:
     """``(adj C, det C)`` of symmetric 3 x 3 matrices by cofactors."""
     a, b, c = C[..., 0, 0], C[..., 0, 1], C[..., 0, 2]
