@@ -124,11 +124,14 @@ def test_vmap_and_jit_match_batched(noisy_batch):
 
 def test_fused_loops_for_one_problem_outside_vmap():
     """The LM loops take their fused form (jaxcal._lm.FusedNormalCholesky) for one problem
-    on CPU, not for a batch, not under vmap, and as fused_loops_as says."""
+    on CPU inside jit, not for a plain call, a batch or under vmap, and as fused_loops_as
+    says."""
     from jaxcal._jit_options import fused_loops, fused_loops_as
 
     one, batch = jnp.zeros((5, 4, 4)), jnp.zeros((3, 5, 4, 4))
-    assert fused_loops(one) == (jax.default_backend() == "cpu")
+    cpu = jax.default_backend() == "cpu"
+    assert not fused_loops(one)  # a plain call: compiled unoptimised (FAST_COMPILE)
+    assert jax.jit(lambda a: jnp.asarray(fused_loops(a)))(one) == cpu  # inside jit
     assert not fused_loops(batch)
     seen = []
     jax.vmap(lambda a: seen.append(fused_loops(a)) or a)(batch)
@@ -168,16 +171,15 @@ def test_lm_loop_of_one_problem_compiles_as_one_kernel(weighting):
         pytest.skip("jaxcal's XLA flags are not set in this process")
     prob = jaxcal.simulate_problem(jax.random.key(3), 10)
     X0, Z0 = jaxcal.kronecker(prob.A, prob.B)
-    f = jax.jit(lambda *a: jaxcal.refine(*a, weighting=weighting, noise_frame="X.source"))
-    text = f.lower(prob.A, prob.B, X0, Z0).compile().as_text()
+    opts = dict(weighting=weighting, noise_frame="X.source", check=False)
+    f = jax.jit(lambda *a: jaxcal.refine(*a, **opts))
+    args = (prob.A, prob.B, X0, Z0)
+    text = f.lower(*args).compile().as_text()
     calls = [line for line in text.splitlines() if 'xla_cpu_small_call="true"' in line]
     assert any('jit(least_squares)/while"' in line for line in calls)
     # and its result is the vmapped (unfused) program's to round-off
-    vm = jax.jit(jax.vmap(lambda *a: jaxcal.refine(*a, weighting=weighting, check=False)))
-    one, batched = (
-        jaxcal.refine(prob.A, prob.B, X0, Z0, weighting=weighting),
-        vm(prob.A[None], prob.B[None], X0[None], Z0[None]),
-    )
+    one = f(*args)
+    batched = jax.jit(jax.vmap(lambda *a: jaxcal.refine(*a, **opts)))(*(a[None] for a in args))
     np.testing.assert_allclose(one.X, batched.X[0], rtol=0, atol=1e-9)
     np.testing.assert_allclose(one.Z, batched.Z[0], rtol=0, atol=1e-8)
 

@@ -70,11 +70,16 @@ def under_vmap(*arrays) -> bool:
 def fused_loops(A, *arrays) -> bool:
     """Whether the LM loops for the poses ``A`` take their fused form (see
     :class:`jaxcal._lm.FusedNormalCholesky`): on CPU, for one problem (``A`` of shape
-    ``(n, 4, 4)``) not under ``vmap``; or what :func:`fused_loops_as` set."""
+    ``(n, 4, 4)``) not under ``vmap``, unless the call compiles with :data:`FAST_COMPILE`
+    (a plain call on one problem: unoptimised, the fused loop compiled ~1 s slower and ran
+    slower, 26-46 against 15-16 ms for ``calibrate`` at n = 20); or what
+    :func:`fused_loops_as` set."""
     override = _FUSED_LOOPS.get()
     if override is not None:
         return override
-    return jax.default_backend() == "cpu" and A.ndim == 3 and not under_vmap(A, *arrays)
+    if jax.default_backend() != "cpu" or A.ndim != 3 or under_vmap(A, *arrays):
+        return False
+    return compile_options(A, *arrays) != FAST_COMPILE
 
 
 @contextmanager
