@@ -602,13 +602,18 @@ def test_plain_calls_compile_options(monkeypatch):
     prob = jaxcal.simulate_problem(jax.random.key(41), 10)
     plain = jaxcal.calibrate(prob.A, prob.B)
     jitted = jax.jit(lambda A, B: jaxcal.calibrate(A, B, check=False, warn=False))(prob.A, prob.B)
-    # The two programs round differently, so their LMs take different paths (113 and 83
-    # steps here) and stop, converged, at points within the LM's tolerances: measured E
-    # 3.9e-10 relative and X 1.2e-9 apart here (over 30 other seeds at most 2.6e-11 and
-    # 8.1e-10; this seed agreed to 5e-14 before session 13's ridge ladder, by chance of path).
-    np.testing.assert_allclose(plain.E, jitted.E, rtol=1e-8)
-    np.testing.assert_allclose(plain.X, jitted.X, rtol=1e-12, atol=1e-7)
-    np.testing.assert_allclose(plain.covariance, jitted.covariance, rtol=1e-8, atol=1e-20)
+    # The two programs round differently, so their LMs take different paths (88 and 73
+    # steps here) and stop, converged, at points within the LM's tolerances (1e-8 of the
+    # data scale, ~5e-6 mm here): measured E 1.9e-8 relative and X 1.3e-7 mm apart (with
+    # session 17's XLA flags; before them 3.9e-10 and 1.2e-9 on this seed, over 30 other
+    # seeds at most 2.6e-11 and 8.1e-10). E is not the minimised objective, so it moves at
+    # first order with X. (The jitted program's fused LM loops agree with unfused ones to
+    # 8e-14: the difference is the compile options.)
+    np.testing.assert_allclose(plain.E, jitted.E, rtol=1e-7)
+    np.testing.assert_allclose(plain.X, jitted.X, rtol=1e-12, atol=1e-6)
+    # The covariance follows the noise scales estimated at each end point (2.1e-7 apart).
+    atol = 1e-9 * float(np.abs(jitted.covariance).max())
+    np.testing.assert_allclose(plain.covariance, jitted.covariance, rtol=1e-6, atol=atol)
     batch = jaxcal.simulate_batch(jax.random.key(42), 3, 10)
     X, Z = jaxcal.kronecker(batch.A, batch.B)
     X_jit, Z_jit = jax.jit(jaxcal.kronecker)(batch.A, batch.B)
