@@ -193,7 +193,7 @@ def calibrate(
     # is traced, with their messages).
     top_level = compile_options(A, B, pose_weights)
     calibrate_jitted = filter_jit_with(_calibrate_jitted, top_level)
-    fused = fused_loops(A, B, pose_weights)
+    fused = fused_loops(A, B, pose_weights, options=top_level)
     cal = calibrate_jitted(A, B, pose_weights, method, weights is not None, fused, **options)
     if warn and not is_traced(A, B, cal.X) and bool(jnp.any(cal.status == RESULTS.degenerate)):
         names = (

@@ -67,19 +67,22 @@ def under_vmap(*arrays) -> bool:
     return any(isinstance(x, BatchTracer) for x in jax.tree_util.tree_leaves(arrays))
 
 
-def fused_loops(A, *arrays) -> bool:
+def fused_loops(A, *arrays, options: tuple[tuple[str, object], ...] | None = None) -> bool:
     """Whether the LM loops for the poses ``A`` take their fused form (see
     :class:`jaxcal._lm.FusedNormalCholesky`): on CPU, for one problem (``A`` of shape
     ``(n, 4, 4)``) not under ``vmap``, unless the call compiles with :data:`FAST_COMPILE`
     (a plain call on one problem: unoptimised, the fused loop compiled ~1 s slower and ran
     slower, 26-46 against 15-16 ms for ``calibrate`` at n = 20); or what
-    :func:`fused_loops_as` set."""
+    :func:`fused_loops_as` set. ``options``: the caller's :func:`compile_options` for these
+    arrays, where it has them."""
     override = _FUSED_LOOPS.get()
     if override is not None:
         return override
     if jax.default_backend() != "cpu" or A.ndim != 3 or under_vmap(A, *arrays):
         return False
-    return compile_options(A, *arrays) != FAST_COMPILE
+    if options is None:
+        options = compile_options(A, *arrays)
+    return options != FAST_COMPILE
 
 
 @contextmanager

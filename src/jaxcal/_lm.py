@@ -30,8 +30,9 @@ import jax.numpy as jnp
 import lineax as lx
 import optimistix as optx
 from jax.custom_derivatives import SymbolicZero
+from jax.scipy.linalg import cho_factor
 
-from ._small_linalg import cholesky_solve, ridged_cholesky, upper_cholesky
+from ._small_linalg import cholesky_solve, matvec, ridged_cholesky, upper_cholesky
 
 #: Loss changes below this many epsilons of the loss count as round-off.
 ROUNDOFF = 64.0
@@ -98,9 +99,7 @@ class LadderCholesky(lx.Cholesky):
 
     def factor(self, N):
         """The state of :meth:`init` for the matrix ``N``."""
-        if N.dtype == jnp.float64:
-            return super().init(lx.MatrixLinearOperator(N, lx.positive_semidefinite_tag), {})
-        factor, lower = ridged_cholesky(N)
+        factor, lower = cho_factor(N) if N.dtype == jnp.float64 else ridged_cholesky(N)
         assert lower is False
         return factor, eqxi.Static(False)
 
@@ -159,11 +158,6 @@ def levenberg_marquardt(rtol: float, atol: float, fused: bool = False) -> optx.L
     return eqx.tree_at(lambda s: s.search, solver, search)
 
 
-def _sum_product(J, dy):
-    """``J @ dy`` for a flat ``dy`` as a multiply and a sum (``J`` of any rank)."""
-    return jnp.sum(J * jnp.expand_dims(dy, tuple(range(J.ndim - 1))), axis=-1)
-
-
 def _is_zero(t) -> bool:
     return isinstance(t, SymbolicZero)
 
@@ -204,7 +198,7 @@ def dense_jacobian(fn, jacobian=None, fused: bool = False):
                 J, out = jax.jacfwd(with_primal, has_aux=True)(y, args)
             else:
                 out, J = jacobian(y, args)
-            tangent = _sum_product(J, dy) if fused else J @ dy
+            tangent = matvec(J, dy) if fused else J @ dy
         leaves = jax.tree_util.tree_leaves(dargs, is_leaf=_is_zero)
         if not all(_is_zero(t) for t in leaves):
             dargs = jax.tree_util.tree_map(

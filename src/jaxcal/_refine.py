@@ -710,7 +710,7 @@ def refine(
         rounds=int(rounds),
         max_steps=int(max_steps),
         frame=None if noise_frame is None else NOISE_FRAMES.index(noise_frame),
-        fused=fused_loops(A, B, X0, Z0),
+        fused=fused_loops(A, B, X0, Z0, pose_weights, options=top_level),
     )
 
 

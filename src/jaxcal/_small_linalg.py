@@ -16,9 +16,9 @@ from jax.scipy.linalg import cho_factor, cho_solve, solve_triangular
 from jaxtyping import Array, Float
 
 
-def matvec(M: Float[Array, "p q"], x: Float[Array, " q"]) -> Float[Array, " p"]:
-    """``M x`` as a multiply and a sum."""
-    return jnp.sum(M * x[None, :], axis=-1)
+def matvec(M: Float[Array, "*batch p q"], x: Float[Array, " q"]) -> Float[Array, "*batch p"]:
+    """``M x`` as a multiply and a sum (for stacks of matrices too)."""
+    return jnp.sum(M * jnp.expand_dims(x, tuple(range(M.ndim - 1))), axis=-1)
 
 
 def matmul(
