@@ -199,6 +199,41 @@ def test_jit_vmap_and_batch_dims(name):
         np.testing.assert_allclose(Z, results["singles"][1], atol=1e-13, err_msg=label)
 
 
+def test_map_in_chunks_pads_to_equal_chunks():
+    """15 problems in chunks of at most 4: 4 chunks of 4 (one padded copy), reshaped back."""
+    from jaxcal._chunks import map_in_chunks
+
+    x = jnp.arange(3 * 5 * 2, dtype=jnp.float64).reshape(3, 5, 2)
+    seen = []
+
+    def fn(v, u):
+        seen.append(v.shape)
+        return {"sum": jnp.sum(v, axis=-1), "twice": 2.0 * u}
+
+    out = map_in_chunks(fn, (3, 5), x, x[..., 0], chunk=4)
+    assert seen == [(4, 2)]  # traced once, on one chunk
+    np.testing.assert_array_equal(out["sum"], np.sum(np.asarray(x), axis=-1))
+    np.testing.assert_array_equal(out["twice"], 2.0 * np.asarray(x[..., 0]))
+    whole = map_in_chunks(fn, (3, 5), x, x[..., 0], chunk=15)  # one chunk: fn on the batch
+    assert seen[-1] == (3, 5, 2) and whole["sum"].shape == (3, 5)
+
+
+@pytest.mark.parametrize("name", METHOD_NAMES)
+def test_large_batches_in_chunks(name):
+    """A batch of 2 x 700 noisy problems (n = 5: chunks of 512 on CPU, so 3 chunks of 467
+    with one padded copy) equals the solver vmapped over single problems (never chunked)."""
+    from jaxcal._chunks import chunk_size
+
+    prob = random_problem(11, (2, 700), 5)
+    A = perturb(12, prob.A, 0.01, 0.01)
+    assert chunk_size(5) < 1400
+    chunked = JIT[name](A, prob.B)
+    single = jax.jit(jax.vmap(jax.vmap(UNCHECKED[name])))(A, prob.B)
+    for T, ref in ((chunked.X, single.X), (chunked.Z, single.Z)):
+        assert T.shape == (2, 700, 4, 4)
+        np.testing.assert_allclose(T, ref, rtol=0, atol=1e-10)
+
+
 @pytest.mark.parametrize("name", METHOD_NAMES)
 def test_float32(name):
     """float32 in, float32 out, accurate to float32 round-off amplified by conditioning.

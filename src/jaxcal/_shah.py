@@ -53,4 +53,6 @@ def shah(
     ``t_X, t_Z`` by linear least squares with ``R_Z`` fixed (pose ``i`` weighted by
     ``weights[i]`` in both). Same call conventions as :func:`kronecker`.
     """
-    return solve_batched(_shah_single, A, B, check, weights)
+    # Not chunked: its batched eigendecompositions ran slower in chunks (n = 10, 10 000
+    # problems: 9.3 us per problem vmapped, 12.1 in chunks of 512).
+    return solve_batched(_shah_single, A, B, check, weights, chunked=False)

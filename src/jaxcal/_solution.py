@@ -6,6 +6,7 @@ import equinox as eqx
 import jax.numpy as jnp
 from jaxtyping import Array, Float
 
+from ._chunks import vectorize_pose_problems
 from ._jit_options import compile_options, filter_jit_with
 from ._validate import as_pose_array, as_pose_weights, check_pose_pairs, drop_unused_poses
 
@@ -38,21 +39,24 @@ def prepare_pose_pairs(A, B, check: bool, weights=None) -> tuple[Array, Array, A
     return A, B, w
 
 
-def solve_batched(single: Callable, A, B, check: bool, weights=None) -> LinearSolution:
+def solve_batched(
+    single: Callable, A, B, check: bool, weights=None, chunked: bool = True
+) -> LinearSolution:
     """Apply a single-problem solver ``(n,4,4),(n,4,4),(n) -> (4,4),(4,4)`` over batch dims
     (the last argument: per-pose weights, see :func:`jaxcal._validate.as_pose_weights`).
 
     Validation (``check``) runs outside, the solve as one jitted program (cached per solver,
-    shape and dtype; inside a caller's ``jit`` it is inlined)."""
+    shape and dtype; inside a caller's ``jit`` it is inlined). ``chunked``: large batches on
+    CPU in chunks (:func:`jaxcal._chunks.vectorize_pose_problems`)."""
     A, B, w = prepare_pose_pairs(A, B, check, weights)
     solve = filter_jit_with(_solve_jitted, compile_options(A, B, w))
-    return solve(single, A, B, w, weights is not None)
+    return solve(single, A, B, w, weights is not None, chunked)
 
 
-def _solve_jitted(single: Callable, A, B, w, weighted: bool) -> LinearSolution:
+def _solve_jitted(single: Callable, A, B, w, weighted: bool, chunked: bool) -> LinearSolution:
     if weighted:
         A, B = drop_unused_poses(A, B, w)
-    X, Z = jnp.vectorize(single, signature="(n,4,4),(n,4,4),(n)->(4,4),(4,4)")(A, B, w)
+    X, Z = vectorize_pose_problems(single, A, B, w, chunked)
     return LinearSolution(X, Z)
 
 
