@@ -123,23 +123,23 @@ def test_vmap_and_jit_match_batched(noisy_batch):
 
 
 def test_fused_loops_for_one_problem_outside_vmap():
-    """The LM loops take their fused form (jaxcal._lm.FusedNormalCholesky) for one problem
-    on CPU inside jit, not for a plain call, a batch or under vmap, and as fused_loops_as
-    says."""
+    """The LM loops take their fused form (jaxcal._lm.FusedNormalCholesky) on CPU for one
+    problem inside jit and for a batch (one problem at a time), not for a plain call on one
+    problem or under vmap, and as fused_loops_as says."""
     from jaxcal._jit_options import fused_loops, fused_loops_as
 
     one, batch = jnp.zeros((5, 4, 4)), jnp.zeros((3, 5, 4, 4))
     cpu = jax.default_backend() == "cpu"
     assert not fused_loops(one)  # a plain call: compiled unoptimised (FAST_COMPILE)
     assert jax.jit(lambda a: jnp.asarray(fused_loops(a)))(one) == cpu  # inside jit
-    assert not fused_loops(batch)
+    assert fused_loops(batch) == cpu
     seen = []
     jax.vmap(lambda a: seen.append(fused_loops(a)) or a)(batch)
     assert seen == [False]
     with fused_loops_as(False):
         assert not fused_loops(one)
-    with fused_loops_as(True):
-        assert fused_loops(batch)
+    with fused_loops_as(False):
+        assert not fused_loops(batch)
 
 
 def test_xla_flags_leave_the_users_options(monkeypatch):

@@ -69,16 +69,16 @@ def under_vmap(*arrays) -> bool:
 
 def fused_loops(A, *arrays, options: tuple[tuple[str, object], ...] | None = None) -> bool:
     """Whether the LM loops for the poses ``A`` take their fused form (see
-    :class:`jaxcal._lm.FusedNormalCholesky`): on CPU, for one problem (``A`` of shape
-    ``(n, 4, 4)``) not under ``vmap``, unless the call compiles with :data:`FAST_COMPILE`
-    (a plain call on one problem: unoptimised, the fused loop compiled ~1 s slower and ran
-    slower, 26-46 against 15-16 ms for ``calibrate`` at n = 20); or what
-    :func:`fused_loops_as` set. ``options``: the caller's :func:`compile_options` for these
-    arrays, where it has them."""
+    :class:`jaxcal._lm.FusedNormalCholesky`): on CPU, not under ``vmap``, unless the call
+    compiles with :data:`FAST_COMPILE` (a plain call on one problem: unoptimised, the fused
+    loop compiled ~1 s slower and ran slower, 26-46 against 15-16 ms for ``calibrate`` at
+    n = 20); or what :func:`fused_loops_as` set. A batch (``A`` of shape ``(..., n, 4, 4)``)
+    then runs one problem at a time (``refine``'s ``lax.map``). ``options``: the caller's
+    :func:`compile_options` for these arrays, where it has them."""
     override = _FUSED_LOOPS.get()
     if override is not None:
         return override
-    if jax.default_backend() != "cpu" or A.ndim != 3 or under_vmap(A, *arrays):
+    if jax.default_backend() != "cpu" or A.ndim < 3 or under_vmap(A, *arrays):
         return False
     if options is None:
         options = compile_options(A, *arrays)

@@ -132,7 +132,7 @@ class FusedNormalCholesky(lx.Normal):
     (8, 8)`` and ``(6n, 6) x (6, 6)`` do not) and its buffers are below the byte threshold
     :mod:`jaxcal._xla_workaround` sets. The LM's loop of one problem then qualifies, with
     :func:`dense_jacobian`'s ``fused`` form of ``J dy``. Under ``vmap`` these forms are
-    slower than LAPACK and dots: batched programs keep :class:`LadderCholesky`.
+    slower than LAPACK and dots: vmapped programs keep :class:`LadderCholesky`.
     """
 
     inner_solver: lx.AbstractLinearSolver = FusedCholesky()

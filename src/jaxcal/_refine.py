@@ -60,6 +60,7 @@ import numpy as np
 import optimistix as optx
 from jaxtyping import Array, Float, Int
 
+from ._chunks import map_each
 from ._jit_options import compile_options, filter_jit_with, fused_loops
 from ._lm import dense_jacobian, levenberg_marquardt
 from ._se3 import (
@@ -672,7 +673,8 @@ def refine(
     ``Z0``. ``weights`` (``(..., n)``, default all 1): relative per-pose weights of the
     squared residuals; a pose of weight 0 is left out of the fit (the noise scales and the
     covariance count the poses of positive weight). After validation it runs as one jitted
-    program, compiled once per shape, dtype and options.
+    program, compiled once per shape, dtype and options; a batch on CPU is solved one
+    problem at a time (``lax.map``), elsewhere (and under a caller's ``vmap``) vmapped.
     """
     A, B, pose_weights = prepare_pose_pairs(A, B, check, weights)
     X0 = jnp.asarray(X0, A.dtype)
@@ -716,14 +718,21 @@ def refine(
 
 def _refine_jitted(A, B, X0, Z0, pose_weights, sigmas, weighted: bool, **options) -> Refinement:
     """:func:`refine` after validation: one jitted program per set of ``options`` (static),
-    shape and dtype, with the batch dimensions vmapped (``weighted``: weight-0 poses given)."""
+    shape and dtype (``weighted``: weight-0 poses given). A batch is solved one problem at
+    a time with fused LM loops where ``options["fused"]`` (CPU, see
+    :func:`jaxcal._jit_options.fused_loops`), else vmapped. Measured (``calibrate``, plain
+    call, 256 problems, 2-core CPU, old and new alternating, two runs): vmapped 2.02 / 1.78
+    (n = 10) and 3.84 / 3.33 ms (n = 30) per problem, one at a time 2.10 / 1.50 and
+    3.23 / 2.96 ms; first call (compile) 15.8 / 13.9 -> 14.7 / 9.9 s and 15.6 / 11.0 ->
+    11.8 / 10.3 s. Under ``vmap`` every LM loop also runs until the batch's slowest stops."""
     if weighted:
         A, B = drop_unused_poses(A, B, pose_weights)
     batch = A.shape[:-3]
     X0 = jnp.broadcast_to(X0, (*batch, 4, 4))
     Z0 = jnp.broadcast_to(Z0, (*batch, 4, 4))
-    options["fused"] = options["fused"] and not batch  # vmapped loops keep LAPACK and dots
     fn = partial(_refine_single, sigmas=sigmas, **options)
+    if batch and options["fused"]:  # one problem at a time, each LM loop one kernel
+        return Refinement(*map_each(fn, batch, A, B, X0, Z0, pose_weights))
     for _ in batch:
         fn = jax.vmap(fn)
     return Refinement(*fn(A, B, X0, Z0, pose_weights))
