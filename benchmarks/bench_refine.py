@@ -10,7 +10,8 @@ error of X and Z (mm). Convergence: the fraction of problems on which the paper'
 refined from each linear start reaches the minimum refined from the truth (1e-9 relative),
 and the fraction on which it ends in a lower minimum than the truth's (a better fit, counted
 apart).
-Speed: ``refine(weighting="paper")`` of a batch under jit+vmap (and jit+lax.map) against
+Speed: ``refine(weighting="paper")`` of a batch under jit+vmap, jit+lax.map and jit (on CPU
+refine solves a batch one problem at a time itself) against
 ``scipy.optimize.least_squares(method="lm")`` problem by problem, given both the 12n
 residuals of ``A_i X - Z B_i`` and the 25-residual form jaxcal solves (same ``E``). With
 ``XLA_FLAGS=--xla_force_host_platform_device_count=2`` (one CPU "device" per core) the batch
@@ -136,7 +137,13 @@ def speed(batch, n):
         return jaxcal.refine(A, B, X, Z, weighting="paper", check=False)
 
     mapped = jax.jit(lambda *a: jax.lax.map(lambda x: one(*x), a))
-    modes = {"jit+vmap": jax.jit(one), "jit+lax.map": mapped}
+    # refine on a batch inside jit runs on CPU one problem at a time (its own lax.map), the
+    # explicit vmap as one vmapped program.
+    modes = {
+        "jit+vmap": jax.jit(jax.vmap(one)),
+        "jit+lax.map": mapped,
+        "jit on the batch": jax.jit(one),
+    }
     devices = jax.local_devices()
     if len(devices) > 1:
         # lax.map only: the vmapped LM, launched on two fake CPU devices at once, hung on
