@@ -104,7 +104,8 @@ def test_shapes_and_fields(study):
     assert np.all(study.sigma_1 >= study.translation_X * (1 - 1e-12))
     assert study.info["map_mode"] == {
         **{m: "vmap" for m in STUDY_METHODS},
-        "refined": "map",  # the default refinement: lax.map on CPU (faster)
+        # the refinements: lax.map on CPU (faster)
+        **{m: "map" for m in ("refined", "refined_paper") if jax.default_backend() == "cpu"},
     }
     assert study.info["shard_mode"] == "single"
     assert set(study.info["timings"]) == {"compile", "run", "simulate"}

@@ -21,9 +21,9 @@ Compilation and batching
       the refinement runs every problem of the batch until the slowest one has converged.
     * ``"map"``: :func:`jax.lax.map` with ``batch_size=map_batch_size`` (a sequential loop
       over small vmapped groups), so each group stops when its own problems have converged.
-    * ``"auto"`` (default): ``"map"`` for the default refinement (``"refined"``) on CPU (and for
-      ``"refined_paper"`` on several CPU devices), ``"vmap"`` otherwise (the linear solvers have
-      no loop; accelerators want wide batches). Measured on the 2-core development machine (CPU,
+    * ``"auto"`` (default): ``"map"`` for the refinements (``"refined"``, ``"refined_paper"``)
+      on CPU, ``"vmap"`` otherwise (the linear solvers have no loop; accelerators want wide
+      batches). Measured on the 2-core development machine (CPU,
       float64, shared with other jobs, so +-30%), refinement at ``n = 10``, 96 problems:
       ``vmap`` 97 ms per problem, ``map`` in groups of 1, 8 and 32: 68, 65 and 65 ms (1.5x
       faster); with an earlier, lighter refinement at ``n = 30``, 3000 problems: 58-98 s under
@@ -48,7 +48,11 @@ Compilation and batching
       default stays 1, with which a study gives the same results on any number of devices
       bit for bit (groups of 8 moved an error by 1.5e-7 relative against groups of 1, the
       LM's tolerance) and the devices of one process can run at once (groups of 8 are
-      vmapped: batched LAPACK kernels, see below).
+      vmapped: batched LAPACK kernels, see below). With the one-kernel LM loops of one problem
+      (``jaxcal._lm.FusedNormalCholesky``), ``refined_paper``, the padded study, n = 3..30,
+      3 x 1000 problems per n, fresh processes: one CPU device ``vmap`` wall 22.5 s (compile
+      8.0 s, solve 8.7 s), ``map`` 18.4 s (4.8 s, 7.4 s); two CPU devices ``vmap`` 26.1 s
+      (12.4 s, 7.7 s), ``map`` 18.8 s (8.8 s, 4.2 s); so ``"auto"`` maps it on CPU too.
 
     In ``"map"`` mode a problem's result does not depend on how the trials are chunked or
     split across devices (the groups of ``map_batch_size`` always start at multiples of it):
@@ -691,13 +695,11 @@ class _Executor:
         return local[:L]
 
 
-def _resolve_map_mode(map_mode: str, method: str, platform: str, n_devices: int = 1) -> str:
+def _resolve_map_mode(map_mode: str, method: str, platform: str) -> str:
     if map_mode == "auto":
         if platform != "cpu" or method not in STUDY_REFINED_METHODS:
             return "vmap"
-        # refined_paper: vmap is ~2x faster on one CPU device, but a vmapped LM launched on
-        # two (fake) CPU devices at once has hung (see the module docstring).
-        return "vmap" if (method == "refined_paper" and n_devices == 1) else "map"
+        return "map"  # faster with the one-kernel LM loops (see the module docstring)
     if map_mode not in ("vmap", "map"):
         raise ValueError(f"map_mode must be 'auto', 'vmap' or 'map', got {map_mode!r}")
     return map_mode
@@ -798,9 +800,7 @@ def run_study(
 
     solve_dtype = None if solve_dtype is None else jnp.dtype(solve_dtype)
     executor = _Executor(devices, mesh, shard_mode, solve_dtype)
-    modes = {
-        m: _resolve_map_mode(map_mode, m, executor.platform, executor.n_devices) for m in methods
-    }
+    modes = {m: _resolve_map_mode(map_mode, m, executor.platform) for m in methods}
     C, N, M = len(conditions), len(n_poses), len(methods)
     buffer = np.full((C, N, M, trials, len(_COMPUTED)), np.nan)
     run_seconds: dict[str, float] = {}
