@@ -481,9 +481,11 @@ def test_calibrate_every_linear_method_and_no_refine(noisy_batch):
 
 def test_noise_frame_choice_is_reported_with_its_leave_one_out_errors():
     """``noise_frame`` / ``frame_held_out``: the chosen frame follows the documented rule
-    (smallest held-out rotation error, ties within ``FRAME_TIE`` to the smallest held-out
-    translation error), and the first-order leave-one-out errors that chose it agree with
-    exact refits without each pose (measured within 0.7% on four such problems)."""
+    (smallest held-out rotation error after the first round, ties within ``FRAME_TIE`` to
+    the smallest held-out translation error), and the first-order leave-one-out errors that
+    chose it agree with exact one-round refits without each pose (measured 0.3% here; on
+    three other seeds up to 5.7% in translation: the exact refit also re-estimates the noise
+    scales without the pose, which the first-order formula leaves out)."""
     from jaxcal._refine import FRAME_TIE, loop_errors
 
     n = 15
@@ -502,7 +504,7 @@ def test_noise_frame_choice_is_reported_with_its_leave_one_out_errors():
 
     def held_out(j):
         w = jnp.ones(n).at[j].set(0.0)
-        r = jaxcal.refine(A, B, X0, Z0, noise_frame=name, weights=w, check=False)
+        r = jaxcal.refine(A, B, X0, Z0, noise_frame=name, weights=w, rounds=1, check=False)
         return jaxcal.se3_log(loop_errors(A[j][None], B[j][None], r.X, r.Z))[0]
 
     xi = np.asarray(jax.jit(jax.vmap(held_out))(jnp.arange(n)))

@@ -22,8 +22,9 @@ and so are the norms of its rotation block and of its translation column separat
 * ``weighting="auto"`` (default): the same whitening with the two noise scales (rotation,
   translation) estimated from the residuals, re-estimated for a few rounds, so that neither
   the unitless rotation part nor the metric translation part dominates. With
-  ``noise_frame=None`` (default) the refinement runs in all four frames (in turn) and keeps
-  the fit that predicts held-out poses best: from the leave-one-out loop errors of each fit
+  ``noise_frame=None`` (default) the first round runs in all four frames (in turn) and the
+  frame whose fit predicts held-out poses best is kept for the other rounds (robust losses:
+  all rounds in every frame, then the choice): from the leave-one-out loop errors of each fit
   (to first order, ``r_i^(-i) = (I - J_i H^-1 J_i^T)^-1 r_i``, unwhitened to ``log(E_i)``,
   a quantity that does not depend on the frame), the smallest rotation part
   ``sum_i |omega_i|^2`` wins; fits within :data:`FRAME_TIE` of it count as tied and the
@@ -113,9 +114,9 @@ class Refinement(eqx.Module):
     all rounds. ``result``: optimistix status of the last solve. ``noise_frame``: index into
     :data:`NOISE_FRAMES` of the frame whose whitening was used (``-1`` for ``"paper"``).
     ``frame_held_out``: ``(4, 2)``, per frame, the leave-one-out loop error that chose it
-    (rotation in degrees, translation in input units; RMS over the poses for the squared
-    loss, median for the robust ones); zeros unless the frame was chosen (``"auto"`` with
-    ``noise_frame=None``).
+    (rotation in degrees, translation in input units; RMS over the poses after the first
+    round for the squared loss, median after all rounds for the robust ones); zeros unless
+    the frame was chosen (``"auto"`` with ``noise_frame=None``).
     """
 
     X: Float[Array, "*batch 4 4"]
@@ -480,42 +481,44 @@ def _refine_single(
         u = jnp.sqrt(jnp.sum(scaled**2, axis=-1) + floor)
         return paper_weights, u, (vt, vr)
 
-    def fit(onehot):
-        """Refine with the noise in the frame ``onehot`` selects (see :func:`refine`)."""
+    def whitening(onehot, X, Z, w):
+        """(whitening for :func:`_residuals`, whitened norm per pose, variances), with the
+        noise in the frame ``onehot`` selects (see :func:`refine`)."""
+        if weighting == "paper":
+            return paper_whitening(X, Z, w)
+        AdG = adjoint(noise_frame_poses(An, Bn, X, Z, onehot))
+        r = jnp.einsum("nij,nj->ni", AdG, se3_log(loop_errors(An, Bn, X, Z)))
+        if weighting == "given":
+            vt, vr = (sigmas[0] / s) ** 2, sigmas[1] ** 2
+        else:
+            vt = variance(jnp.sum(r[:, :3] ** 2, axis=-1), w)
+            vr = variance(jnp.sum(r[:, 3:] ** 2, axis=-1), w)
+        block = jnp.concatenate([jnp.full(3, vt), jnp.full(3, vr)])
+        u = jnp.sqrt(jnp.sum(r**2 / block[None, :], axis=-1) + floor)
+        return jax.lax.rsqrt(block)[None, :, None] * AdG, u, (vt, vr)
 
-        def whitening(X, Z, w):
-            """(whitening for :func:`_residuals`, whitened norm per pose, variances)."""
-            if weighting == "paper":
-                return paper_whitening(X, Z, w)
-            AdG = adjoint(noise_frame_poses(An, Bn, X, Z, onehot))
-            r = jnp.einsum("nij,nj->ni", AdG, se3_log(loop_errors(An, Bn, X, Z)))
-            if weighting == "given":
-                vt, vr = (sigmas[0] / s) ** 2, sigmas[1] ** 2
-            else:
-                vt = variance(jnp.sum(r[:, :3] ** 2, axis=-1), w)
-                vr = variance(jnp.sum(r[:, 3:] ** 2, axis=-1), w)
-            block = jnp.concatenate([jnp.full(3, vt), jnp.full(3, vr)])
-            u = jnp.sqrt(jnp.sum(r**2 / block[None, :], axis=-1) + floor)
-            return jax.lax.rsqrt(block)[None, :, None] * AdG, u, (vt, vr)
+    def run_rounds(onehot, carry, count: int):
+        """``count`` rounds (scales re-estimated, then one LM solve) from ``carry``."""
+        if count == 0:  # no refinement: statistics at the initial estimate
+            ok = optx.RESULTS.successful
+            return carry, optx.RESULTS.where(jnp.asarray(True), ok, ok)
 
         def one_round(carry, _):
             X, Z, robust, steps = carry  # robust: the robust loss's weights (1: squared)
-            W, u, _ = whitening(X, Z, p * robust)
+            W, u, _ = whitening(onehot, X, Z, p * robust)
             if loss != "squared":
                 robust = _robust_weights(u, loss, loss_scale)
             w = p * robust
             X, Z, num, result = _solve_round(An, Bn, X, Z, W, jnp.sqrt(w), max_steps, fused)
             return (X, Z, robust, steps + num), result
 
-        init = (X0n, Z0n, jnp.ones(n, dtype), jnp.zeros((), jnp.int32))
-        if n_rounds == 0:  # no refinement: statistics at the initial estimate
-            X, Z, robust, steps = init
-            ok = optx.RESULTS.successful
-            result = optx.RESULTS.where(jnp.asarray(True), ok, ok)
-        else:
-            (X, Z, robust, steps), results = jax.lax.scan(one_round, init, None, length=n_rounds)
-            result = jax.tree_util.tree_map(lambda x: x[-1], results)
-        W, _, (vt, vr) = whitening(X, Z, p * robust)
+        carry, results = jax.lax.scan(one_round, carry, None, length=count)
+        return carry, jax.tree_util.tree_map(lambda x: x[-1], results)
+
+    def statistics(onehot, carry, result, leave_one_out: bool):
+        """The fit's outputs at ``carry`` and (``leave_one_out``) its held-out errors."""
+        X, Z, robust, steps = carry
+        W, _, (vt, vr) = whitening(onehot, X, Z, p * robust)
         *stats, loo = linearised_statistics(
             An,
             Bn,
@@ -524,11 +527,11 @@ def _refine_single(
             W,
             p * robust,
             model_is_exact=weighting != "paper",
-            leave_one_out=choose_frame,
+            leave_one_out=leave_one_out,
             n_eff=n_eff,
         )
         held_out_errors = None
-        if choose_frame:
+        if leave_one_out:
             # Held-out loop errors log(E_i) (leave-one-out, first order), unwhitened: the
             # same quantity whichever frame whitened the fit.
             # W = diag(block)^-1/2 Ad(G_i), so W^-1 = Ad(G_i^-1) diag(block)^1/2 (G_i is
@@ -546,19 +549,38 @@ def _refine_single(
                 held_out_errors = jnp.stack(pooled)
         return (X, Z, robust, steps, result, *stats, jnp.stack([vt, vr])), held_out_errors
 
+    init = (X0n, Z0n, jnp.ones(n, dtype), jnp.zeros((), jnp.int32))
     if choose_frame:
-        # All four frames, one after the other (lax.map: vmapped, the four LM loops ran in
-        # lock-step to the slowest, 7x the cost of one frame instead of 4x); keep the fit
-        # that predicts held-out rotations best (leave-one-out rotation loop errors, the
-        # same quantity in every frame); among fits within FRAME_TIE of the best, the one
-        # with the smallest held-out translation error.
-        outs, held_out_errors = jax.lax.map(fit, jnp.eye(4, dtype=dtype))
+        # The first round in all four frames, one after the other (lax.map: vmapped, the
+        # four LM loops ran in lock-step to the slowest); keep the frame whose fit predicts
+        # held-out rotations best (leave-one-out rotation loop errors, the same quantity in
+        # every frame); among fits within FRAME_TIE of the best, the one with the smallest
+        # held-out translation error. With the squared loss the other rounds run in that
+        # frame only (choosing after all rounds in every frame cost 2.3x the LM solves and
+        # was less accurate on the paper's simulated noise, in every condition and n
+        # measured); a robust loss runs all rounds in every frame before choosing (its first
+        # round's weights come from the start, which gross outliers pull off: choosing then
+        # doubled Huber's error with 15% wrong pairings).
+        first = min(n_rounds, 1) if loss == "squared" else n_rounds
+
+        def first_round(onehot):
+            carry, result = run_rounds(onehot, init, first)
+            return carry, statistics(onehot, carry, result, leave_one_out=True)
+
+        eye = jnp.eye(4, dtype=dtype)
+        carries, (outs, held_out_errors) = jax.lax.map(first_round, eye)
         rot, trans = held_out_errors[:, 0], held_out_errors[:, 1]
         tied = rot <= (1.0 + FRAME_TIE) * jnp.min(rot)
         k = jnp.argmin(jnp.where(tied, trans, jnp.inf))
-        total_steps = jnp.sum(outs[3])
-        outs = jax.tree_util.tree_map(lambda x: x[k], outs)
-        outs = (*outs[:3], total_steps, *outs[4:])
+        first_steps = jnp.sum(carries[3])
+        if n_rounds > first:
+            carry = jax.tree_util.tree_map(lambda x: x[k], carries)
+            carry = (*carry[:3], first_steps)
+            carry, result = run_rounds(eye[k], carry, n_rounds - first)
+            outs, _ = statistics(eye[k], carry, result, leave_one_out=False)
+        else:
+            outs = jax.tree_util.tree_map(lambda x: x[k], outs)
+            outs = (*outs[:3], first_steps, *outs[4:])
         frame_index = k.astype(jnp.int32)
         # Reported as RMS (squared loss: sums over the poses in use) or medians, in degrees
         # and input length units: the same order as the sums/medians that chose the frame.
@@ -566,7 +588,8 @@ def _refine_single(
         to_user = jnp.stack([jnp.degrees(jnp.ones((), dtype)), s])
         frame_held_out = jnp.sqrt(jnp.maximum(mean, jnp.finfo(dtype).tiny)) * to_user[None, :]
     else:
-        outs, _ = fit(jax.nn.one_hot(frame or 0, 4, dtype=dtype))
+        onehot = jax.nn.one_hot(frame or 0, 4, dtype=dtype)
+        outs, _ = statistics(onehot, *run_rounds(onehot, init, n_rounds), leave_one_out=False)
         frame_index = jnp.asarray(-1 if weighting == "paper" else frame or 0, jnp.int32)
         frame_held_out = jnp.zeros((4, 2), dtype)
     X, Z, w, steps, result, info, cov, objective, variances = outs
@@ -662,8 +685,8 @@ def refine(
 
     ``weighting``: ``"auto"`` (default) whitens ``log((Z B_i)^-1 A_i X)`` by a rotation and
     a translation noise scale estimated from the residuals, ``rounds`` times, in
-    ``noise_frame`` (default ``None``: all four :data:`NOISE_FRAMES`, keeping the fit with
-    the smallest held-out rotation error); ``"given"`` uses ``rotation_sigma`` (radians) and
+    ``noise_frame`` (default ``None``: the frame of :data:`NOISE_FRAMES` whose first round
+    has the smallest held-out rotation error); ``"given"`` uses ``rotation_sigma`` (radians) and
     ``translation_sigma`` (input length units) per coordinate in ``noise_frame`` (default
     ``"X.source"``);
     ``"paper"`` minimises the unweighted ``E = sum_i ||A_i X - Z B_i||_F^2``. ``loss``:
