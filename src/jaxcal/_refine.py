@@ -96,6 +96,13 @@ CHI2_3_MEDIAN = 2.365974
 #: Held-out rotation errors within this fraction of the best tie in the frame choice.
 FRAME_TIE = 0.01
 
+#: LM steps (the first evaluation and two trial steps) of the default refinement's first
+#: round in each noise frame before the frame is chosen, when more rounds follow. Measured on
+#: the paper's simulated noise (15,000 problems, conditions A, B, AB, n = 5, 10, 20): the
+#: same frames as after a converged first round on 100% (99.2-99.8% with 2), 25 LM steps
+#: per problem on average instead of 35.
+FRAME_CHOICE_STEPS = 3
+
 #: Entries of the top 3 x 4 of ``E_i - I``, row-major: the translation column is 3, 7, 11.
 _TRANSLATION_ENTRY = np.arange(12) % 4 == 3  # NumPy: importing jaxcal starts no backend
 
@@ -497,7 +504,7 @@ def _refine_single(
         u = jnp.sqrt(jnp.sum(r**2 / block[None, :], axis=-1) + floor)
         return jax.lax.rsqrt(block)[None, :, None] * AdG, u, (vt, vr)
 
-    def run_rounds(onehot, carry, count: int):
+    def run_rounds(onehot, carry, count: int, steps_per_round: int = max_steps):
         """``count`` rounds (scales re-estimated, then one LM solve) from ``carry``."""
         if count == 0:  # no refinement: statistics at the initial estimate
             ok = optx.RESULTS.successful
@@ -509,7 +516,7 @@ def _refine_single(
             if loss != "squared":
                 robust = _robust_weights(u, loss, loss_scale)
             w = p * robust
-            X, Z, num, result = _solve_round(An, Bn, X, Z, W, jnp.sqrt(w), max_steps, fused)
+            X, Z, num, result = _solve_round(An, Bn, X, Z, W, jnp.sqrt(w), steps_per_round, fused)
             return (X, Z, robust, steps + num), result
 
         carry, results = jax.lax.scan(one_round, carry, None, length=count)
@@ -552,19 +559,23 @@ def _refine_single(
     init = (X0n, Z0n, jnp.ones(n, dtype), jnp.zeros((), jnp.int32))
     if choose_frame:
         # The first round in all four frames, one after the other (lax.map: vmapped, the
-        # four LM loops ran in lock-step to the slowest); keep the frame whose fit predicts
-        # held-out rotations best (leave-one-out rotation loop errors, the same quantity in
-        # every frame); among fits within FRAME_TIE of the best, the one with the smallest
-        # held-out translation error. With the squared loss the other rounds run in that
-        # frame only (choosing after all rounds in every frame cost 2.3x the LM solves and
-        # was less accurate on the paper's simulated noise, in every condition and n
-        # measured); a robust loss runs all rounds in every frame before choosing (its first
-        # round's weights come from the start, which gross outliers pull off: choosing then
-        # doubled Huber's error with 15% wrong pairings).
+        # four LM loops ran in lock-step to the slowest), cut to FRAME_CHOICE_STEPS LM steps
+        # when more rounds follow; keep the frame whose fit predicts held-out rotations best
+        # (leave-one-out rotation loop errors, the same quantity in every frame); among fits
+        # within FRAME_TIE of the best, the one with the smallest held-out translation error.
+        # With the squared loss the other rounds run in that frame only: measured on the
+        # paper's simulated noise, choosing after all rounds in every frame took 3x the LM
+        # steps (74.8 against 25.1 at n = 10) and was less accurate in every condition and n
+        # measured; a choice from each frame's fit linearised at the start (no LM) was less
+        # accurate too. A robust loss runs all rounds in every frame before choosing (its
+        # first round's weights come from the start, which gross outliers pull off: choosing
+        # then doubled Huber's error with 15% wrong pairings).
         first = min(n_rounds, 1) if loss == "squared" else n_rounds
+        # A first round followed by others need not converge: FRAME_CHOICE_STEPS LM steps.
+        first_steps = min(max_steps, FRAME_CHOICE_STEPS) if n_rounds > first else max_steps
 
         def first_round(onehot):
-            carry, result = run_rounds(onehot, init, first)
+            carry, result = run_rounds(onehot, init, first, first_steps)
             return carry, statistics(onehot, carry, result, leave_one_out=True)
 
         eye = jnp.eye(4, dtype=dtype)
