@@ -131,6 +131,7 @@ import math
 import time
 import warnings
 from collections.abc import Callable, Sequence
+from concurrent.futures import ThreadPoolExecutor
 from functools import cache, partial
 from pathlib import Path
 from typing import Literal
@@ -679,12 +680,24 @@ class _Executor:
         # a vmapped Kronecker study of 3000 problems on 2 fake devices hung on its first
         # chunk; see _xla_workaround.py). lax.map programs (unbatched kernels) run at once.
         serial = self.platform == "cpu" and map_mode == "vmap"
+        pieces = [
+            [jax.device_put(h[i * per_device : (i + 1) * per_device], device) for h in mine]
+            for i, device in enumerate(self.devices)
+        ]
+        keys = [(*sig, "dispatch", device.id) for device in self.devices]
+        missing = [i for i, key in enumerate(keys) if key not in self._compiled]
+        if missing:
+            # One executable per device (bound to it), compiled at once in threads: XLA's
+            # compiler runs outside the GIL, so the devices' compiles share the cores.
+            t0 = time.perf_counter()
+            lowered = [fn.lower(*pieces[i]) for i in missing]
+            with ThreadPoolExecutor(len(missing)) as pool:
+                compiled = list(pool.map(lambda low: low.compile(), lowered))
+            self._compiled.update({keys[i]: exe for i, exe in zip(missing, compiled, strict=True)})
+            elapsed = time.perf_counter() - t0
+            self.compile_seconds[tag] = self.compile_seconds.get(tag, 0.0) + elapsed
         outs = []
-        for i, device in enumerate(self.devices):
-            piece = [jax.device_put(h[i * per_device : (i + 1) * per_device], device) for h in mine]
-            key = (*sig, "dispatch", device.id)
-            if key not in self._compiled:
-                self._compiled[key] = self._compile(tag, fn, piece)
+        for key, piece in zip(keys, pieces, strict=True):
             out = self._compiled[key](*piece)  # asynchronous: the next device starts
             outs.append(jax.block_until_ready(out) if serial else out)
         local = np.concatenate([np.asarray(o) for o in outs])
