@@ -572,10 +572,10 @@ def _refine_single(
         # then doubled Huber's error with 15% wrong pairings).
         first = min(n_rounds, 1) if loss == "squared" else n_rounds
         # A first round followed by others need not converge: FRAME_CHOICE_STEPS LM steps.
-        first_steps = min(max_steps, FRAME_CHOICE_STEPS) if n_rounds > first else max_steps
+        choice_steps = min(max_steps, FRAME_CHOICE_STEPS) if n_rounds > first else max_steps
 
         def first_round(onehot):
-            carry, result = run_rounds(onehot, init, first, first_steps)
+            carry, result = run_rounds(onehot, init, first, choice_steps)
             return carry, statistics(onehot, carry, result, leave_one_out=True)
 
         eye = jnp.eye(4, dtype=dtype)
