@@ -158,6 +158,51 @@ def levenberg_marquardt(rtol: float, atol: float, fused: bool = False) -> optx.L
     return eqx.tree_at(lambda s: s.search, solver, search)
 
 
+class StepLimit(optx.AbstractLeastSquaresSolver):
+    """``solver`` that also stops after ``limit`` steps, ``limit`` a traced integer.
+
+    ``optimistix.least_squares``'s ``max_steps`` is static: two step limits in one program
+    meant two compiled loops. With this wrapper one loop (static ``max_steps``, the larger
+    limit) serves both. Stopping at the limit before ``solver`` terminates reports
+    ``nonlinear_max_steps_reached``, as ``max_steps`` does; iterates and step counts are
+    those of a solve with ``max_steps=limit``.
+    """
+
+    solver: optx.AbstractLeastSquaresSolver
+    limit: jax.Array
+
+    @property
+    def rtol(self):
+        return self.solver.rtol
+
+    @property
+    def atol(self):
+        return self.solver.atol
+
+    @property
+    def norm(self):
+        return self.solver.norm
+
+    def init(self, fn, y, args, options, f_struct, aux_struct, tags):
+        state = self.solver.init(fn, y, args, options, f_struct, aux_struct, tags)
+        return state, jnp.zeros((), jnp.int32)
+
+    def step(self, fn, y, args, options, state, tags):
+        inner, count = state
+        y, inner, aux = self.solver.step(fn, y, args, options, inner, tags)
+        return y, (inner, count + 1), aux
+
+    def terminate(self, fn, y, args, options, state, tags):
+        inner, count = state
+        done, result = self.solver.terminate(fn, y, args, options, inner, tags)
+        cut = ~done & (count >= self.limit) & (result == optx.RESULTS.successful)
+        result = optx.RESULTS.where(cut, optx.RESULTS.nonlinear_max_steps_reached, result)
+        return done | cut, result
+
+    def postprocess(self, fn, y, aux, args, options, state, tags, result):
+        return self.solver.postprocess(fn, y, aux, args, options, state[0], tags, result)
+
+
 def _is_zero(t) -> bool:
     return isinstance(t, SymbolicZero)
 

@@ -63,7 +63,7 @@ from jaxtyping import Array, Float, Int
 
 from ._chunks import map_each
 from ._jit_options import compile_options, filter_jit_with, fused_loops
-from ._lm import dense_jacobian, levenberg_marquardt
+from ._lm import StepLimit, dense_jacobian, levenberg_marquardt
 from ._se3 import (
     _blocks,
     se3_exp,
@@ -402,8 +402,11 @@ _fused_dense_residuals = dense_jacobian(
 _fused_dense_paper_residuals = dense_jacobian(partial(_paper_residuals, fused=True), fused=True)
 
 
-def _solve_round(A, B, Xc, Zc, W, sqrt_w, max_steps: int, fused: bool = False):
+def _solve_round(A, B, Xc, Zc, W, sqrt_w, max_steps: int, fused: bool = False, limit=None):
     """One LM solve around ``(Xc, Zc)`` with fixed whitening ``W`` and pose weights.
+
+    ``limit`` (traced, at most ``max_steps``): a step limit that can differ from one call of
+    the same compiled loop to the next (:class:`jaxcal._lm.StepLimit`).
 
     The paper's weighting (``W`` an entry-weight vector) solves the 25-residual form of
     :func:`paper_system`; the whitened ``log(E_i)`` residuals are solved as they are.
@@ -412,6 +415,8 @@ def _solve_round(A, B, Xc, Zc, W, sqrt_w, max_steps: int, fused: bool = False):
     :class:`jaxcal._lm.FusedNormalCholesky`); the same numbers to round-off.
     """
     solver = levenberg_marquardt(*_tolerances(A.dtype), fused=fused)
+    if limit is not None:
+        solver = StepLimit(solver, limit)
     if W.ndim == 1:
         R = paper_system(A, B, W, sqrt_w)
         v_c = jnp.concatenate([Xc[:3].reshape(12), Zc[:3].reshape(12), jnp.ones(1, A.dtype)])
@@ -425,6 +430,16 @@ def _solve_round(A, B, Xc, Zc, W, sqrt_w, max_steps: int, fused: bool = False):
     )
     y = sol.value
     return Xc @ se3_exp(y[:6]), Zc @ se3_exp(y[6:]), sol.stats["num_steps"], sol.result
+
+
+def _select(condition, a, b):
+    """``a`` where ``condition``, else ``b`` (pytrees of one structure)."""
+    return jax.tree_util.tree_map(partial(jnp.where, condition), a, b)
+
+
+def _no_solve():
+    ok = optx.RESULTS.successful
+    return optx.RESULTS.where(jnp.asarray(True), ok, ok)
 
 
 def _refine_single(
@@ -504,22 +519,22 @@ def _refine_single(
         u = jnp.sqrt(jnp.sum(r**2 / block[None, :], axis=-1) + floor)
         return jax.lax.rsqrt(block)[None, :, None] * AdG, u, (vt, vr)
 
-    def run_rounds(onehot, carry, count: int, steps_per_round: int = max_steps):
-        """``count`` rounds (scales re-estimated, then one LM solve) from ``carry``."""
+    def one_round(onehot, carry, limit=None):
+        """Scales re-estimated at ``carry``, then one LM solve (``limit``: a traced step
+        limit below ``max_steps``, see :func:`_solve_round`)."""
+        X, Z, robust, steps = carry  # robust: the robust loss's weights (1: squared)
+        W, u, _ = whitening(onehot, X, Z, p * robust)
+        if loss != "squared":
+            robust = _robust_weights(u, loss, loss_scale)
+        w = p * robust
+        X, Z, num, result = _solve_round(An, Bn, X, Z, W, jnp.sqrt(w), max_steps, fused, limit)
+        return (X, Z, robust, steps + num), result
+
+    def run_rounds(onehot, carry, count: int):
+        """``count`` rounds from ``carry`` in the frame ``onehot``."""
         if count == 0:  # no refinement: statistics at the initial estimate
-            ok = optx.RESULTS.successful
-            return carry, optx.RESULTS.where(jnp.asarray(True), ok, ok)
-
-        def one_round(carry, _):
-            X, Z, robust, steps = carry  # robust: the robust loss's weights (1: squared)
-            W, u, _ = whitening(onehot, X, Z, p * robust)
-            if loss != "squared":
-                robust = _robust_weights(u, loss, loss_scale)
-            w = p * robust
-            X, Z, num, result = _solve_round(An, Bn, X, Z, W, jnp.sqrt(w), steps_per_round, fused)
-            return (X, Z, robust, steps + num), result
-
-        carry, results = jax.lax.scan(one_round, carry, None, length=count)
+            return carry, _no_solve()
+        carry, results = jax.lax.scan(lambda c, _: one_round(onehot, c), carry, None, count)
         return carry, jax.tree_util.tree_map(lambda x: x[-1], results)
 
     def statistics(onehot, carry, result, leave_one_out: bool):
@@ -558,40 +573,80 @@ def _refine_single(
 
     init = (X0n, Z0n, jnp.ones(n, dtype), jnp.zeros((), jnp.int32))
     if choose_frame:
-        # The first round in all four frames, one after the other (lax.map: vmapped, the
-        # four LM loops ran in lock-step to the slowest), cut to FRAME_CHOICE_STEPS LM steps
-        # when more rounds follow; keep the frame whose fit predicts held-out rotations best
-        # (leave-one-out rotation loop errors, the same quantity in every frame); among fits
-        # within FRAME_TIE of the best, the one with the smallest held-out translation error.
-        # With the squared loss the other rounds run in that frame only: measured on the
-        # paper's simulated noise, choosing after all rounds in every frame took 3x the LM
-        # steps (74.8 against 25.1 at n = 10) and was less accurate in every condition and n
-        # measured; a choice from each frame's fit linearised at the start (no LM) was less
-        # accurate too. A robust loss runs all rounds in every frame before choosing (its
-        # first round's weights come from the start, which gross outliers pull off: choosing
-        # then doubled Huber's error with 15% wrong pairings).
+        # The first round in all four frames, one after the other, cut to
+        # FRAME_CHOICE_STEPS LM steps when more rounds follow; keep the frame whose fit
+        # predicts held-out rotations best (leave-one-out rotation loop errors, the same
+        # quantity in every frame); among fits within FRAME_TIE of the best, the one with the
+        # smallest held-out translation error. With the squared loss the other rounds run in
+        # that frame only: measured on the paper's simulated noise, choosing after all rounds
+        # in every frame took 3x the LM steps (74.8 against 25.1 at n = 10) and was less
+        # accurate in every condition and n measured; a choice from each frame's fit
+        # linearised at the start (no LM) was less accurate too. A robust loss runs all
+        # rounds in every frame before choosing (its first round's weights come from the
+        # start, which gross outliers pull off: choosing then gave Huber 4.1x the clean fit's
+        # t_Z error, 1.89 against 0.465 mm, with 15% wrong pairings).
+        # All of it is one scan over stages, so that XLA compiles one LM loop (a loop for the
+        # first rounds and one for the others made calibrate()'s compile 1.6x slower): stages
+        # 0 .. 4 per_frame - 1 run the first rounds frame after frame (each frame from the
+        # start), the stages after them the chosen frame's other rounds. The step limit is
+        # traced (StepLimit), so one loop serves both limits.
         first = min(n_rounds, 1) if loss == "squared" else n_rounds
+        after = n_rounds - first
+        per_frame = max(first, 1)  # no refinement (n_rounds = 0): one stage per frame, no LM
+        n_stages = 4 * per_frame + after
         # A first round followed by others need not converge: FRAME_CHOICE_STEPS LM steps.
-        choice_steps = min(max_steps, FRAME_CHOICE_STEPS) if n_rounds > first else max_steps
-
-        def first_round(onehot):
-            carry, result = run_rounds(onehot, init, first, choice_steps)
-            return carry, statistics(onehot, carry, result, leave_one_out=True)
-
+        choice_steps = min(max_steps, FRAME_CHOICE_STEPS) if after > 0 else max_steps
         eye = jnp.eye(4, dtype=dtype)
-        carries, (outs, held_out_errors) = jax.lax.map(first_round, eye)
-        rot, trans = held_out_errors[:, 0], held_out_errors[:, 1]
-        tied = rot <= (1.0 + FRAME_TIE) * jnp.min(rot)
-        k = jnp.argmin(jnp.where(tied, trans, jnp.inf))
-        first_steps = jnp.sum(carries[3])
-        if n_rounds > first:
-            carry = jax.tree_util.tree_map(lambda x: x[k], carries)
-            carry = (*carry[:3], first_steps)
-            carry, result = run_rounds(eye[k], carry, n_rounds - first)
-            outs, _ = statistics(eye[k], carry, result, leave_one_out=False)
-        else:
-            outs = jax.tree_util.tree_map(lambda x: x[k], outs)
-            outs = (*outs[:3], first_steps, *outs[4:])
+
+        def choose(held_out_errors):  # frames not fitted yet hold inf
+            rot, trans = held_out_errors[:, 0], held_out_errors[:, 1]
+            tied = rot <= (1.0 + FRAME_TIE) * jnp.min(rot)
+            return jnp.argmin(jnp.where(tied, trans, jnp.inf))
+
+        def fit_and_record(onehot, carry, result):
+            return statistics(onehot, carry, result, leave_one_out=True)
+
+        def stage(state, i):
+            current, fits, held_out_errors = state
+            choosing = i < 4 * per_frame
+            f = jnp.where(choosing, i // per_frame, choose(held_out_errors))
+            fresh = choosing & (i % per_frame == 0)  # a frame's first round starts at init
+            start = _select(fresh, init[:3], current[:3])
+            carry, result = (*start, current[3]), _no_solve()  # steps: summed over stages
+            if n_rounds > 0:
+                limit = jnp.where(choosing, choice_steps, max_steps)
+                carry, result = one_round(eye[f], carry, limit)
+            # The fit's outputs after a frame's first rounds (slot f) and after the last
+            # stage (slot 4); the held-out errors of the former choose the frame.
+            ends_frame = choosing & (i % per_frame == per_frame - 1)
+
+            def record(fits, held_out_errors):
+                out, errors = fit_and_record(eye[f], carry, result)
+                slot = jnp.where(choosing, f, 4)
+                fits = jax.tree_util.tree_map(lambda a, b: a.at[slot].set(b), fits, out)
+                errors = jnp.where(choosing, errors, held_out_errors[f])
+                return fits, held_out_errors.at[f].set(errors)
+
+            fits, held_out_errors = jax.lax.cond(
+                ends_frame | (i == n_stages - 1),
+                record,
+                lambda *state: state,
+                fits,
+                held_out_errors,
+            )
+            # The chosen frame's other rounds continue from its first round's fit.
+            chosen = tuple(x[choose(held_out_errors)] for x in fits[:3])
+            current = _select(i == 4 * per_frame - 1, chosen, carry[:3])
+            return ((*current, carry[3]), fits, held_out_errors), None
+
+        shapes = jax.eval_shape(fit_and_record, eye[0], init, _no_solve())[0]
+        fits = jax.tree_util.tree_map(lambda x: jnp.zeros((5, *x.shape), x.dtype), shapes)
+        held_out_errors = jnp.full((4, 2), jnp.inf, dtype)
+        state = (init, fits, held_out_errors)
+        (carry, fits, held_out_errors), _ = jax.lax.scan(stage, state, jnp.arange(n_stages))
+        k = choose(held_out_errors)
+        outs = jax.tree_util.tree_map(lambda x: x[4 if after > 0 else k], fits)
+        outs = (*outs[:3], carry[3], *outs[4:])
         frame_index = k.astype(jnp.int32)
         # Reported as RMS (squared loss: sums over the poses in use) or medians, in degrees
         # and input length units: the same order as the sums/medians that chose the frame.
