@@ -624,11 +624,20 @@ class _Executor:
         share = self.n_devices * (jax.process_count() if self.mode == "dispatch" else 1)
         return per * share
 
-    def _compile(self, tag, fn, args):
+    def _compile(self, tag, fn, keyed_args):
+        """Compile ``fn`` for each ``(key, args)`` not compiled yet, all at once in threads
+        (XLA's compiler runs outside the GIL: per-device compiles share the cores); their
+        wall time is added to ``compile_seconds[tag]``."""
+        missing = [(key, args) for key, args in keyed_args if key not in self._compiled]
+        if not missing:
+            return
         t0 = time.perf_counter()
-        exe = fn.lower(*args).compile()
-        self.compile_seconds[tag] = self.compile_seconds.get(tag, 0.0) + time.perf_counter() - t0
-        return exe
+        lowered = [fn.lower(*args) for _, args in missing]
+        with ThreadPoolExecutor(len(lowered)) as pool:
+            compiled = list(pool.map(lambda low: low.compile(), lowered))
+        self._compiled.update({key: exe for (key, _), exe in zip(missing, compiled, strict=True)})
+        elapsed = time.perf_counter() - t0
+        self.compile_seconds[tag] = self.compile_seconds.get(tag, 0.0) + elapsed
 
     def run(self, method, map_mode, map_batch_size, args, tag) -> np.ndarray:
         """Errors ``(L, 6)`` (NumPy) of ``method`` on problems ``args = (A, B, X, Z, w)``."""
@@ -641,8 +650,7 @@ class _Executor:
         if self.mode == "single":
             args = [jax.device_put(_pad_rows(x, Lp), self.devices[0]) for x in args]
             key = (*sig, "single")
-            if key not in self._compiled:
-                self._compiled[key] = self._compile(tag, jitted(1), args)
+            self._compile(tag, jitted(1), [(key, args)])
             return np.asarray(self._compiled[key](*args))[:L]
 
         if self.mode == "spmd":
@@ -659,8 +667,7 @@ class _Executor:
                 args = [jax.device_put(h, sharding) for h in host]
             groups = self.n_devices if map_mode == "map" else 1
             key = (*sig, "spmd", id(self.mesh))
-            if key not in self._compiled:
-                self._compiled[key] = self._compile(tag, jitted(groups), args)
+            self._compile(tag, jitted(groups), [(key, args)])
             out = self._compiled[key](*args)
             if out.is_fully_addressable:
                 return np.asarray(out)[:L]
@@ -685,17 +692,7 @@ class _Executor:
             for i, device in enumerate(self.devices)
         ]
         keys = [(*sig, "dispatch", device.id) for device in self.devices]
-        missing = [i for i, key in enumerate(keys) if key not in self._compiled]
-        if missing:
-            # One executable per device (bound to it), compiled at once in threads: XLA's
-            # compiler runs outside the GIL, so the devices' compiles share the cores.
-            t0 = time.perf_counter()
-            lowered = [fn.lower(*pieces[i]) for i in missing]
-            with ThreadPoolExecutor(len(missing)) as pool:
-                compiled = list(pool.map(lambda low: low.compile(), lowered))
-            self._compiled.update({keys[i]: exe for i, exe in zip(missing, compiled, strict=True)})
-            elapsed = time.perf_counter() - t0
-            self.compile_seconds[tag] = self.compile_seconds.get(tag, 0.0) + elapsed
+        self._compile(tag, fn, list(zip(keys, pieces, strict=True)))
         outs = []
         for key, piece in zip(keys, pieces, strict=True):
             out = self._compiled[key](*piece)  # asynchronous: the next device starts
