@@ -103,6 +103,7 @@ def bench_figure1(n_poses, trials, methods, pad=True):
         f"wall {result.seconds:.1f} s = compile {compile_s:.1f} s + solve {run_s:.1f} s "
         f"+ simulate (compile + run) {sim_s:.1f} s + overhead "
         f"{result.seconds - compile_s - run_s - sim_s:.1f} s"
+        + f" ({timings.get('copied_executables', 0)} executables copied to another device)"
     )
     problems = len(CONDITIONS) * trials
     rows = []

@@ -108,7 +108,8 @@ def test_shapes_and_fields(study):
         **{m: "map" for m in ("refined", "refined_paper") if jax.default_backend() == "cpu"},
     }
     assert study.info["shard_mode"] == "single"
-    assert set(study.info["timings"]) == {"compile", "run", "simulate"}
+    assert set(study.info["timings"]) == {"compile", "run", "simulate", "copied_executables"}
+    assert study.info["timings"]["copied_executables"] == 0  # one device: nothing to copy
     rows = study.to_table()
     assert len(rows) == len(STUDY_METRICS) * np.prod(study.shape[:3])
     row = rows[0]
@@ -419,7 +420,8 @@ _SHARDED_SCRIPT = textwrap.dedent(
     assert np.all(np.isfinite(big.sigma_sum)), "non-finite errors in the large study"
     dispatch.save(sys.argv[1] + "/dispatch.npz")
     spmd.save(sys.argv[1] + "/spmd.npz")
-    modes = [dispatch.info["shard_mode"], dispatch.info["devices"], spmd.info["shard_mode"]]
+    modes = [dispatch.info["shard_mode"], dispatch.info["devices"], spmd.info["shard_mode"],
+             dispatch.info["timings"]["copied_executables"]]
     print(json.dumps(modes))
     """
 )
@@ -447,6 +449,9 @@ def test_sharded_two_cpu_devices_subprocess(study, sharded_run):
     assert proc.returncode == 0, stderr[-4000:]
     modes = json.loads(stdout.strip().splitlines()[-1])
     assert modes[0] == "dispatch" and len(modes[1]) == 2 and modes[2] == "spmd"
+    # Each method's program compiled once, loaded on the second device (jaxcal._executables):
+    # the results below are then the copies' on device 1.
+    assert modes[3] == 2
     dispatch = StudyResult.load(out / "dispatch.npz")
     spmd = StudyResult.load(out / "spmd.npz")
     # Round-off of a differently batched program (see test_map_and_vmap_agree), and the LM

@@ -276,3 +276,25 @@ def test_vmapped_paper_calibrate_does_not_hang():
         pytest.fail("vmapped calibrate(weighting='paper') did not finish in 300 s (hang?)")
     assert proc.returncode == 0, proc.stderr[-4000:]
     assert proc.stdout.strip().splitlines()[-1] == "True"
+
+
+@pytest.mark.parametrize("limit", [1, 3, 100])
+def test_traced_step_limit_equals_a_static_one(limit):
+    """``_lm.StepLimit`` (a traced step limit inside a loop compiled for ``max_steps``): the
+    same iterates and step count as ``max_steps=limit``, and ``nonlinear_max_steps_reached``
+    when it cuts the solve short (``successful`` when the LM stopped first)."""
+    A, B, X, Z, _ = _problem(4, n=9)
+    n = A.shape[0]
+    W = jnp.broadcast_to(jnp.eye(6), (n, 6, 6)) * 30.0
+    ones = jnp.ones(n)
+    static = jax.jit(partial(_refine._solve_round, max_steps=limit))(A, B, X, Z, W, ones)
+    traced = jax.jit(partial(_refine._solve_round, max_steps=100))(
+        A, B, X, Z, W, ones, limit=jnp.asarray(limit)
+    )
+    for a, b in zip(static[:2], traced[:2], strict=True):
+        np.testing.assert_array_equal(a, b)
+    assert int(static[2]) == int(traced[2]) and static[3] == traced[3]
+    if limit < 100:
+        assert int(traced[2]) == limit and traced[3] == optx.RESULTS.nonlinear_max_steps_reached
+    else:
+        assert int(traced[2]) < 100 and traced[3] == optx.RESULTS.successful

@@ -142,6 +142,7 @@ import numpy as np
 
 from ._calibrate import calibrate
 from ._dual_quaternion_solver import dual_quaternion
+from ._executables import copy_to_device
 from ._kronecker import kronecker
 from ._shah import shah
 from ._simulate import NOISE_CONDITIONS, PAPER_NOISE, NoiseModel, simulate_problem
@@ -605,6 +606,7 @@ class _Executor:
             self.devices = [d for d in devices if d.process_index == jax.process_index()]
         self._compiled: dict = {}
         self.compile_seconds: dict = {}
+        self.copied_executables = 0  # dispatch: programs loaded, not compiled, per device
 
     @property
     def n_devices(self) -> int:
@@ -624,18 +626,33 @@ class _Executor:
         share = self.n_devices * (jax.process_count() if self.mode == "dispatch" else 1)
         return per * share
 
-    def _compile(self, tag, fn, keyed_args):
-        """Compile ``fn`` for each ``(key, args)`` not compiled yet, all at once in threads
-        (XLA's compiler runs outside the GIL: per-device compiles share the cores); their
-        wall time is added to ``compile_seconds[tag]``."""
-        missing = [(key, args) for key, args in keyed_args if key not in self._compiled]
+    def _compile(self, tag, fn, keyed_args, devices=None):
+        """Compile ``fn`` for each ``(key, args)`` not compiled yet; their wall time is added
+        to ``compile_seconds[tag]``. ``devices`` (one per ``(key, args)``: the same program
+        on each): compile it once and load copies on the other devices
+        (:func:`jaxcal._executables.copy_to_device`). What is left is compiled at once in
+        threads (XLA's compiler runs outside the GIL, so the compiles share the cores)."""
+        devices = devices or [None] * len(keyed_args)
+        missing = [
+            (key, args, device)
+            for (key, args), device in zip(keyed_args, devices, strict=True)
+            if key not in self._compiled
+        ]
         if not missing:
             return
         t0 = time.perf_counter()
-        lowered = [fn.lower(*args) for _, args in missing]
-        with ThreadPoolExecutor(len(lowered)) as pool:
-            compiled = list(pool.map(lambda low: low.compile(), lowered))
-        self._compiled.update({key: exe for (key, _), exe in zip(missing, compiled, strict=True)})
+        lowered = [fn.lower(*args) for _, args, _ in missing]
+        compiled = [None] * len(missing)
+        if missing[0][2] is not None and len(missing) > 1:
+            compiled[0] = lowered[0].compile()
+            for i, (_, _, device) in enumerate(missing[1:], start=1):
+                compiled[i] = copy_to_device(compiled[0], device)
+            self.copied_executables += sum(exe is not None for exe in compiled[1:])
+        todo = [i for i, exe in enumerate(compiled) if exe is None]
+        with ThreadPoolExecutor(max(len(todo), 1)) as pool:
+            for i, exe in zip(todo, pool.map(lambda i: lowered[i].compile(), todo), strict=True):
+                compiled[i] = exe
+        self._compiled.update({m[0]: exe for m, exe in zip(missing, compiled, strict=True)})
         elapsed = time.perf_counter() - t0
         self.compile_seconds[tag] = self.compile_seconds.get(tag, 0.0) + elapsed
 
@@ -692,7 +709,7 @@ class _Executor:
             for i, device in enumerate(self.devices)
         ]
         keys = [(*sig, "dispatch", device.id) for device in self.devices]
-        self._compile(tag, fn, list(zip(keys, pieces, strict=True)))
+        self._compile(tag, fn, list(zip(keys, pieces, strict=True)), devices=self.devices)
         outs = []
         for key, piece in zip(keys, pieces, strict=True):
             out = self._compiled[key](*piece)  # asynchronous: the next device starts
@@ -838,6 +855,7 @@ def run_study(
             "compile": {str(k): v for k, v in executor.compile_seconds.items()},
             "run": dict(run_seconds),
             "simulate": dict(sim_seconds),
+            "copied_executables": executor.copied_executables,
         }
         return StudyResult(
             conditions=conditions,

@@ -73,7 +73,7 @@ from ._se3 import (
     se3_log,
     se3_right_jacobian,
 )
-from ._small_linalg import matvec, relative_ridge, upper_cholesky
+from ._small_linalg import cholesky_solve, matvec, relative_ridge, upper_cholesky
 from ._so3 import hat
 from ._solution import prepare_pose_pairs, translation_scale
 from ._validate import drop_unused_poses
@@ -723,8 +723,13 @@ def linearised_statistics(
     cov = H_inv @ M @ H_inv
     loo = None
     if leave_one_out:
+        # (I - J_i H^-1 J_i^T) is positive semi-definite (leverages in [0, 1]): Cholesky
+        # in array operations, pivots floored at eps (a pose of leverage 1 gets a huge,
+        # finite error). A batched LAPACK LU here took ~2 LM steps' time per call.
         lev = J @ H_inv @ jnp.swapaxes(J, -1, -2)
-        loo = jnp.linalg.solve(jnp.eye(k, dtype=dtype)[None] - lev, resid[..., None])[..., 0]
+        eps = jnp.finfo(dtype).eps
+        R = jax.vmap(partial(upper_cholesky, floor=eps))(jnp.eye(k, dtype=dtype)[None] - lev)
+        loo = jax.vmap(cholesky_solve)(R, resid)
         sw = jnp.sqrt(w)[:, None]
         loo = jnp.where(sw > 0, loo / jnp.where(sw > 0, sw, 1.0), 0.0)
     return H, 0.5 * (cov + cov.T), jnp.sum(resid**2), loo

@@ -95,9 +95,11 @@ def refined_solve(
     return x
 
 
-def upper_cholesky(G: Float[Array, "k k"]) -> Float[Array, "k k"]:
+def upper_cholesky(G: Float[Array, "k k"], floor=None) -> Float[Array, "k k"]:
     """Upper-triangular ``R`` with ``R^T R = G`` (positive definite), row by row in plain
-    array operations (NaN where ``G`` is not positive definite, as LAPACK's).
+    array operations (NaN where ``G`` is not positive definite, as LAPACK's; with ``floor``
+    every squared pivot is at least ``floor``, which keeps ``R`` finite and invertible for a
+    singular or slightly indefinite ``G``).
 
     No LAPACK kernel: a batched LAPACK Cholesky beside the initialiser's deadlocked XLA:CPU
     under ``vmap`` (two batched LAPACK kernels at once, see _xla_workaround.py), and a while
@@ -109,7 +111,7 @@ def upper_cholesky(G: Float[Array, "k k"]) -> Float[Array, "k k"]:
 
     def row(j, R):
         v = G[j] - R[:, j] @ R  # G[j, :] minus the rows already done (zero rows beyond)
-        pivot = jnp.sqrt(v[j])
+        pivot = jnp.sqrt(v[j] if floor is None else jnp.maximum(v[j], floor))
         return R.at[j].set(jnp.where(idx >= j, v / pivot, 0.0))
 
     return jax.lax.fori_loop(0, k, row, jnp.zeros_like(G))
