@@ -68,13 +68,15 @@ Devices and sharding
       each piece is ``device_put`` on its device and the program launched there
       asynchronously; the pieces are gathered at the end. Every device runs exactly the
       single-device program: no collective anywhere, and in ``"map"`` mode results equal a
-      single-device run bit for bit. Cost: XLA compiles the program once per device (the
-      executable is bound to its device). On CPU, ``"vmap"``-mode programs run one device
-      after the other (measured: a vmapped Kronecker or dual-quaternion study of 3000
-      problems per ``n`` on 2 fake CPU devices hung on its first chunk when both devices
-      ran at once, two batched LAPACK kernels waiting on one thread pool, see
-      ``_xla_workaround.py``); ``"map"``-mode programs (unbatched kernels) run at once, so
-      on CPU the devices pay off for the map-mode refinement only.
+      single-device run bit for bit. The executable is bound to its device: it is compiled
+      once and loaded on the other devices (:func:`jaxcal._executables.copy_to_device`),
+      or, where that fails, compiled once per device, the compiles at once in threads. On
+      CPU, ``"vmap"``-mode programs run one device after the other (measured: a vmapped
+      Kronecker or dual-quaternion study of 3000 problems per ``n`` on 2 fake CPU devices
+      hung on its first chunk when both devices ran at once, two batched LAPACK kernels
+      waiting on one thread pool, see ``_xla_workaround.py``); ``"map"``-mode programs
+      (unbatched kernels) run at once, so on CPU the devices pay off for the map-mode
+      refinement only.
     * ``"spmd"`` (the default on GPU/TPU): the problems are placed with
       ``NamedSharding(mesh, PartitionSpec("trials"))`` on
       ``Mesh(np.array(devices), ("trials",), axis_types=(AxisType.Auto,))`` and one program
