@@ -239,6 +239,7 @@ def compile_times(n=20):
     for name, f in entry.items():
         times = []
         for options in (None, fast):
+            jax.clear_caches()  # cold: the inner jits' traces too (a user's first call)
             t = time.perf_counter()
             jax.jit(lambda A, B, f=f: f(A, B)).lower(p.A, p.B).compile(options)
             times.append(time.perf_counter() - t)

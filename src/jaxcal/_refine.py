@@ -639,8 +639,11 @@ def _refine_single(
             current = _select(i == 4 * per_frame - 1, chosen, carry[:3])
             return ((*current, carry[3]), fits, held_out_errors), None
 
-        shapes = jax.eval_shape(fit_and_record, eye[0], init, _no_solve())[0]
-        fits = jax.tree_util.tree_map(lambda x: jnp.zeros((5, *x.shape), x.dtype), shapes)
+        # statistics()'s outputs, zeros (written by hand: an eval_shape would trace it once
+        # more, ~0.2 s of calibrate()'s trace; a mismatch fails the scan's carry check).
+        zeros = partial(jnp.zeros, dtype=dtype)
+        empty = (*init, _no_solve(), zeros((12, 12)), zeros((12, 12)), zeros(()), zeros(2))
+        fits = jax.tree_util.tree_map(lambda x: jnp.zeros((5, *x.shape), x.dtype), empty)
         held_out_errors = jnp.full((4, 2), jnp.inf, dtype)
         state = (init, fits, held_out_errors)
         (carry, fits, held_out_errors), _ = jax.lax.scan(stage, state, jnp.arange(n_stages))
