@@ -14,7 +14,11 @@ Common random numbers
 
 Compilation and batching
     One XLA program per ``(n, method)`` (and chunk shape), mapped over the trials of a chunk
-    and of all conditions at once (the conditions only change the simulation). Nothing loops
+    and of all conditions at once (the conditions only change the simulation). On CPU it is
+    compiled with :data:`jaxcal._jit_options.BATCH` (XLA:CPU's older fusion code generator):
+    the padded Figure-1 study of all six methods, 1000 trials, 2 CPU devices, two runs each:
+    wall 106.4 / 105.8 s with XLA's defaults, 95.8 / 95.7 s with it (compile 22.1 -> 16.9 s,
+    solve 78.2 -> 74.2 s in the second pair). Nothing loops
     over trials or poses in Python. ``map_mode``:
 
     * ``"vmap"``: one batched program. Under ``vmap`` the Levenberg--Marquardt while-loop of
@@ -145,6 +149,7 @@ import numpy as np
 from ._calibrate import calibrate
 from ._dual_quaternion_solver import dual_quaternion
 from ._executables import copy_to_device
+from ._jit_options import BATCH
 from ._kronecker import kronecker
 from ._shah import shah
 from ._simulate import NOISE_CONDITIONS, PAPER_NOISE, NoiseModel, simulate_problem
@@ -609,6 +614,7 @@ class _Executor:
         self._compiled: dict = {}
         self.compile_seconds: dict = {}
         self.copied_executables = 0  # dispatch: programs loaded, not compiled, per device
+        self.compiler_options = dict(BATCH) if self.platform == "cpu" else None
 
     @property
     def n_devices(self) -> int:
@@ -646,13 +652,17 @@ class _Executor:
         lowered = [fn.lower(*args) for _, args, _ in missing]
         compiled = [None] * len(missing)
         if missing[0][2] is not None and len(missing) > 1:
-            compiled[0] = lowered[0].compile()
+            compiled[0] = lowered[0].compile(self.compiler_options)
             for i, (_, _, device) in enumerate(missing[1:], start=1):
                 compiled[i] = copy_to_device(compiled[0], device)
             self.copied_executables += sum(exe is not None for exe in compiled[1:])
         todo = [i for i, exe in enumerate(compiled) if exe is None]
         with ThreadPoolExecutor(max(len(todo), 1)) as pool:
-            for i, exe in zip(todo, pool.map(lambda i: lowered[i].compile(), todo), strict=True):
+            for i, exe in zip(
+                todo,
+                pool.map(lambda i: lowered[i].compile(self.compiler_options), todo),
+                strict=True,
+            ):
                 compiled[i] = exe
         self._compiled.update({m[0]: exe for m, exe in zip(missing, compiled, strict=True)})
         elapsed = time.perf_counter() - t0
