@@ -18,8 +18,8 @@ Compilation and batching
     compiled with :data:`jaxcal._jit_options.BATCH` (XLA:CPU's older fusion code generator):
     the padded Figure-1 study of all six methods, 1000 trials, 2 CPU devices, two runs each:
     wall 106.4 / 105.8 s with XLA's defaults, 95.8 / 95.7 s with it (compile 22.1 -> 16.9 s,
-    solve 78.2 -> 74.2 s in the second pair). Nothing loops
-    over trials or poses in Python. ``map_mode``:
+    solve 78.2 -> 74.2 s in the second pair). Nothing loops over trials or poses in Python.
+    ``map_mode``:
 
     * ``"vmap"``: one batched program. Under ``vmap`` the Levenberg--Marquardt while-loop of
       the refinement runs every problem of the batch until the slowest one has converged.
@@ -649,20 +649,17 @@ class _Executor:
         if not missing:
             return
         t0 = time.perf_counter()
-        lowered = [fn.lower(*args) for _, args, _ in missing]
         compiled = [None] * len(missing)
         if missing[0][2] is not None and len(missing) > 1:
-            compiled[0] = lowered[0].compile(self.compiler_options)
+            compiled[0] = fn.lower(*missing[0][1]).compile(self.compiler_options)
             for i, (_, _, device) in enumerate(missing[1:], start=1):
                 compiled[i] = copy_to_device(compiled[0], device)
             self.copied_executables += sum(exe is not None for exe in compiled[1:])
         todo = [i for i, exe in enumerate(compiled) if exe is None]
+        lowered = [fn.lower(*missing[i][1]) for i in todo]  # in this thread: tracing holds the GIL
         with ThreadPoolExecutor(max(len(todo), 1)) as pool:
-            for i, exe in zip(
-                todo,
-                pool.map(lambda i: lowered[i].compile(self.compiler_options), todo),
-                strict=True,
-            ):
+            done = pool.map(lambda low: low.compile(self.compiler_options), lowered)
+            for i, exe in zip(todo, done, strict=True):
                 compiled[i] = exe
         self._compiled.update({m[0]: exe for m, exe in zip(missing, compiled, strict=True)})
         elapsed = time.perf_counter() - t0
