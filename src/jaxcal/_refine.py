@@ -603,9 +603,6 @@ def _refine_single(
             tied = rot <= (1.0 + FRAME_TIE) * jnp.min(rot)
             return jnp.argmin(jnp.where(tied, trans, jnp.inf))
 
-        def fit_and_record(onehot, carry, result):
-            return statistics(onehot, carry, result, leave_one_out=True)
-
         def stage(state, i):
             current, fits, held_out_errors = state
             choosing = i < 4 * per_frame
@@ -621,7 +618,7 @@ def _refine_single(
             ends_frame = choosing & (i % per_frame == per_frame - 1)
 
             def record(fits, held_out_errors):
-                out, errors = fit_and_record(eye[f], carry, result)
+                out, errors = statistics(eye[f], carry, result, leave_one_out=True)
                 slot = jnp.where(choosing, f, 4)
                 fits = jax.tree_util.tree_map(lambda a, b: a.at[slot].set(b), fits, out)
                 errors = jnp.where(choosing, errors, held_out_errors[f])
