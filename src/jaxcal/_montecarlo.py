@@ -206,7 +206,9 @@ class StudyResult:
     ``float64``. ``complete`` is ``False`` when the study was interrupted; then ``trials``
     (the last axis) holds only the chunks that finished, out of ``trials_requested``.
     ``seconds``: wall time. ``info``: the configuration (noise, dtype, devices, the map and
-    shard modes chosen) and ``timings`` (compile and run seconds per ``(n, method)``).
+    shard modes chosen) and ``timings`` (compile and run seconds per ``(n, method)``,
+    simulation seconds per ``n``, and ``copied_executables``: programs loaded on another
+    device instead of compiled there, see :func:`jaxcal._executables.copy_to_device`).
     """
 
     conditions: tuple[str, ...]
