@@ -298,3 +298,66 @@ def test_traced_step_limit_equals_a_static_one(limit):
         assert int(traced[2]) == limit and traced[3] == optx.RESULTS.nonlinear_max_steps_reached
     else:
         assert int(traced[2]) < 100 and traced[3] == optx.RESULTS.successful
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_log_gauss_newton_equals_the_jacobians_normal_equations(seed):
+    """``_log_gauss_newton``'s ``(r, J^T J, J^T r)`` from sums over poses equal those of the
+    formed Jacobian, at the linear solution, at loop errors near 180 degrees and away from
+    the centre, with per-pose weights (some 0)."""
+    A, B, X, Z, _ = _problem(seed)
+    n = A.shape[0]
+    flip = jaxcal.make_pose(jnp.diag(jnp.array([1.0, -1.0, -1.0])), jnp.zeros(3))
+    W = jax.random.normal(jax.random.key(seed), (n, 6, 6))
+    sqrt_w = jnp.linspace(0.0, 1.0, n)
+    ys = [jnp.zeros(12), 1e-2 * jax.random.normal(jax.random.key(7), (12,))]
+    ys.append(jnp.concatenate([jnp.ones(3), 1.2 * _unit(3), -jnp.ones(3), 1.9 * _unit(4)]))
+    for XX in (X, X @ flip):
+        for y in ys:
+            args = (A, B, XX, Z, W, sqrt_w)
+            r, J = _refine._log_residuals_and_jacobian(y, args)
+            J = J.reshape(-1, 12)
+            r2, N, g = jax.jit(_refine._log_gauss_newton)(y, args)
+            np.testing.assert_allclose(r2, r, rtol=0, atol=1e-15 * float(jnp.max(jnp.abs(r))))
+            N_ref, g_ref = J.T @ J, J.T @ r.reshape(-1)
+            np.testing.assert_allclose(N, N_ref, rtol=0, atol=1e-13 * float(jnp.max(N_ref)))
+            g_scale = float(jnp.max(jnp.abs(g_ref)))
+            np.testing.assert_allclose(g, g_ref, rtol=0, atol=1e-13 * g_scale)
+
+
+@pytest.mark.parametrize("dtype", [jnp.float64, jnp.float32])
+def test_normal_equations_lm_follows_optimistix_lm(dtype):
+    """``NormalEquationsLevenbergMarquardt`` (closed-form normal equations) takes the steps
+    of ``optimistix.LevenbergMarquardt`` on the whitened log residuals: the same number of
+    steps, status and end point to round-off, from the linear start and from a poor one,
+    fused and not (float32: the end points to its tolerance)."""
+    A, B, X, Z, _ = _problem(3, n=10)
+    # translations in units of their size, as refine() normalises them
+    s = float(jnp.median(jnp.linalg.norm(A[:, :3, 3], axis=-1)))
+    A, B, X, Z = (jnp.asarray(a.at[..., :3, 3].divide(s), dtype) for a in (A, B, X, Z))
+    n = A.shape[0]
+    W = (jnp.broadcast_to(jnp.eye(6), (n, 6, 6)) * 30.0).astype(dtype)
+    sqrt_w = jnp.linspace(0.5, 1.0, n).astype(dtype)
+    poor = X @ jaxcal.se3_exp(jnp.asarray([0.1, -0.2, 0.1, 0.3, 0.2, -0.1], dtype))
+    rtol, atol = _refine._tolerances(dtype)
+
+    @partial(jax.jit, static_argnums=(1, 2))
+    def solve(args, fused, closed_form):
+        gauss_newton = _refine._log_gauss_newton if closed_form else None
+        solver = _lm.levenberg_marquardt(rtol, atol, fused, gauss_newton)
+        y0 = jnp.zeros(12, dtype)
+        sol = optx.least_squares(
+            _refine._dense_residuals, solver, y0, args=args, max_steps=100, throw=False
+        )
+        return sol.value, sol.stats["num_steps"], sol.result
+
+    for X0 in (X, poor):
+        args = (A, B, X0, Z, W, sqrt_w)
+        for fused in (False, True):
+            y_a, steps_a, result_a = solve(args, fused, False)
+            y_b, steps_b, result_b = solve(args, fused, True)
+            assert result_a == result_b == optx.RESULTS.successful
+            assert int(steps_a) == int(steps_b)
+            tol = 1e-12 if dtype == jnp.float64 else 2e-5
+            scale = 1 + float(jnp.max(jnp.abs(y_a)))
+            np.testing.assert_allclose(y_b, y_a, rtol=0, atol=tol * scale)

@@ -20,7 +20,15 @@ problem's normalised units), not ``eps``. Measured (``weighting="given"``, n = 1
 raising the loss by ~1e-12 (~100 eps of it) and shrinking the step by 4, until the step was
 1e-19; with the step-size case every restart stops after 2 steps, and from the linear start
 the slowest of 200 problems took 10 steps instead of 28.
+
+:class:`NormalEquationsLevenbergMarquardt` is the same Levenberg--Marquardt on residuals whose
+Gauss--Newton normal equations have a closed form (the refinement's whitened ``log(E_i)``):
+optimistix's LM linearises the residual at every step and lineax forms ``J^T J`` from it,
+which cost the one-problem LM step at n = 30 twice the closed form's time.
 """
+
+from collections.abc import Callable
+from functools import partial
 
 import equinox as eqx
 import equinox.internal as eqxi
@@ -146,16 +154,123 @@ class FusedNormalCholesky(lx.Normal):
         return inner_state, eqxi.Static(True), lx.conj(lin_op.transpose()), options
 
 
-def levenberg_marquardt(rtol: float, atol: float, fused: bool = False) -> optx.LevenbergMarquardt:
+def levenberg_marquardt(
+    rtol: float, atol: float, fused: bool = False, gauss_newton: Callable | None = None
+) -> optx.AbstractLeastSquaresSolver:
     """``optimistix.LevenbergMarquardt`` (RMS norm, Cholesky of the normal equations:
     :class:`LadderCholesky`, or with ``fused`` :class:`FusedNormalCholesky`) with
-    :class:`RoundoffTrustRegion` as its search."""
+    :class:`RoundoffTrustRegion` as its search; with ``gauss_newton`` the same on normal
+    equations in closed form (:class:`NormalEquationsLevenbergMarquardt`; ``fused``: its
+    factorisation in array operations, :class:`FusedCholesky`)."""
+    search = RoundoffTrustRegion(rtol=rtol, atol=atol)
+    if gauss_newton is not None:
+        cholesky = FusedCholesky() if fused else LadderCholesky()
+        return NormalEquationsLevenbergMarquardt(
+            rtol, atol, optx.rms_norm, gauss_newton, search, optx.DampedNewtonDescent(cholesky)
+        )
     linear_solver = FusedNormalCholesky() if fused else lx.Normal(LadderCholesky())
     solver = optx.LevenbergMarquardt(
         rtol=rtol, atol=atol, norm=optx.rms_norm, linear_solver=linear_solver
     )
-    search = RoundoffTrustRegion(rtol=rtol, atol=atol)
     return eqx.tree_at(lambda s: s.search, solver, search)
+
+
+class _NormalEquationsState(eqx.Module):
+    first_step: jax.Array
+    y_eval: jax.Array
+    search_state: eqx.Module
+    f_info: optx.FunctionInfo.EvalGradHessian  # at the last accepted point
+    residual: jax.Array  # the residual vector there (for the termination test)
+    descent_state: eqx.Module
+    terminate: jax.Array
+    result: optx.RESULTS
+
+
+class NormalEquationsLevenbergMarquardt(optx.AbstractLeastSquaresSolver):
+    """Levenberg--Marquardt with the Gauss--Newton normal equations given in closed form.
+
+    ``gauss_newton(y, args) -> (r, N, g)``: the residual ``r = fn(y, args)``, ``N = J^T J``
+    and ``g = J^T r`` (``J = dr/dy``). Each step evaluates it once at the trial point; the
+    trust region (``search``, e.g. :class:`RoundoffTrustRegion`) predicts the reduction
+    from the last accepted point's ``g . d + d^T N d / 2`` (the Gauss--Newton model, what
+    optimistix's least-squares form ``(|J d + r|^2 - |r|^2) / 2`` computes), and the step is
+    optimistix's damped Newton descent ``-(N + I / step_size)^-1 g``. Accepting, stopping
+    (optimistix's Cauchy test on ``y`` and on the residual vector) and the step size follow
+    ``optimistix.LevenbergMarquardt`` step for step; what changes is how ``J^T J`` is formed:
+    ``optimistix.LevenbergMarquardt`` linearises ``fn`` at every step and lineax
+    materialises ``J`` by pushing the basis vectors through it before forming its Gram
+    matrix: for the refinement's whitened log residuals (``jaxcal._refine._log_gauss_newton``:
+    sums of 6 x 6 products over poses) one step at n = 30 took 43.3 us
+    that way and 20.1 us this way (one problem at a time, 500 problems). ``fn`` itself serves
+    ``optimistix.least_squares``'s implicit-function gradients only.
+    """
+
+    rtol: float
+    atol: float
+    norm: Callable = optx.rms_norm
+    gauss_newton: Callable = eqx.field(static=True, default=None)
+    search: optx.AbstractSearch = eqx.field(default=None)
+    descent: optx.AbstractDescent = eqx.field(default=None)
+
+    def _f_info(self, y, args):
+        r, N, g = self.gauss_newton(y, args)
+        hessian = lx.MatrixLinearOperator(N, lx.positive_semidefinite_tag)
+        return optx.FunctionInfo.EvalGradHessian(0.5 * jnp.sum(r * r), g, hessian), r
+
+    def init(self, fn, y, args, options, f_struct, aux_struct, tags):
+        if aux_struct is not None:
+            raise ValueError("NormalEquationsLevenbergMarquardt takes no auxiliary output")
+        f_info_struct, r_struct = eqx.filter_eval_shape(self._f_info, y, args)
+        f_info = jax.tree_util.tree_map(lambda s: jnp.zeros(s.shape, s.dtype), f_info_struct)
+        return _NormalEquationsState(
+            first_step=jnp.array(True),
+            y_eval=y,
+            search_state=self.search.init(y, f_info_struct),
+            f_info=f_info,
+            residual=jnp.zeros(r_struct.shape, r_struct.dtype),
+            descent_state=self.descent.init(y, f_info_struct),
+            terminate=jnp.array(False),
+            result=optx.RESULTS.successful,
+        )
+
+    def step(self, fn, y, args, options, state, tags):
+        f_eval_info, r_eval = self._f_info(state.y_eval, args)
+        step_size, accept, search_result, search_state = self.search.step(
+            state.first_step, y, state.y_eval, state.f_info, f_eval_info, state.search_state
+        )
+        # optimistix's Cauchy termination, on an accepted step.
+        y_diff, r_diff = state.y_eval - y, r_eval - state.residual
+        y_scale = self.atol + self.rtol * jnp.abs(state.y_eval)
+        r_scale = self.atol + self.rtol * jnp.abs(r_eval)
+        converged = (self.norm(jnp.abs(y_diff) / y_scale) < 1) & (
+            self.norm(jnp.abs(r_diff) / r_scale) < 1
+        )
+        keep = partial(jax.tree_util.tree_map, partial(jnp.where, accept))
+        y = jnp.where(accept, state.y_eval, y)
+        f_info = keep(f_eval_info, state.f_info)
+        residual = jnp.where(accept, r_eval, state.residual)
+        descent_state = self.descent.query(y, f_info, state.descent_state)
+        y_descent, descent_result = self.descent.step(step_size, descent_state)
+        result = optx.RESULTS.where(
+            search_result == optx.RESULTS.successful, descent_result, search_result
+        )
+        new_state = _NormalEquationsState(
+            first_step=jnp.array(False),
+            y_eval=y + y_descent,
+            search_state=search_state,
+            f_info=f_info,
+            residual=residual,
+            descent_state=descent_state,
+            terminate=accept & converged,
+            result=result,
+        )
+        return y, new_state, None
+
+    def terminate(self, fn, y, args, options, state, tags):
+        return state.terminate, state.result
+
+    def postprocess(self, fn, y, aux, args, options, state, tags, result):
+        return y, aux, {}
 
 
 class StepLimit(optx.AbstractLeastSquaresSolver):

@@ -274,37 +274,59 @@ def orthonormal_rotations(T: Float[Array, "*batch 4 4"], iterations: int = 3):
     return T.at[..., :3, :3].set(R)
 
 
-def _log_residuals_and_jacobian(y, args, fused: bool = False):
-    """``(r, dr/dy)`` of :func:`_residuals` for a per-pose whitening ``W`` (n, 6, 6).
+def _log_linearisation(y, args):
+    """``(r, P, Ad, Jx, Jz)`` of :func:`_residuals` for a per-pose whitening ``W`` (n, 6, 6):
+    ``r = _residuals(y, args)`` and ``dr_i/dy = P_i [Jx, -Ad_i Jz]``.
 
     With ``X = X_c exp(dx)``, ``Z = Z_c exp(dz)`` and ``xi_i = log(E_i)``: a change ``d`` of
     ``dx`` moves ``X`` by the right increment ``J_r(dx) d`` and ``E_i`` by the same, one of
     ``dz`` moves ``Z`` by ``J_r(dz) d`` and ``E_i`` by the right increment
     ``-Ad((B_i E_i)^-1) J_r(dz) d`` (``E_i = B_i^-1 Z^-1 A_i X``). So
-    ``dxi_i/dy = L_i [J_r(dx), -Ad((B_i E_i)^-1) J_r(dz)]`` with
-    ``L_i = J_r(xi_i)^-1``, all in closed form (:func:`se3_right_jacobian`,
-    :func:`se3_inverse_right_jacobian`; ``jax.jacfwd`` through the loop took 7x longer to
-    run, measured on 1000 problems x 20 poses). Exact for every ``y`` when the data's
-    rotations are (see :func:`orthonormal_rotations`). ``fused``: the products grouped for
-    an LM loop compiled as one kernel (:func:`_solve_round`).
+    ``dxi_i/dy = L_i [J_r(dx), -Ad((B_i E_i)^-1) J_r(dz)]`` with ``L_i = J_r(xi_i)^-1``, all
+    in closed form (:func:`se3_right_jacobian`, :func:`se3_inverse_right_jacobian`;
+    ``jax.jacfwd`` through the loop took 7x longer to run, measured on 1000 problems x 20
+    poses): ``P_i = sqrt(w_i) W_i L_i``, ``Ad_i = Ad((B_i E_i)^-1)``, ``Jx, Jz = J_r(dx),
+    J_r(dz)``. Exact for every ``y`` when the data's rotations are (see
+    :func:`orthonormal_rotations`).
     """
     A, B, Xc, Zc, W, sqrt_w = args
     E = loop_errors(A, B, Xc @ se3_exp(y[:6]), Zc @ se3_exp(y[6:]))
     xi = se3_log(E)
-    L = se3_inverse_right_jacobian(xi)  # (n, 6, 6)
+    P = (W @ se3_inverse_right_jacobian(xi)) * sqrt_w[:, None, None]
     Jx, Jz = se3_right_jacobian(y.reshape(2, 6))
-    Ad_z = adjoint(se3_inverse(B @ E))
+    Ad = adjoint(se3_inverse(B @ E))
     r = jnp.einsum("nij,nj->ni", W, xi) * sqrt_w[:, None]
-    if not fused:
-        J_log = jnp.concatenate([L @ Jx, -(L @ Ad_z) @ Jz], axis=-1)  # (n, 6, 12)
-        return r, (W @ J_log) * sqrt_w[:, None, None]
-    # The same as products of (n, 6, 6) stacks only: with Jx, Jz unbatched XLA forms
-    # (6n, 6) x (6, 6) and (n, 6, 6) x (n, 6, 12) products, which it runs through Eigen
-    # (see jaxcal._lm.FusedNormalCholesky).
-    Jx, Jz = (jnp.broadcast_to(J, L.shape) for J in (Jx, Jz))
-    WL = W @ L
-    J_w = jnp.concatenate([WL @ Jx, -(WL @ Ad_z) @ Jz], axis=-1)
-    return r, J_w * sqrt_w[:, None, None]
+    return r, P, Ad, Jx, Jz
+
+
+def _log_residuals_and_jacobian(y, args):
+    """``(r, dr/dy)`` of :func:`_residuals` for a per-pose whitening ``W`` (n, 6, 6): the
+    (n, 6, 12) Jacobian of :func:`_log_linearisation`."""
+    r, P, Ad, Jx, Jz = _log_linearisation(y, args)
+    return r, jnp.concatenate([P @ Jx, -(P @ Ad) @ Jz], axis=-1)
+
+
+def _log_gauss_newton(y, args):
+    """``(r, J^T J, J^T r)`` of :func:`_residuals` for a per-pose whitening ``W`` (n, 6, 6),
+    from sums over poses.
+
+    With :func:`_log_residuals_and_jacobian`'s ``J_i = P_i [Jx, -Ad_i Jz]`` (``P_i =
+    sqrt(w_i) W_i L_i``) and ``Q_i = P_i^T P_i``: ``J^T J = [[Jx^T S_0 Jx, -Jx^T S_1 Jz],
+    [., Jz^T S_2 Jz]]`` with ``S_0 = sum_i Q_i``, ``S_1 = sum_i Q_i Ad_i``, ``S_2 = sum_i
+    Ad_i^T Q_i Ad_i``, and ``J^T r = [Jx^T sum_i P_i^T r_i, -Jz^T sum_i Ad_i^T P_i^T r_i]``:
+    four products of (n, 6, 6) stacks instead of forming the (6n, 12) ``J`` and its Gram
+    matrix (the LM's normal equations, see :class:`jaxcal._lm.NormalEquationsLevenbergMarquardt`).
+    """
+    r, P, Ad, Jx, Jz = _log_linearisation(y, args)
+    Pt, Adt = jnp.swapaxes(P, -1, -2), jnp.swapaxes(Ad, -1, -2)
+    Q = Pt @ P
+    QA = Q @ Ad
+    S0, S1, S2 = jnp.sum(Q, axis=0), jnp.sum(QA, axis=0), jnp.sum(Adt @ QA, axis=0)
+    Pr = jnp.sum(Pt * r[:, None, :], axis=-1)
+    gx, gz = jnp.sum(Pr, axis=0), jnp.sum(jnp.sum(Adt * Pr[:, None, :], axis=-1), axis=0)
+    xz = -(Jx.T @ S1 @ Jz)
+    N = jnp.block([[Jx.T @ S0 @ Jx, xz], [xz.T, Jz.T @ S2 @ Jz]])
+    return r, N, jnp.concatenate([Jx.T @ gx, -(Jz.T @ gz)])
 
 
 def paper_system(A, B, entry_weights, sqrt_w) -> Float[Array, "25 25"]:
@@ -392,13 +414,11 @@ def _paper_residuals(y, args, fused: bool = False):
     return r_c + (matvec(R[:, :24], d) if fused else R[:, :24] @ d)
 
 
-# The LM's residuals, linearised once per step (see dense_jacobian), and their forms for an
-# LM loop compiled as one kernel (see _solve_round).
+# The LM's residuals, linearised once per step (see dense_jacobian; the log residuals' for the
+# implicit-function gradients only: their LM works on _log_gauss_newton), and the paper
+# system's form for an LM loop compiled as one kernel (see _solve_round).
 _dense_residuals = dense_jacobian(_residuals, _log_residuals_and_jacobian)
 _dense_paper_residuals = dense_jacobian(_paper_residuals)
-_fused_dense_residuals = dense_jacobian(
-    _residuals, partial(_log_residuals_and_jacobian, fused=True), fused=True
-)
 _fused_dense_paper_residuals = dense_jacobian(partial(_paper_residuals, fused=True), fused=True)
 
 
@@ -409,22 +429,26 @@ def _solve_round(A, B, Xc, Zc, W, sqrt_w, max_steps: int, fused: bool = False, l
     the same compiled loop to the next (:class:`jaxcal._lm.StepLimit`).
 
     The paper's weighting (``W`` an entry-weight vector) solves the 25-residual form of
-    :func:`paper_system`; the whitened ``log(E_i)`` residuals are solved as they are.
+    :func:`paper_system` (``optimistix.LevenbergMarquardt``); the whitened ``log(E_i)``
+    residuals are solved as they are, on their normal equations in closed form
+    (:func:`_log_gauss_newton`, :class:`jaxcal._lm.NormalEquationsLevenbergMarquardt`: the
+    same steps to round-off; one LM step at n = 30, one problem at a time, 43.3 -> 20.1 us).
     ``fused`` (one problem, not vmapped): the LM's loop without LAPACK kernels and large
     matrix products, which XLA:CPU compiles as one kernel (see
     :class:`jaxcal._lm.FusedNormalCholesky`); the same numbers to round-off.
     """
-    solver = levenberg_marquardt(*_tolerances(A.dtype), fused=fused)
-    if limit is not None:
-        solver = StepLimit(solver, limit)
+    tolerances = _tolerances(A.dtype)
     if W.ndim == 1:
         R = paper_system(A, B, W, sqrt_w)
         v_c = jnp.concatenate([Xc[:3].reshape(12), Zc[:3].reshape(12), jnp.ones(1, A.dtype)])
         fn = _fused_dense_paper_residuals if fused else _dense_paper_residuals
         args = (R, R @ v_c, Xc, Zc)
+        solver = levenberg_marquardt(*tolerances, fused=fused)
     else:
-        fn = _fused_dense_residuals if fused else _dense_residuals
-        args = (A, B, Xc, Zc, W, sqrt_w)
+        fn, args = _dense_residuals, (A, B, Xc, Zc, W, sqrt_w)
+        solver = levenberg_marquardt(*tolerances, fused, _log_gauss_newton)
+    if limit is not None:
+        solver = StepLimit(solver, limit)
     sol = optx.least_squares(
         fn, solver, jnp.zeros(12, A.dtype), args=args, max_steps=max_steps, throw=False
     )
