@@ -165,9 +165,8 @@ def levenberg_marquardt(
     search = RoundoffTrustRegion(rtol=rtol, atol=atol)
     if gauss_newton is not None:
         cholesky = FusedCholesky() if fused else LadderCholesky()
-        return NormalEquationsLevenbergMarquardt(
-            rtol, atol, optx.rms_norm, gauss_newton, search, optx.DampedNewtonDescent(cholesky)
-        )
+        descent = optx.DampedNewtonDescent(cholesky)
+        return NormalEquationsLevenbergMarquardt(rtol, atol, gauss_newton, search, descent)
     linear_solver = FusedNormalCholesky() if fused else lx.Normal(LadderCholesky())
     solver = optx.LevenbergMarquardt(
         rtol=rtol, atol=atol, norm=optx.rms_norm, linear_solver=linear_solver
@@ -207,10 +206,10 @@ class NormalEquationsLevenbergMarquardt(optx.AbstractLeastSquaresSolver):
 
     rtol: float
     atol: float
+    gauss_newton: Callable = eqx.field(static=True)
+    search: optx.AbstractSearch
+    descent: optx.AbstractDescent
     norm: Callable = optx.rms_norm
-    gauss_newton: Callable = eqx.field(static=True, default=None)
-    search: optx.AbstractSearch = eqx.field(default=None)
-    descent: optx.AbstractDescent = eqx.field(default=None)
 
     def _f_info(self, y, args):
         r, N, g = self.gauss_newton(y, args)
