@@ -140,26 +140,31 @@ def test_roundoff_trust_region_stops_at_the_optimum(weighting):
     np.testing.assert_allclose(again.X, r.X, rtol=0, atol=1e-9 * scale)
 
 
+def _log_residual_cases(seed, smallest_weight):
+    """``(y, args)`` of the whitened log residuals: a random whitening, pose weights from
+    ``smallest_weight`` to 1, at the linear solution and with loop errors near 180 degrees,
+    each at ``y`` = 0, of 1e-2 and of ~2 rad."""
+    A, B, X, Z, _ = _problem(seed)
+    n = A.shape[0]
+    flip = jaxcal.make_pose(jnp.diag(jnp.array([1.0, -1.0, -1.0])), jnp.zeros(3))
+    W = jax.random.normal(jax.random.key(seed), (n, 6, 6))
+    sqrt_w = jnp.linspace(smallest_weight, 1.0, n)
+    ys = [jnp.zeros(12), 1e-2 * jax.random.normal(jax.random.key(7), (12,))]
+    ys.append(jnp.concatenate([jnp.ones(3), 1.2 * _unit(3), -jnp.ones(3), 1.9 * _unit(4)]))
+    return [(y, (A, B, XX, Z, W, sqrt_w)) for XX in (X, X @ flip) for y in ys]
+
+
 @pytest.mark.parametrize("seed", [0, 1])
 def test_log_jacobian_matches_autodiff(seed):
     """The closed-form Jacobian of the whitened ``log(E_i)`` residuals equals ``jax.jacfwd``
     at the linear solution, at loop errors near 180 degrees, at the truth (tiny errors)
     and away from the centre (``y`` of 1e-2 and of ~2 rad)."""
-    A, B, X, Z, _ = _problem(seed)
-    n = A.shape[0]
-    flip = jaxcal.make_pose(jnp.diag(jnp.array([1.0, -1.0, -1.0])), jnp.zeros(3))
-    W = jax.random.normal(jax.random.key(seed), (n, 6, 6))
-    sqrt_w = jnp.linspace(0.5, 1.0, n)
-    ys = [jnp.zeros(12), 1e-2 * jax.random.normal(jax.random.key(7), (12,))]
-    ys.append(jnp.concatenate([jnp.ones(3), 1.2 * _unit(3), -jnp.ones(3), 1.9 * _unit(4)]))
-    for XX, ZZ in ((X, Z), (X @ flip, Z)):
-        for y in ys:
-            args = (A, B, XX, ZZ, W, sqrt_w)
-            J_auto = jax.jacfwd(lambda y, a=args: _refine._residuals(y, a))(y)
-            r, J = _refine._log_residuals_and_jacobian(y, args)
-            np.testing.assert_array_equal(r, _refine._residuals(y, args))
-            scale = float(jnp.max(jnp.abs(J_auto)))
-            np.testing.assert_allclose(J, J_auto, rtol=0, atol=1e-13 * scale)
+    for y, args in _log_residual_cases(seed, smallest_weight=0.5):
+        J_auto = jax.jacfwd(lambda y, a=args: _refine._residuals(y, a))(y)
+        r, J = _refine._log_residuals_and_jacobian(y, args)
+        np.testing.assert_array_equal(r, _refine._residuals(y, args))
+        scale = float(jnp.max(jnp.abs(J_auto)))
+        np.testing.assert_allclose(J, J_auto, rtol=0, atol=1e-13 * scale)
 
 
 def test_log_residual_lm_on_rounded_rotations():
@@ -305,24 +310,15 @@ def test_log_gauss_newton_equals_the_jacobians_normal_equations(seed):
     """``_log_gauss_newton``'s ``(r, J^T J, J^T r)`` from sums over poses equal those of the
     formed Jacobian, at the linear solution, at loop errors near 180 degrees and away from
     the centre, with per-pose weights (some 0)."""
-    A, B, X, Z, _ = _problem(seed)
-    n = A.shape[0]
-    flip = jaxcal.make_pose(jnp.diag(jnp.array([1.0, -1.0, -1.0])), jnp.zeros(3))
-    W = jax.random.normal(jax.random.key(seed), (n, 6, 6))
-    sqrt_w = jnp.linspace(0.0, 1.0, n)
-    ys = [jnp.zeros(12), 1e-2 * jax.random.normal(jax.random.key(7), (12,))]
-    ys.append(jnp.concatenate([jnp.ones(3), 1.2 * _unit(3), -jnp.ones(3), 1.9 * _unit(4)]))
-    for XX in (X, X @ flip):
-        for y in ys:
-            args = (A, B, XX, Z, W, sqrt_w)
-            r, J = _refine._log_residuals_and_jacobian(y, args)
-            J = J.reshape(-1, 12)
-            r2, N, g = jax.jit(_refine._log_gauss_newton)(y, args)
-            np.testing.assert_allclose(r2, r, rtol=0, atol=1e-15 * float(jnp.max(jnp.abs(r))))
-            N_ref, g_ref = J.T @ J, J.T @ r.reshape(-1)
-            np.testing.assert_allclose(N, N_ref, rtol=0, atol=1e-13 * float(jnp.max(N_ref)))
-            g_scale = float(jnp.max(jnp.abs(g_ref)))
-            np.testing.assert_allclose(g, g_ref, rtol=0, atol=1e-13 * g_scale)
+    for y, args in _log_residual_cases(seed, smallest_weight=0.0):
+        r, J = _refine._log_residuals_and_jacobian(y, args)
+        J = J.reshape(-1, 12)
+        r2, N, g = jax.jit(_refine._log_gauss_newton)(y, args)
+        np.testing.assert_allclose(r2, r, rtol=0, atol=1e-15 * float(jnp.max(jnp.abs(r))))
+        N_ref, g_ref = J.T @ J, J.T @ r.reshape(-1)
+        np.testing.assert_allclose(N, N_ref, rtol=0, atol=1e-13 * float(jnp.max(N_ref)))
+        g_scale = float(jnp.max(jnp.abs(g_ref)))
+        np.testing.assert_allclose(g, g_ref, rtol=0, atol=1e-13 * g_scale)
 
 
 @pytest.mark.parametrize("dtype", [jnp.float64, jnp.float32])
