@@ -23,8 +23,8 @@ the slowest of 200 problems took 10 steps instead of 28.
 
 :class:`NormalEquationsLevenbergMarquardt` is the same Levenberg--Marquardt on residuals whose
 Gauss--Newton normal equations have a closed form (the refinement's whitened ``log(E_i)``):
-optimistix's LM linearises the residual at every step and lineax forms ``J^T J`` from it,
-which cost the one-problem LM step at n = 30 twice the closed form's time.
+optimistix's LM linearises the residual at every step and lineax forms ``J^T J`` from it:
+one LM step of one problem at n = 30 took 43.3 us that way, 20.1 us in closed form.
 """
 
 from collections.abc import Callable
@@ -195,13 +195,16 @@ class NormalEquationsLevenbergMarquardt(optx.AbstractLeastSquaresSolver):
     optimistix's least-squares form ``(|J d + r|^2 - |r|^2) / 2`` computes), and the step is
     optimistix's damped Newton descent ``-(N + I / step_size)^-1 g``. Accepting, stopping
     (optimistix's Cauchy test on ``y`` and on the residual vector) and the step size follow
-    ``optimistix.LevenbergMarquardt`` step for step; what changes is how ``J^T J`` is formed:
+    ``optimistix.LevenbergMarquardt`` step for step; what changes is how ``J^T J`` is formed.
     ``optimistix.LevenbergMarquardt`` linearises ``fn`` at every step and lineax
     materialises ``J`` by pushing the basis vectors through it before forming its Gram
-    matrix: for the refinement's whitened log residuals (``jaxcal._refine._log_gauss_newton``:
-    sums of 6 x 6 products over poses) one step at n = 30 took 43.3 us
-    that way and 20.1 us this way (one problem at a time, 500 problems). ``fn`` itself serves
-    ``optimistix.least_squares``'s implicit-function gradients only.
+    matrix; for the refinement's whitened log residuals, whose normal equations are sums of
+    6 x 6 products over poses (``jaxcal._refine._log_gauss_newton``), one step at n = 30
+    took 43.3 us that way and takes 20.1 us this way (one problem at a time, 500 problems).
+    ``fn`` itself serves ``optimistix.least_squares``'s implicit-function gradients only.
+    The descent is queried at every step with the last accepted point's information (for
+    ``optimistix.DampedNewtonDescent``, which only stores it, the same as querying it on
+    acceptance).
     """
 
     rtol: float
