@@ -19,6 +19,7 @@ from hypothesis import strategies as st
 import jaxcal
 from jaxcal import _lm, _refine
 from jaxcal._se3 import se3_exp_minus_identity
+from jaxcal._solution import translation_scale
 
 
 def _problem(seed, n=7, noise=1e-2):
@@ -329,7 +330,7 @@ def test_normal_equations_lm_follows_optimistix_lm(dtype):
     fused and not (float32: the end points to its tolerance)."""
     A, B, X, Z, _ = _problem(3, n=10)
     # translations in units of their size, as refine() normalises them
-    s = float(jnp.median(jnp.linalg.norm(A[:, :3, 3], axis=-1)))
+    s = float(translation_scale(A, B, jnp.ones(A.shape[0])))
     A, B, X, Z = (jnp.asarray(a.at[..., :3, 3].divide(s), dtype) for a in (A, B, X, Z))
     n = A.shape[0]
     W = (jnp.broadcast_to(jnp.eye(6), (n, 6, 6)) * 30.0).astype(dtype)
