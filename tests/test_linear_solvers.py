@@ -563,6 +563,25 @@ def test_kronecker_solves_the_papers_tall_system(weighted):
     np.testing.assert_allclose(np.asarray(t) / s, u[18:], rtol=0, atol=1e-12)
 
 
+def test_dual_quaternion_gram_equals_the_stacked_systems_gram():
+    """The Gram matrix from the dual quaternions' second moment equals ``sum_i w_i T_i^T T_i``
+    of the stacked 8n x 16 system (numpy), on noisy data and at SO(3)'s special points."""
+    from jaxcal._dual_quaternion_solver import dual_quaternion_gram, dual_quaternion_system
+
+    prob = noisy_problem()
+    cases = [(prob.A[0], prob.B[0])]
+    cases += [(p.A, p.B) for p, _ in nasty_cases().values()]
+    for A, B in cases:
+        w = jnp.linspace(0.0, 2.0, A.shape[0])  # one pose of weight 0
+        T = np.asarray(jax.jit(dual_quaternion_system)(A, B, w))
+        expected = np.einsum(
+            "nji,nj,njk->ik", T, np.broadcast_to(np.asarray(w)[:, None], T.shape[:2]), T
+        )
+        G = np.asarray(jax.jit(dual_quaternion_gram)(A, B, w))
+        scale = np.abs(expected).max()
+        np.testing.assert_allclose(G, expected, rtol=0, atol=1e-14 * scale)
+
+
 # ------------------------------------------------------------------------- residuals
 
 
