@@ -574,9 +574,7 @@ def test_dual_quaternion_gram_equals_the_stacked_systems_gram():
     for A, B in cases:
         w = jnp.linspace(0.0, 2.0, A.shape[0])  # one pose of weight 0
         T = np.asarray(jax.jit(dual_quaternion_system)(A, B, w))
-        expected = np.einsum(
-            "nji,nj,njk->ik", T, np.broadcast_to(np.asarray(w)[:, None], T.shape[:2]), T
-        )
+        expected = np.einsum("nji,n,njk->ik", T, np.asarray(w), T)
         G = np.asarray(jax.jit(dual_quaternion_gram)(A, B, w))
         scale = np.abs(expected).max()
         np.testing.assert_allclose(G, expected, rtol=0, atol=1e-14 * scale)

@@ -142,10 +142,10 @@ def dual_quaternion(
 ) -> LinearSolution:
     """Li et al.'s dual-quaternion solution of ``A_i X = Z B_i``.
 
-    Stacks the 8n x 16 homogeneous system ``q_A_i q_X - q_Z q_B_i = 0``
-    (:func:`dual_quaternion_system`), takes its 2-D null space (the two smallest eigenvectors
-    of the 16 x 16 Gram matrix, i.e. the last right singular vectors; the Gram matrix is
-    formed without stacking, :func:`dual_quaternion_gram`), and fixes the two
+    Takes the 2-D null space of the 8n x 16 homogeneous system ``q_A_i q_X - q_Z q_B_i = 0``
+    (:func:`dual_quaternion_system`): the two smallest eigenvectors of its 16 x 16 Gram
+    matrix, i.e. the last right singular vectors (the Gram matrix is formed without stacking
+    the system, :func:`dual_quaternion_gram`). Then it fixes the two
     coefficients by the unit-dual-quaternion constraints
     (:func:`unit_dual_quaternion_in_span`). Translations are normalised by their RMS length
     first, so the result is unit-equivariant. Pose ``i``'s 8 rows are weighted by
