@@ -159,13 +159,18 @@ def _log_residual_cases(seed, smallest_weight):
 def test_log_jacobian_matches_autodiff(seed):
     """The closed-form Jacobian of the whitened ``log(E_i)`` residuals equals ``jax.jacfwd``
     at the linear solution, at loop errors near 180 degrees, at the truth (tiny errors)
-    and away from the centre (``y`` of 1e-2 and of ~2 rad)."""
+    and away from the centre (``y`` of 1e-2 and of ~2 rad); at ``y = 0`` so does the form the
+    statistics use (``_log_residuals_and_jacobian_at_start``)."""
     for y, args in _log_residual_cases(seed, smallest_weight=0.5):
         J_auto = jax.jacfwd(lambda y, a=args: _refine._residuals(y, a))(y)
         r, J = _refine._log_residuals_and_jacobian(y, args)
         np.testing.assert_array_equal(r, _refine._residuals(y, args))
         scale = float(jnp.max(jnp.abs(J_auto)))
         np.testing.assert_allclose(J, J_auto, rtol=0, atol=1e-13 * scale)
+        if not jnp.any(y):
+            r0, J0 = _refine._log_residuals_and_jacobian_at_start(args)
+            np.testing.assert_allclose(r0, r, rtol=0, atol=1e-15 * float(jnp.max(jnp.abs(r))))
+            np.testing.assert_allclose(J0, J_auto, rtol=0, atol=1e-13 * scale)
 
 
 def test_log_residual_lm_on_rounded_rotations():

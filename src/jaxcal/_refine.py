@@ -291,12 +291,17 @@ def _log_linearisation(y, args):
     """
     A, B, Xc, Zc, W, sqrt_w = args
     E = loop_errors(A, B, Xc @ se3_exp(y[:6]), Zc @ se3_exp(y[6:]))
+    Jx, Jz = se3_right_jacobian(y.reshape(2, 6))
+    return (*_loop_linearisation(E, B, W, sqrt_w), Jx, Jz)
+
+
+def _loop_linearisation(E, B, W, sqrt_w):
+    """``(r, P, Ad)`` of :func:`_log_linearisation` at the loop errors ``E``."""
     xi = se3_log(E)
     P = (W @ se3_inverse_right_jacobian(xi)) * sqrt_w[:, None, None]
-    Jx, Jz = se3_right_jacobian(y.reshape(2, 6))
     Ad = adjoint(se3_inverse(B @ E))
     r = jnp.einsum("nij,nj->ni", W, xi) * sqrt_w[:, None]
-    return r, P, Ad, Jx, Jz
+    return r, P, Ad
 
 
 def _log_residuals_and_jacobian(y, args):
@@ -304,6 +309,15 @@ def _log_residuals_and_jacobian(y, args):
     (n, 6, 12) Jacobian of :func:`_log_linearisation`."""
     r, P, Ad, Jx, Jz = _log_linearisation(y, args)
     return r, jnp.concatenate([P @ Jx, -(P @ Ad) @ Jz], axis=-1)
+
+
+def _log_residuals_and_jacobian_at_start(args):
+    """:func:`_log_residuals_and_jacobian` at ``y = 0``: ``J_r(0) = I``, so
+    ``J_i = P_i [I, -Ad_i]``, and the loop errors are those at ``(X_c, Z_c)`` themselves (the
+    expression the whitening evaluates too, which XLA then computes once)."""
+    A, B, Xc, Zc, W, sqrt_w = args
+    r, P, Ad = _loop_linearisation(loop_errors(A, B, Xc, Zc), B, W, sqrt_w)
+    return r, jnp.concatenate([P, -(P @ Ad)], axis=-1)
 
 
 def _log_gauss_newton(y, args):
@@ -721,7 +735,7 @@ def linearised_statistics(
         resid = _residuals(y0, args)  # (n, k)
         J = paper_jacobian(A, B, X, Z) * W[None, :, None] * jnp.sqrt(w)[:, None, None]
     else:
-        resid, J = _log_residuals_and_jacobian(y0, args)  # (n, k), (n, k, 12)
+        resid, J = _log_residuals_and_jacobian_at_start(args)  # (n, k), (n, k, 12)
     # Sums over poses as one flat matmul: XLA:CPU runs a contraction over the two axes
     # (pose, residual) of an einsum ~3x slower.
     k = resid.shape[-1]
