@@ -575,8 +575,9 @@ def _refine_single(
         carry, results = jax.lax.scan(lambda c, _: one_round(onehot, c), carry, None, count)
         return carry, jax.tree_util.tree_map(lambda x: x[-1], results)
 
-    def statistics(onehot, carry, result, leave_one_out: bool):
-        """The fit's outputs at ``carry`` and (``leave_one_out``) its held-out errors."""
+    def statistics(onehot, carry, result, leave_one_out):
+        """The fit's outputs at ``carry`` and (``leave_one_out``: ``True`` or a traced flag)
+        its held-out errors (zeros where the flag is false)."""
         X, Z, robust, steps = carry
         W, _, (vt, vr) = whitening(onehot, X, Z, p * robust)
         *stats, loo = linearised_statistics(
@@ -591,7 +592,7 @@ def _refine_single(
             n_eff=n_eff,
         )
         held_out_errors = None
-        if leave_one_out:
+        if leave_one_out is not False:
             # Held-out loop errors log(E_i) (leave-one-out, first order), unwhitened: the
             # same quantity whichever frame whitened the fit.
             # W = diag(block)^-1/2 Ad(G_i), so W^-1 = Ad(G_i^-1) diag(block)^1/2 (G_i is
@@ -656,7 +657,8 @@ def _refine_single(
             ends_frame = choosing & (i % per_frame == per_frame - 1)
 
             def record(fits, held_out_errors):
-                out, errors = statistics(eye[f], carry, result, leave_one_out=True)
+                # The last stage's held-out errors are not used: computed only while choosing.
+                out, errors = statistics(eye[f], carry, result, leave_one_out=choosing)
                 slot = jnp.where(choosing, f, 4)
                 fits = jax.tree_util.tree_map(lambda a, b: a.at[slot].set(b), fits, out)
                 errors = jnp.where(choosing, errors, held_out_errors[f])
@@ -713,7 +715,7 @@ def _refine_single(
 
 
 def linearised_statistics(
-    A, B, X, Z, W, w, model_is_exact: bool, leave_one_out: bool = False, n_eff=None
+    A, B, X, Z, W, w, model_is_exact: bool, leave_one_out: bool | Array = False, n_eff=None
 ):
     """``(H, Cov, objective, loo)`` of the whitened, weighted problem linearised at ``(X, Z)``.
 
@@ -726,7 +728,8 @@ def linearised_statistics(
     variance. ``n_eff``: the number of poses the fit uses (default all; ``S``'s degrees of
     freedom). ``loo`` (``leave_one_out``, else ``None``): the first-order leave-one-out residuals
     ``(I - J_i H^-1 J_i^T)^-1 r_i``, divided by the square root of the pose weight (0 for a
-    pose of weight 0).
+    pose of weight 0); ``leave_one_out`` may be a traced flag (``lax.cond``: zeros where it is
+    false).
     """
     dtype = A.dtype
     args = (A, B, X, Z, W, jnp.sqrt(w))
@@ -759,8 +762,8 @@ def linearised_statistics(
     L = jnp.linalg.cholesky(Hs + ridge * jnp.eye(12, dtype=dtype))
     H_inv = jax.scipy.linalg.cho_solve((L, True), jnp.eye(12, dtype=dtype))
     cov = H_inv @ M @ H_inv
-    loo = None
-    if leave_one_out:
+
+    def held_out():
         # (I - J_i H^-1 J_i^T) is positive semi-definite (leverages in [0, 1]): Cholesky
         # in array operations, pivots floored at eps (a pose of leverage 1 gets a huge,
         # finite error). Measured, n = 30, one device: the four frames' statistics took
@@ -770,7 +773,13 @@ def linearised_statistics(
         R = jax.vmap(partial(upper_cholesky, floor=eps))(jnp.eye(k, dtype=dtype)[None] - lev)
         loo = jax.vmap(cholesky_solve)(R, resid)
         sw = jnp.sqrt(w)[:, None]
-        loo = jnp.where(sw > 0, loo / jnp.where(sw > 0, sw, 1.0), 0.0)
+        return jnp.where(sw > 0, loo / jnp.where(sw > 0, sw, 1.0), 0.0)
+
+    loo = None
+    if leave_one_out is True:
+        loo = held_out()
+    elif leave_one_out is not False:
+        loo = jax.lax.cond(leave_one_out, held_out, lambda: jnp.zeros_like(resid))
     return H, 0.5 * (cov + cov.T), jnp.sum(resid**2), loo
 
 
