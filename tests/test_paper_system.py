@@ -173,6 +173,32 @@ def test_log_jacobian_matches_autodiff(seed):
             np.testing.assert_allclose(J0, J_auto, rtol=0, atol=1e-13 * scale)
 
 
+def test_leave_one_out_under_a_traced_flag():
+    """``linearised_statistics`` with a traced ``leave_one_out`` (``lax.cond``; a select
+    under ``vmap``): the static flag's leave-one-out residuals where it is true, zeros where
+    it is false, and the other statistics unchanged."""
+    A, B, X, Z, _ = _problem(3, n=9)
+    n = A.shape[0]
+    W = jax.random.normal(jax.random.key(4), (n, 6, 6)) + 3.0 * jnp.eye(6)[None]
+    w = jnp.linspace(0.0, 1.0, n)  # one pose of weight 0
+
+    def stats(flag):
+        return _refine.linearised_statistics(A, B, X, Z, W, w, True, leave_one_out=flag)
+
+    static = jax.jit(lambda: stats(True))()
+    assert float(jnp.max(jnp.abs(static[3]))) > 0
+    for mapped in (False, True):
+        run = jax.jit(jax.vmap(stats) if mapped else stats)
+        flags = jnp.asarray([True, False]) if mapped else None
+        outs = [run(flags)] if mapped else [run(jnp.asarray(True)), run(jnp.asarray(False))]
+        for i, wanted in enumerate((True, False)):
+            out = jax.tree_util.tree_map(lambda x, i=i: x[i], outs[0]) if mapped else outs[i]
+            expected = (*static[:3], static[3] if wanted else jnp.zeros_like(static[3]))
+            for got, ref in zip(out, expected, strict=True):
+                scale = float(jnp.max(jnp.abs(ref))) if jnp.any(ref) else 1.0
+                np.testing.assert_allclose(got, ref, rtol=0, atol=1e-13 * scale)
+
+
 def test_log_residual_lm_on_rounded_rotations():
     """Pose files round rotations (tabb_ds1: 1e-6 off orthonormal). ``orthonormal_rotations``
     returns their polar factors (and leaves rotations alone); on the result the closed-form
