@@ -187,16 +187,15 @@ def test_leave_one_out_under_a_traced_flag():
 
     static = jax.jit(lambda: stats(True))()
     assert float(jnp.max(jnp.abs(static[3]))) > 0
-    for mapped in (False, True):
-        run = jax.jit(jax.vmap(stats) if mapped else stats)
-        flags = jnp.asarray([True, False]) if mapped else None
-        outs = [run(flags)] if mapped else [run(jnp.asarray(True)), run(jnp.asarray(False))]
-        for i, wanted in enumerate((True, False)):
-            out = jax.tree_util.tree_map(lambda x, i=i: x[i], outs[0]) if mapped else outs[i]
-            expected = (*static[:3], static[3] if wanted else jnp.zeros_like(static[3]))
-            for got, ref in zip(out, expected, strict=True):
-                scale = float(jnp.max(jnp.abs(ref))) if jnp.any(ref) else 1.0
-                np.testing.assert_allclose(got, ref, rtol=0, atol=1e-13 * scale)
+    plain = jax.jit(stats)
+    mapped = jax.jit(jax.vmap(stats))(jnp.asarray([True, False]))
+    cases = [(plain(jnp.asarray(wanted)), wanted) for wanted in (True, False)]
+    cases += [(jax.tree_util.tree_map(lambda x, i=i: x[i], mapped), i == 0) for i in (0, 1)]
+    for out, wanted in cases:
+        expected = (*static[:3], static[3] if wanted else jnp.zeros_like(static[3]))
+        for got, ref in zip(out, expected, strict=True):
+            scale = float(jnp.max(jnp.abs(ref))) if jnp.any(ref) else 1.0
+            np.testing.assert_allclose(got, ref, rtol=0, atol=1e-13 * scale)
 
 
 def test_log_residual_lm_on_rounded_rotations():
