@@ -96,7 +96,7 @@ def bench_figure1(n_poses, trials, methods, pad=True):
         pad_poses=pad,
     )
     timings = result.info["timings"]
-    compile_s = sum(timings["compile"].values())
+    compile_s = timings["compile_wall"]  # tracing + waiting (compiles overlap the rest)
     run_s = sum(timings["run"].values())
     sim_s = sum(timings["simulate"].values())
     print(

@@ -108,7 +108,9 @@ def test_shapes_and_fields(study):
         **{m: "map" for m in ("refined", "refined_paper") if jax.default_backend() == "cpu"},
     }
     assert study.info["shard_mode"] == "single"
-    assert set(study.info["timings"]) == {"compile", "run", "simulate", "copied_executables"}
+    timings = study.info["timings"]
+    assert set(timings) == {"compile", "compile_wall", "run", "simulate", "copied_executables"}
+    assert 0 < timings["compile_wall"] < study.seconds
     assert study.info["timings"]["copied_executables"] == 0  # one device: nothing to copy
     rows = study.to_table()
     assert len(rows) == len(STUDY_METRICS) * np.prod(study.shape[:3])

@@ -19,6 +19,13 @@ Compilation and batching
     the padded Figure-1 study of all six methods, 1000 trials, 2 CPU devices, two runs each:
     wall 106.4 / 105.8 s with XLA's defaults, 95.8 / 95.7 s with it (compile 22.1 -> 16.9 s,
     solve 78.2 -> 74.2 s in the second pair). Nothing loops over trials or poses in Python.
+    Before the first chunk of an ``n`` runs, every method's program is traced and its XLA
+    compile started in a thread (:data:`COMPILE_THREADS`): the compiles overlap the tracing
+    of the next programs and the runs. The dual-quaternion, Kronecker and Zhuang programs
+    compile with :data:`STUDY_COMPILE_OPTIONS`, the simulation with XLA:CPU's fast-compile
+    options (:func:`_simulate_chunk`). The padded Figure-1 study (all six methods, 1000
+    trials, 2 CPU devices): compile 17.1 -> 12.2 s, simulation 4.3 -> 1.3 s, wall
+    67.9 -> 61.2 s.
     ``map_mode``:
 
     * ``"vmap"``: one batched program. Under ``vmap`` the Levenberg--Marquardt while-loop of
@@ -149,7 +156,7 @@ import numpy as np
 from ._calibrate import calibrate
 from ._dual_quaternion_solver import dual_quaternion
 from ._executables import copy_to_device
-from ._jit_options import BATCH
+from ._jit_options import BATCH, FAST_COMPILE
 from ._kronecker import kronecker
 from ._shah import shah
 from ._simulate import NOISE_CONDITIONS, PAPER_NOISE, NoiseModel, simulate_problem
@@ -191,6 +198,18 @@ _COMPUTED = ("sigma_1", "sigma_2", "rotation_X_deg", "rotation_Z_deg", "translat
 DEFAULT_N_POSES = (3, 5, 10, 15, 20, 25, 30)
 #: Default trials per chunk.
 DEFAULT_CHUNK_SIZE = 256
+#: Threads that run XLA compiles while :func:`run_study` traces the next program.
+COMPILE_THREADS = 2
+#: XLA:CPU options per study method (others: :data:`jaxcal._jit_options.BATCH`). Measured
+#: (2-core CPU, n = 30, 375 problems per program, trace + compile CPU seconds, run):
+#: ``xla_backend_optimization_level=1`` compiles the dual-quaternion solver in 2.0 instead of
+#: 3.8 s, Kronecker's 2.2 / 3.1, Zhuang's 2.0 / 3.0, each running as fast (16.4 / 17.2,
+#: 2.6 / 2.3, 6.8 / 6.8 ms); Shah's (4.5 / 3.0 ms) and the refinements' (``refined``
+#: 318 / 296 ms) run slower with it.
+STUDY_COMPILE_OPTIONS = {
+    m: (*BATCH, ("xla_backend_optimization_level", 1))
+    for m in ("dual_quaternion", "kronecker", "zhuang")
+}
 _HIGHEST = jax.lax.Precision.HIGHEST
 
 
@@ -206,7 +225,9 @@ class StudyResult:
     ``float64``. ``complete`` is ``False`` when the study was interrupted; then ``trials``
     (the last axis) holds only the chunks that finished, out of ``trials_requested``.
     ``seconds``: wall time. ``info``: the configuration (noise, dtype, devices, the map and
-    shard modes chosen) and ``timings`` (compile and run seconds per ``(n, method)``,
+    shard modes chosen) and ``timings`` (compile and run seconds per ``(n, method)``: a
+    program's tracing and XLA compile, which overlap other programs' (the compiles run in a
+    thread); ``compile_wall``: the study's seconds spent tracing or waiting for a compile;
     simulation seconds per ``n``, and ``copied_executables``: programs loaded on another
     device instead of compiled there, see :func:`jaxcal._executables.copy_to_device`).
     """
@@ -489,8 +510,7 @@ def trial_keys(key, start: int, stop: int):
     return jax.vmap(lambda i: jax.random.fold_in(key, i))(jnp.arange(start, stop, dtype=jnp.uint32))
 
 
-@partial(jax.jit, static_argnames=("n", "conditions", "options"))
-def _simulate_chunk(keys, noise, *, n, conditions, options):
+def _simulate_chunk_impl(keys, noise, *, n, conditions, options):
     """``(A, B, X, Z)`` of every trial of every condition, condition-major on axis 0.
 
     One simulation with noise on both sides gives all three conditions: the truth and each
@@ -506,6 +526,26 @@ def _simulate_chunk(keys, noise, *, n, conditions, options):
     X = jnp.concatenate([p.X] * len(conditions))
     Z = jnp.concatenate([p.Z] * len(conditions))
     return A, B, X, Z
+
+
+_SIMULATE_STATIC = ("n", "conditions", "options")
+_simulate_chunk_default = jax.jit(_simulate_chunk_impl, static_argnames=_SIMULATE_STATIC)
+_simulate_chunk_fast = jax.jit(
+    _simulate_chunk_impl, static_argnames=_SIMULATE_STATIC, compiler_options=dict(FAST_COMPILE)
+)
+
+
+def _simulate_chunk(keys, noise, *, n, conditions, options):
+    """The jitted simulation; on CPU compiled with :data:`jaxcal._jit_options.FAST_COMPILE`.
+
+    Measured (2-core CPU, n = 30, chunks of 3 x 250 problems): compile 3.97 -> 0.98 s, each
+    chunk 18.8 -> 41.5 ms (~1 us more per simulated pose, a few percent of what solving
+    them costs). The poses differ from XLA's default options' by round-off (~1e-13 mm); every
+    study on one backend uses the same program, so studies stay prefixes of each other.
+    """
+    fast = jax.default_backend() == "cpu"
+    sim = _simulate_chunk_fast if fast else _simulate_chunk_default
+    return sim(keys, noise, n=n, conditions=conditions, options=options)
 
 
 def study_problems(
@@ -614,9 +654,17 @@ class _Executor:
             # dispatch: this process's own devices only
             self.devices = [d for d in devices if d.process_index == jax.process_index()]
         self._compiled: dict = {}
-        self.compile_seconds: dict = {}
+        self._pending: dict = {}  # key -> (tag, future, index into the future's programs)
+        self._pool: ThreadPoolExecutor | None = None
+        self.compile_seconds: dict = {}  # per tag: tracing + XLA compile (may overlap)
+        self.compile_wall = 0.0  # seconds the study spent tracing or waiting for compiles
         self.copied_executables = 0  # dispatch: programs loaded, not compiled, per device
-        self.compiler_options = dict(BATCH) if self.platform == "cpu" else None
+
+    def compiler_options(self, method: str) -> dict | None:
+        """XLA options for ``method``'s programs: on CPU :data:`STUDY_COMPILE_OPTIONS`."""
+        if self.platform != "cpu":
+            return None
+        return dict(STUDY_COMPILE_OPTIONS.get(method, BATCH))
 
     @property
     def n_devices(self) -> int:
@@ -636,55 +684,138 @@ class _Executor:
         share = self.n_devices * (jax.process_count() if self.mode == "dispatch" else 1)
         return per * share
 
-    def _compile(self, tag, fn, keyed_args, devices=None):
-        """Compile ``fn`` for each ``(key, args)`` not compiled yet; their wall time is added
-        to ``compile_seconds[tag]``. ``devices`` (one per ``(key, args)``: the same program
-        on each): compile it once and load copies on the other devices
-        (:func:`jaxcal._executables.copy_to_device`). What is left is compiled at once in
-        threads (XLA's compiler runs outside the GIL, so the compiles share the cores)."""
+    def close(self) -> None:
+        """Stop the compile threads (compiles still running finish on their own)."""
+        if self._pool is not None:
+            self._pool.shutdown(wait=False, cancel_futures=True)
+            self._pool = None
+
+    def _add(self, tag, seconds):
+        self.compile_seconds[tag] = self.compile_seconds.get(tag, 0.0) + seconds
+
+    def _request(self, tag, method, fn, keyed_args, devices=None):
+        """Start compiling ``fn`` for each ``(key, args)`` not compiled or started yet.
+
+        ``args`` may be arrays or ``jax.ShapeDtypeStruct``s with shardings. The program is
+        traced and lowered here (tracing holds the GIL); XLA compiles it in a worker thread
+        (XLA's compiler runs outside the GIL), so that the next program is traced while this
+        one compiles: the padded Figure-1 study traces its six programs in ~4.7 s and
+        compiles them in ~11 s, one after the other before. ``devices`` (one per
+        ``(key, args)``: the same program on each): compile it once and load copies on the
+        other devices (:func:`jaxcal._executables.copy_to_device`), compiling for a device
+        only where the copy fails."""
         devices = devices or [None] * len(keyed_args)
         missing = [
             (key, args, device)
             for (key, args), device in zip(keyed_args, devices, strict=True)
-            if key not in self._compiled
+            if key not in self._compiled and key not in self._pending
         ]
         if not missing:
             return
         t0 = time.perf_counter()
-        compiled = [None] * len(missing)
-        if missing[0][2] is not None and len(missing) > 1:
-            compiled[0] = fn.lower(*missing[0][1]).compile(self.compiler_options)
-            for i, (_, _, device) in enumerate(missing[1:], start=1):
-                compiled[i] = copy_to_device(compiled[0], device)
-            self.copied_executables += sum(exe is not None for exe in compiled[1:])
-        todo = [i for i, exe in enumerate(compiled) if exe is None]
-        lowered = [fn.lower(*missing[i][1]) for i in todo]  # in this thread: tracing holds the GIL
-        with ThreadPoolExecutor(max(len(todo), 1)) as pool:
-            done = pool.map(lambda low: low.compile(self.compiler_options), lowered)
-            for i, exe in zip(todo, done, strict=True):
-                compiled[i] = exe
-        self._compiled.update({m[0]: exe for m, exe in zip(missing, compiled, strict=True)})
+        copies = missing[0][2] is not None and len(missing) > 1
+        groups = [missing] if copies else [[m] for m in missing]
+        if self._pool is None:
+            self._pool = ThreadPoolExecutor(COMPILE_THREADS, thread_name_prefix="jaxcal-compile")
+        for group in groups:
+            lowered = fn.lower(*group[0][1])
+            rest = [(args, device) for _, args, device in group[1:]]
+            options = self.compiler_options(method)
+            future = self._pool.submit(self._compile_group, fn, lowered, rest, options)
+            for i, (key, _, _) in enumerate(group):
+                self._pending[key] = (tag, future, i)
         elapsed = time.perf_counter() - t0
-        self.compile_seconds[tag] = self.compile_seconds.get(tag, 0.0) + elapsed
+        self._add(tag, elapsed)
+        self.compile_wall += elapsed
+
+    def _compile_group(self, fn, lowered, rest, options):
+        """(In a worker thread.) ``lowered`` compiled, then loaded on the devices of
+        ``rest`` (``(args, device)`` pairs); ``(programs, copies made, seconds)``."""
+        t0 = time.perf_counter()
+        first = lowered.compile(options)
+        programs, copied = [first], 0
+        for args, device in rest:
+            exe = copy_to_device(first, device)
+            if exe is None:
+                exe = fn.lower(*args).compile(options)
+            else:
+                copied += 1
+            programs.append(exe)
+        return programs, copied, time.perf_counter() - t0
+
+    def _executable(self, key):
+        """The compiled program of ``key``, waiting for its compile if it is still running."""
+        if key in self._compiled:
+            return self._compiled[key]
+        tag, future, _ = self._pending[key]
+        t0 = time.perf_counter()
+        programs, copied, seconds = future.result()
+        self.compile_wall += time.perf_counter() - t0
+        for k, (_, f, i) in list(self._pending.items()):
+            if f is future:
+                self._compiled[k] = programs[i]
+                del self._pending[k]
+        self.copied_executables += copied
+        self._add(tag, seconds)
+        return self._compiled[key]
+
+    def _plan(self, method, map_mode, map_batch_size, shape, dtype):
+        """``(padded length, fn, keys, devices, piece length)`` of a chunk of problems whose
+        ``A`` has ``shape`` (problems first) and ``dtype``: one key per program the chunk
+        runs (one per device in ``"dispatch"`` mode)."""
+        L = shape[0]
+        q = self.quantum(map_mode, map_batch_size)
+        Lp = math.ceil(L / q) * q
+        sig = (method, map_mode, map_batch_size, Lp, tuple(shape[1:]), str(dtype))
+        jitted = partial(_jitted, method, map_mode, map_batch_size, solve_dtype=self.solve_dtype)
+        if self.mode == "single":
+            return Lp, jitted(1), [(*sig, "single")], [self.devices[0]], Lp
+        if self.mode == "spmd":
+            groups = self.n_devices if map_mode == "map" else 1
+            return Lp, jitted(groups), [(*sig, "spmd", id(self.mesh))], [None], Lp
+        per_device = Lp // jax.process_count() // self.n_devices
+        keys = [(*sig, "dispatch", device.id) for device in self.devices]
+        return Lp, jitted(1), keys, list(self.devices), per_device
+
+    def _spmd_sharding(self):
+        from jax.sharding import NamedSharding, PartitionSpec
+
+        return NamedSharding(self.mesh, PartitionSpec(self.axis))
+
+    def prepare(self, method, map_mode, map_batch_size, args, tag) -> None:
+        """Start compiling what :meth:`run` will need for ``args`` (only their shapes and
+        dtypes are read), without running anything."""
+        Lp, fn, keys, devices, length = self._plan(
+            method, map_mode, map_batch_size, args[0].shape, args[0].dtype
+        )
+
+        def spec(x, sharding):
+            return jax.ShapeDtypeStruct((length, *x.shape[1:]), x.dtype, sharding=sharding)
+
+        if self.mode == "spmd":
+            sharding = self._spmd_sharding()
+            keyed = [(keys[0], [spec(x, sharding) for x in args])]
+            self._request(tag, method, fn, keyed)
+            return
+        keyed = [
+            (key, [spec(x, jax.sharding.SingleDeviceSharding(device)) for x in args])
+            for key, device in zip(keys, devices, strict=True)
+        ]
+        self._request(tag, method, fn, keyed, devices=devices if self.mode == "dispatch" else None)
 
     def run(self, method, map_mode, map_batch_size, args, tag) -> np.ndarray:
         """Errors ``(L, 6)`` (NumPy) of ``method`` on problems ``args = (A, B, X, Z, w)``."""
         L = args[0].shape[0]
-        Lp = math.ceil(L / self.quantum(map_mode, map_batch_size)) * self.quantum(
-            map_mode, map_batch_size
+        Lp, fn, keys, devices, per_device = self._plan(
+            method, map_mode, map_batch_size, args[0].shape, args[0].dtype
         )
-        sig = (method, map_mode, map_batch_size, Lp, args[0].shape[1:], str(args[0].dtype))
-        jitted = partial(_jitted, method, map_mode, map_batch_size, solve_dtype=self.solve_dtype)
         if self.mode == "single":
             args = [jax.device_put(_pad_rows(x, Lp), self.devices[0]) for x in args]
-            key = (*sig, "single")
-            self._compile(tag, jitted(1), [(key, args)])
-            return np.asarray(self._compiled[key](*args))[:L]
+            self._request(tag, method, fn, [(keys[0], args)])
+            return np.asarray(self._executable(keys[0])(*args))[:L]
 
         if self.mode == "spmd":
-            from jax.sharding import NamedSharding, PartitionSpec
-
-            sharding = NamedSharding(self.mesh, PartitionSpec(self.axis))
+            sharding = self._spmd_sharding()
             host = [_pad_rows(np.asarray(x), Lp) for x in args]
             if self.multiprocess:
                 args = [
@@ -693,10 +824,8 @@ class _Executor:
                 ]
             else:
                 args = [jax.device_put(h, sharding) for h in host]
-            groups = self.n_devices if map_mode == "map" else 1
-            key = (*sig, "spmd", id(self.mesh))
-            self._compile(tag, jitted(groups), [(key, args)])
-            out = self._compiled[key](*args)
+            self._request(tag, method, fn, [(keys[0], args)])
+            out = self._executable(keys[0])(*args)
             if out.is_fully_addressable:
                 return np.asarray(out)[:L]
             from jax.experimental import multihost_utils
@@ -708,8 +837,6 @@ class _Executor:
         P, p = jax.process_count(), jax.process_index()
         per_process = Lp // P
         mine = [h[p * per_process : (p + 1) * per_process] for h in host]
-        per_device = per_process // self.n_devices
-        fn = jitted(1)
         # Vmapped programs on CPU run one device after the other: two batched LAPACK kernels
         # running at once on two CPU devices of one process deadlock XLA:CPU (jax 0.10.2:
         # a vmapped Kronecker study of 3000 problems on 2 fake devices hung on its first
@@ -717,13 +844,12 @@ class _Executor:
         serial = self.platform == "cpu" and map_mode == "vmap"
         pieces = [
             [jax.device_put(h[i * per_device : (i + 1) * per_device], device) for h in mine]
-            for i, device in enumerate(self.devices)
+            for i, device in enumerate(devices)
         ]
-        keys = [(*sig, "dispatch", device.id) for device in self.devices]
-        self._compile(tag, fn, list(zip(keys, pieces, strict=True)), devices=self.devices)
+        self._request(tag, method, fn, list(zip(keys, pieces, strict=True)), devices=devices)
         outs = []
         for key, piece in zip(keys, pieces, strict=True):
-            out = self._compiled[key](*piece)  # asynchronous: the next device starts
+            out = self._executable(key)(*piece)  # asynchronous: the next device starts
             outs.append(jax.block_until_ready(out) if serial else out)
         local = np.concatenate([np.asarray(o) for o in outs])
         if P > 1:
@@ -864,6 +990,7 @@ def run_study(
         arrays["sigma_sum"] = arrays["sigma_1"] + arrays["sigma_2"]
         timings = {
             "compile": {str(k): v for k, v in executor.compile_seconds.items()},
+            "compile_wall": executor.compile_wall,
             "run": dict(run_seconds),
             "simulate": dict(sim_seconds),
             "copied_executables": executor.copied_executables,
@@ -905,15 +1032,20 @@ def run_study(
                 else:
                     A, B, X, Z = simulate(n, f"n={n}")
                     problems = (A, B, X, Z, jnp.ones(A.shape[:2], A.dtype))
+                # Every method's program traced and its compile started before the first
+                # runs: the compiles overlap the tracing of the next programs and the runs.
+                for method in methods:
+                    tag = f"n={n}/{method}"
+                    executor.prepare(method, modes[method], map_batch_size, problems, tag)
                 for m, method in enumerate(methods):
                     tag = f"n={n}/{method}"
                     if bar is not None:
                         bar.set_postfix_str(f"chunk {chunk + 1}/{n_chunks} {tag}", refresh=True)
                     tr = time.perf_counter()
-                    compile_before = executor.compile_seconds.get(tag, 0.0)
+                    compile_before = executor.compile_wall
                     errors = executor.run(method, modes[method], map_batch_size, problems, tag)
                     elapsed = time.perf_counter() - tr
-                    elapsed -= executor.compile_seconds.get(tag, 0.0) - compile_before
+                    elapsed -= executor.compile_wall - compile_before
                     run_seconds[tag] = run_seconds.get(tag, 0.0) + elapsed
                     errors = errors.reshape(C, chunk_len, len(_COMPUTED))[:, : stop - start]
                     buffer[:, j, m, start:stop] = errors.astype(np.float64)
@@ -935,6 +1067,7 @@ def run_study(
         )
         return result(done, done == trials, t0)
     finally:
+        executor.close()
         if bar is not None:
             bar.close()
     return result(done, True, t0)
