@@ -24,8 +24,8 @@ Compilation and batching
     of the next programs and the runs. The dual-quaternion, Kronecker and Zhuang programs
     compile with :data:`STUDY_COMPILE_OPTIONS`, the simulation with XLA:CPU's fast-compile
     options (:func:`_simulate_chunk`). The padded Figure-1 study (all six methods, 1000
-    trials, 2 CPU devices): compile 17.1 -> 12.2 s, simulation 4.3 -> 1.3 s, wall
-    67.9 -> 61.2 s.
+    trials, 2 CPU devices), before and after, alternating: compile 16.6 / 17.0 -> 12.4 /
+    11.8 s, simulation 4.3 / 4.2 -> 1.3 / 1.2 s, wall 66.2 / 67.3 -> 59.4 / 59.1 s.
     ``map_mode``:
 
     * ``"vmap"``: one batched program. Under ``vmap`` the Levenberg--Marquardt while-loop of
@@ -1034,6 +1034,8 @@ def run_study(
                     problems = (A, B, X, Z, jnp.ones(A.shape[:2], A.dtype))
                 # Every method's program traced and its compile started before the first
                 # runs: the compiles overlap the tracing of the next programs and the runs.
+                if bar is not None:
+                    bar.set_postfix_str(f"chunk {chunk + 1}/{n_chunks} n={n}: compiling")
                 for method in methods:
                     tag = f"n={n}/{method}"
                     executor.prepare(method, modes[method], map_batch_size, problems, tag)
