@@ -85,7 +85,7 @@ result = run_study(
 )
 timings = result.info["timings"]
 print(
-    f"{result.seconds:.0f} s: compile {sum(timings['compile'].values()):.0f} s, "
+    f"{result.seconds:.0f} s: compile {timings['compile_wall']:.0f} s, "
     f"solve {sum(timings['run'].values()):.0f} s, "
     f"simulate {sum(timings['simulate'].values()):.0f} s"
 )
