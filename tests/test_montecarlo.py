@@ -420,10 +420,16 @@ _SHARDED_SCRIPT = textwrap.dedent(
                     n_poses=(3, 30), trials=1000, pad_poses=True, progress=False)
     import numpy as np
     assert np.all(np.isfinite(big.sigma_sum)), "non-finite errors in the large study"
+    # Where loading the program on the other device fails, it is compiled there.
+    import jaxcal._montecarlo as mc
+    mc.copy_to_device = lambda compiled, device: None
+    fallback = run_study(jax.random.key({key}), methods=("kronecker",), **kw)
     dispatch.save(sys.argv[1] + "/dispatch.npz")
     spmd.save(sys.argv[1] + "/spmd.npz")
+    fallback.save(sys.argv[1] + "/fallback.npz")
     modes = [dispatch.info["shard_mode"], dispatch.info["devices"], spmd.info["shard_mode"],
-             dispatch.info["timings"]["copied_executables"]]
+             dispatch.info["timings"]["copied_executables"],
+             fallback.info["timings"]["copied_executables"]]
     print(json.dumps(modes))
     """
 )
@@ -433,7 +439,8 @@ def test_sharded_two_cpu_devices_subprocess(study, sharded_run):
     """MULTI-DEVICE (subprocess, 2 fake CPU devices, hard timeout: a hang fails the test).
 
     Per-device dispatch (the CPU default) must reproduce the single-device study exactly,
-    the refinement included, and must finish a large vmapped study (3000 problems per n)
+    the refinement included, also where the program cannot be loaded on the second device
+    and is compiled there instead, and must finish a large vmapped study (3000 problems per n)
     of two LAPACK-using solvers; SPMD sharding over a Mesh is checked on a linear solver
     (small batches: large vmapped ones hung under SPMD on 2 fake CPU devices).
     Skipped with ``JAXCAL_SKIP_MULTIDEVICE=1``.
@@ -454,8 +461,11 @@ def test_sharded_two_cpu_devices_subprocess(study, sharded_run):
     # Each method's program compiled once, loaded on the second device (jaxcal._executables):
     # the results below are then the copies' on device 1.
     assert modes[3] == 2
+    assert modes[4] == 0  # copy_to_device made to fail: compiled on each device instead
     dispatch = StudyResult.load(out / "dispatch.npz")
     spmd = StudyResult.load(out / "spmd.npz")
+    fallback = StudyResult.load(out / "fallback.npz")
+    _same(fallback, dispatch, atol=0, rtol=0, methods=("kronecker",), n=(4,))
     # Round-off of a differently batched program (see test_map_and_vmap_agree), and the LM
     # started from it.
     _same(dispatch, study, atol=1e-10, rtol=1e-10, methods=("kronecker",), n=(4,))

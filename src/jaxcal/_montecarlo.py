@@ -654,7 +654,7 @@ class _Executor:
             # dispatch: this process's own devices only
             self.devices = [d for d in devices if d.process_index == jax.process_index()]
         self._compiled: dict = {}
-        self._pending: dict = {}  # key -> (tag, future, index into the future's programs)
+        self._pending: dict = {}  # key -> (tag, future, index into its programs, fn, args)
         self._pool: ThreadPoolExecutor | None = None
         self.compile_seconds: dict = {}  # per tag: tracing + XLA compile (may overlap)
         self.compile_wall = 0.0  # seconds the study spent tracing or waiting for compiles
@@ -703,7 +703,7 @@ class _Executor:
         compiles them in ~11 s, one after the other before. ``devices`` (one per
         ``(key, args)``: the same program on each): compile it once and load copies on the
         other devices (:func:`jaxcal._executables.copy_to_device`), compiling for a device
-        only where the copy fails."""
+        only where the copy fails (traced in this thread, when the program is needed)."""
         devices = devices or [None] * len(keyed_args)
         missing = [
             (key, args, device)
@@ -717,46 +717,47 @@ class _Executor:
         groups = [missing] if copies else [[m] for m in missing]
         if self._pool is None:
             self._pool = ThreadPoolExecutor(COMPILE_THREADS, thread_name_prefix="jaxcal-compile")
+        options = self.compiler_options(method)
         for group in groups:
             lowered = fn.lower(*group[0][1])
-            rest = [(args, device) for _, args, device in group[1:]]
-            options = self.compiler_options(method)
-            future = self._pool.submit(self._compile_group, fn, lowered, rest, options)
-            for i, (key, _, _) in enumerate(group):
-                self._pending[key] = (tag, future, i)
+            rest = [device for _, _, device in group[1:]]
+            future = self._pool.submit(self._compile_group, lowered, rest, options)
+            for i, (key, args, _) in enumerate(group):
+                self._pending[key] = (tag, future, i, fn, args, options)
         elapsed = time.perf_counter() - t0
         self._add(tag, elapsed)
         self.compile_wall += elapsed
 
-    def _compile_group(self, fn, lowered, rest, options):
-        """(In a worker thread.) ``lowered`` compiled, then loaded on the devices of
-        ``rest`` (``(args, device)`` pairs); ``(programs, copies made, seconds)``."""
+    @staticmethod
+    def _compile_group(lowered, devices, options):
+        """(In a worker thread.) ``lowered`` compiled, then loaded on ``devices``;
+        ``(programs, seconds)``, ``None`` for a device where the copy failed."""
         t0 = time.perf_counter()
         first = lowered.compile(options)
-        programs, copied = [first], 0
-        for args, device in rest:
-            exe = copy_to_device(first, device)
-            if exe is None:
-                exe = fn.lower(*args).compile(options)
-            else:
-                copied += 1
-            programs.append(exe)
-        return programs, copied, time.perf_counter() - t0
+        programs = [first, *(copy_to_device(first, device) for device in devices)]
+        return programs, time.perf_counter() - t0
 
     def _executable(self, key):
         """The compiled program of ``key``, waiting for its compile if it is still running."""
         if key in self._compiled:
             return self._compiled[key]
-        tag, future, _ = self._pending[key]
+        tag, future = self._pending[key][:2]
         t0 = time.perf_counter()
-        programs, copied, seconds = future.result()
-        self.compile_wall += time.perf_counter() - t0
-        for k, (_, f, i) in list(self._pending.items()):
-            if f is future:
-                self._compiled[k] = programs[i]
-                del self._pending[k]
-        self.copied_executables += copied
+        programs, seconds = future.result()
         self._add(tag, seconds)
+        for k, (_, f, i, fn, args, options) in list(self._pending.items()):
+            if f is not future:
+                continue
+            if programs[i] is None:  # the copy failed: this device's own compile
+                t1 = time.perf_counter()
+                programs[i] = fn.lower(*args).compile(options)
+                self._add(tag, time.perf_counter() - t1)
+            elif i > 0:
+                self.copied_executables += 1
+            self._compiled[k] = programs[i]
+            del self._pending[k]
+        elapsed = time.perf_counter() - t0
+        self.compile_wall += elapsed
         return self._compiled[key]
 
     def _plan(self, method, map_mode, map_batch_size, shape, dtype):
