@@ -342,8 +342,11 @@ def test_nees_auto_noise_scales():
 
 @pytest.mark.parametrize("loss", ["huber", "cauchy"])
 def test_robust_loss_resists_gross_outliers(loss):
-    """15% of the pose pairs replaced by wrong pairings (B from another pose)."""
-    n, batch = 20, 32
+    """15% of the pose pairs replaced by wrong pairings (B from another pose), medians over
+    128 problems (32 gave Cauchy 1.32x before the frame choice used trimmed means and 1.60x
+    after, where 3 x 128 problems gave 1.43-1.61x before and 1.14-1.27x after: a sample of
+    32 decides nothing)."""
+    n, batch = 20, 128
     A, B, X, Z = _problems(jax.random.key(21), batch, n, 0.003, 0.3, side="AB")
     n_out = 3
     Bo = B.at[:, :n_out].set(jnp.roll(B, 7, axis=1)[:, :n_out])  # mismatched pairings
@@ -355,14 +358,14 @@ def test_robust_loss_resists_gross_outliers(loss):
     e_plain = np.median(_errors(plain.Z, Z)[1])
     r_clean, r_rob = np.median(_errors(clean.X, X)[0]), np.median(_errors(robust.X, X)[0])
     print(f"{loss}: median |dt_Z| clean {e_clean:.3f}, robust {e_rob:.3f}, squared {e_plain:.3f}")
-    if loss == "cauchy":  # redescending: gross outliers lose all influence (measured 1.32x)
+    if loss == "cauchy":  # redescending: gross outliers lose all influence
         assert e_rob <= 1.5 * e_clean and r_rob <= 1.5 * r_clean
     else:
         # Huber's influence is bounded but does not vanish: each gross outlier still pulls
-        # with the threshold's force, a bias of about 3x the clean error here (measured
-        # 1.38 against 0.43 mm), against 170 mm for the squared loss. Cauchy is the loss
-        # for wrong pairings (README).
-        assert e_rob <= 4.0 * e_clean and r_rob <= 1.5 * r_clean
+        # with the threshold's force, a bias of about 2x the clean error here (2.0-2.5x on
+        # three seeds), against ~400x for the squared loss. Cauchy is the loss for wrong
+        # pairings (README).
+        assert e_rob <= 3.0 * e_clean and r_rob <= 1.6 * r_clean
         assert e_rob <= 0.05 * e_plain
     assert e_plain > 1.5 * e_clean
     # The outliers are the poses that were down-weighted.

@@ -15,7 +15,7 @@ from hypothesis import strategies as st
 
 import jaxcal
 from jaxcal import LINEAR_METHODS
-from jaxcal._refine import weighted_median
+from jaxcal._refine import trimmed_mean, weighted_median
 
 N = 12
 
@@ -172,6 +172,26 @@ def test_weighted_median_with_zero_one_weights_is_the_median_of_the_selection(x,
         mask[0] = True
     got = weighted_median(jnp.asarray(x), jnp.asarray(mask, dtype=x.dtype))
     np.testing.assert_allclose(got, np.median(x[mask]), rtol=1e-12, atol=1e-12)
+
+
+@given(x=st.lists(st.floats(0.0, 10.0), min_size=3, max_size=15), data=st.data())
+def test_trimmed_mean_leaves_out_gross_outliers_only(x, data):
+    """The robust losses' frame score: the mean of the selected ``x_i`` up to 9x their
+    median; a gross outlier changes nothing, a weight of 0 drops the entry."""
+    x = np.asarray(x)
+    mask = np.asarray(data.draw(st.lists(st.booleans(), min_size=len(x), max_size=len(x))))
+    mask[0] = True
+    sel = x[mask]
+    expected = np.mean(sel[sel <= 9.0 * np.median(sel)])
+    w = jnp.asarray(mask, dtype=x.dtype)
+    got = trimmed_mean(jnp.asarray(x), w)
+    np.testing.assert_allclose(got, expected, rtol=1e-12, atol=1e-12)
+    if len(sel) >= 2 and np.median(sel) > 0:  # the outlier is no median of the augmented set
+        xo, wo = jnp.append(jnp.asarray(x), 1e6), jnp.append(w, 1.0)
+        aug = np.append(sel, 1e6)
+        expected = np.mean(aug[aug <= 9.0 * np.median(aug)])
+        assert expected <= sel.max()
+        np.testing.assert_allclose(trimmed_mean(xo, wo), expected, rtol=1e-12)
 
 
 def test_bad_weights_are_rejected_with_the_pose_named():

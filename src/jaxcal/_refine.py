@@ -28,8 +28,10 @@ and so are the norms of its rotation block and of its translation column separat
   (to first order, ``r_i^(-i) = (I - J_i H^-1 J_i^T)^-1 r_i``, unwhitened to ``log(E_i)``,
   a quantity that does not depend on the frame), the smallest rotation part
   ``sum_i |omega_i|^2`` wins; fits within :data:`FRAME_TIE` of it count as tied and the
-  smallest translation part ``sum_i |rho_i|^2`` wins. Robust losses use the medians over the
-  poses instead of the sums (a fit that down-weights more poses must not score better). (The
+  smallest translation part ``sum_i |rho_i|^2`` wins. Robust losses use trimmed means over
+  the poses instead of the sums (:func:`trimmed_mean`: the gross outliers left out, every
+  other pose counted in full, so that a fit that down-weights more poses does not score
+  better; the medians used before chose a frame nearly at random, see the README). (The
   in-sample rotation misfit, used before, favours whichever frame weights rotation most and
   picked the left frames on the paper's simulated noise, where they are 2-4x less accurate
   in translation.)
@@ -122,7 +124,7 @@ class Refinement(eqx.Module):
     :data:`NOISE_FRAMES` of the frame whose whitening was used (``-1`` for ``"paper"``).
     ``frame_held_out``: ``(4, 2)``, per frame, the leave-one-out loop error that chose it
     (rotation in degrees, translation in input units; RMS over the poses after the first
-    round for the squared loss, median after all rounds for the robust ones); zeros unless
+    round for the squared loss, trimmed mean after all rounds for the robust ones); zeros unless
     the frame was chosen (``"auto"`` with ``noise_frame=None``).
     """
 
@@ -233,6 +235,19 @@ def weighted_median(x: Float[Array, " n"], p: Float[Array, " n"]) -> Float[Array
     lo = jnp.minimum(jnp.searchsorted(cs, half, side="left"), last)
     hi = jnp.minimum(jnp.searchsorted(cs, half, side="right"), last)
     return 0.5 * (xs[lo] + xs[hi])
+
+
+def trimmed_mean(
+    x: Float[Array, " n"], p: Float[Array, " n"], factor: float = 9.0
+) -> Float[Array, ""]:
+    """Mean of the ``x_i <= factor * weighted_median(x, p)``, weighted by ``p >= 0``.
+
+    For squared errors ``x_i ~ sigma^2 chi^2_3`` (median ``2.37 sigma^2``) the default
+    ``factor`` drops an inlier with probability ~1e-4, a gross outlier always.
+    """
+    keep = (x <= factor * weighted_median(x, p)) & (p > 0)
+    w = jnp.where(keep, p, 0.0)
+    return jnp.sum(w * jnp.where(keep, x, 0.0)) / jnp.maximum(jnp.sum(w), 1e-30)
 
 
 def _tolerances(dtype):
@@ -606,7 +621,7 @@ def _refine_single(
             if loss == "squared":  # loo is 0 for poses of weight 0
                 held_out_errors = jnp.stack([jnp.sum(omega_sq), jnp.sum(rho_sq)])
             else:
-                pooled = [weighted_median(e, used.astype(dtype)) for e in (omega_sq, rho_sq)]
+                pooled = [trimmed_mean(e, used.astype(dtype)) for e in (omega_sq, rho_sq)]
                 held_out_errors = jnp.stack(pooled)
         return (X, Z, robust, steps, result, *stats, jnp.stack([vt, vr])), held_out_errors
 
@@ -688,8 +703,8 @@ def _refine_single(
         outs = jax.tree_util.tree_map(lambda x: x[4 if after > 0 else k], fits)
         outs = (*outs[:3], carry[3], *outs[4:])
         frame_index = k.astype(jnp.int32)
-        # Reported as RMS (squared loss: sums over the poses in use) or medians, in degrees
-        # and input length units: the same order as the sums/medians that chose the frame.
+        # Reported as RMS (squared loss: sums over the poses in use; robust: trimmed means),
+        # in degrees and input length units: the order of the statistics that chose it.
         mean = held_out_errors / (jnp.maximum(n_eff, 1.0) if loss == "squared" else 1.0)
         to_user = jnp.stack([jnp.degrees(jnp.ones((), dtype)), s])
         frame_held_out = jnp.sqrt(jnp.maximum(mean, jnp.finfo(dtype).tiny)) * to_user[None, :]
