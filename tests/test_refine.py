@@ -551,6 +551,32 @@ def test_float32_calibrate_matches_float64(weighting):
         assert rot < 1e-4 and trans < 0.01  # measured <= 7.4e-6 deg, 2.4e-4 mm
 
 
+@pytest.mark.parametrize("loss", ["squared", "cauchy"])
+def test_float32_refinement_converges(loss):
+    """float32 LM stops at the optimum instead of running to ``max_steps``: its test on the
+    residual change (``rtol = 1e-4``) lies below the whitened residuals' round-off, so a step
+    below the tolerance on ``y`` whose predicted reduction is round-off ends the solve
+    (:class:`jaxcal._lm.NormalEquationsLevenbergMarquardt`). Before: 21 of 64 such problems
+    ended with ``max_steps_reached`` after up to 312 LM steps (float64: at most 28)."""
+    A, B, X, Z = _problems(jax.random.key(31), 32, 20, 0.003, 0.3, side="AB")
+    kw = {} if loss == "squared" else dict(loss=loss)
+    c64 = jaxcal.calibrate(A, B, **kw)
+    c32 = jaxcal.calibrate(A.astype(jnp.float32), B.astype(jnp.float32), **kw)
+    assert bool(jnp.all(c32.status == jaxcal.RESULTS.successful))
+    assert bool(jnp.all(c64.status == jaxcal.RESULTS.successful))
+    steps32, steps64 = np.asarray(c32.num_steps), np.asarray(c64.num_steps)
+    print(
+        f"\nLM steps ({loss}) float32 median {np.median(steps32)} max {steps32.max()}, "
+        f"float64 median {np.median(steps64)} max {steps64.max()}"
+    )
+    assert steps32.max() <= steps64.max() + 10
+    # The same estimate to float32 round-off (amplified by the conditioning): far below
+    # the estimation error itself (~0.1 deg, ~0.5 mm).
+    for T32, T64 in ((c32.X, c64.X), (c32.Z, c64.Z)):
+        rot, trans = _errors(np.asarray(T32, np.float64), T64)
+        assert np.max(rot) < 1e-3 and np.max(trans) < 0.02
+
+
 def test_plain_calls_compile_once_per_shape():
     """Outside ``jit`` the solvers validate and then run their own cached jitted program: a
     second call on new data of the same shape compiles nothing (before, optimistix re-traced

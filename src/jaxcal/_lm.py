@@ -195,7 +195,9 @@ class NormalEquationsLevenbergMarquardt(optx.AbstractLeastSquaresSolver):
     optimistix's least-squares form ``(|J d + r|^2 - |r|^2) / 2`` computes), and the step is
     optimistix's damped Newton descent ``-(N + I / step_size)^-1 g``. Accepting, stopping
     (optimistix's Cauchy test on ``y`` and on the residual vector) and the step size follow
-    ``optimistix.LevenbergMarquardt`` step for step; what changes is how ``J^T J`` is formed.
+    ``optimistix.LevenbergMarquardt`` step for step; what changes is how ``J^T J`` is formed
+    (and, below float64, a stationary point to working precision also stops it, see
+    :meth:`step`).
     ``optimistix.LevenbergMarquardt`` linearises ``fn`` at every step and lineax
     materialises ``J`` by pushing the basis vectors through it before forming its Gram
     matrix; for the refinement's whitened log residuals, whose normal equations are sums of
@@ -244,9 +246,22 @@ class NormalEquationsLevenbergMarquardt(optx.AbstractLeastSquaresSolver):
         y_diff, r_diff = state.y_eval - y, r_eval - state.residual
         y_scale = self.atol + self.rtol * jnp.abs(state.y_eval)
         r_scale = self.atol + self.rtol * jnp.abs(r_eval)
-        converged = (self.norm(jnp.abs(y_diff) / y_scale) < 1) & (
-            self.norm(jnp.abs(r_diff) / r_scale) < 1
-        )
+        y_converged = self.norm(jnp.abs(y_diff) / y_scale) < 1
+        converged = y_converged & (self.norm(jnp.abs(r_diff) / r_scale) < 1)
+        if y.dtype != jnp.float64:
+            # Below float64 the test on r cannot pass near the optimum: whitened residuals
+            # carry a round-off of ~eps / sigma (sigma the noise scale in normalised units),
+            # above rtol = 1e-4 for sigma < 1e-3 (float32, n = 20: 21 of 64 problems ran
+            # to max_steps, 184 LM steps median against 24 in float64). There a step below
+            # the tolerance on y whose predicted reduction is round-off (as in
+            # RoundoffTrustRegion) ends the solve: the point is stationary to working
+            # precision. float64 keeps optimistix's test (its r test sits far above
+            # round-off).
+            N_prev = state.f_info.hessian.as_matrix()
+            predicted = state.f_info.grad @ y_diff + 0.5 * y_diff @ (N_prev @ y_diff)
+            tol = ROUNDOFF * jnp.finfo(y.dtype).eps * jnp.abs(state.f_info.f)
+            stationary = ~state.first_step & y_converged & (predicted >= -tol)
+            converged = converged | stationary
         keep = partial(jax.tree_util.tree_map, partial(jnp.where, accept))
         y = jnp.where(accept, state.y_eval, y)
         f_info = keep(f_eval_info, state.f_info)
