@@ -357,7 +357,9 @@ def test_normal_equations_lm_follows_optimistix_lm(dtype):
     """``NormalEquationsLevenbergMarquardt`` (closed-form normal equations) takes the steps
     of ``optimistix.LevenbergMarquardt`` on the whitened log residuals: the same number of
     steps, status and end point to round-off, from the linear start and from a poor one,
-    fused and not (float32: the end points to its tolerance)."""
+    fused and not. float32: the end points to its tolerance, and at most as many steps
+    (below float64 it also stops at a point stationary to working precision, where
+    optimistix's test on the residual change can sit below the residuals' round-off)."""
     A, B, X, Z, _ = _problem(3, n=10)
     # translations in units of their size, as refine() normalises them
     s = float(translation_scale(A, B, jnp.ones(A.shape[0])))
@@ -384,7 +386,11 @@ def test_normal_equations_lm_follows_optimistix_lm(dtype):
             y_a, steps_a, result_a = solve(args, fused, False)
             y_b, steps_b, result_b = solve(args, fused, True)
             assert result_a == result_b == optx.RESULTS.successful
-            assert int(steps_a) == int(steps_b)
+            if dtype == jnp.float64:
+                assert int(steps_a) == int(steps_b)
+            else:
+                print(f"\nfloat32 steps: optimistix {int(steps_a)}, closed form {int(steps_b)}")
+                assert int(steps_b) <= int(steps_a)
             tol = 1e-12 if dtype == jnp.float64 else 2e-5
             scale = 1 + float(jnp.max(jnp.abs(y_a)))
             np.testing.assert_allclose(y_b, y_a, rtol=0, atol=tol * scale)
