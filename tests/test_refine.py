@@ -365,7 +365,7 @@ def test_robust_loss_resists_gross_outliers(loss):
         # with the threshold's force, a bias of about 2x the clean error here (2.0-2.5x on
         # three seeds), against ~400x for the squared loss. Cauchy is the loss for wrong
         # pairings (README).
-        assert e_rob <= 3.0 * e_clean and r_rob <= 1.6 * r_clean
+        assert e_rob <= 3.0 * e_clean and r_rob <= 1.5 * r_clean
         assert e_rob <= 0.05 * e_plain
     assert e_plain > 1.5 * e_clean
     # The outliers are the poses that were down-weighted.

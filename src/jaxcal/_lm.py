@@ -46,6 +46,11 @@ from ._small_linalg import cholesky_solve, matvec, ridged_cholesky, upper_choles
 ROUNDOFF = 64.0
 
 
+def roundoff_tolerance(f):
+    """:data:`ROUNDOFF` epsilons of the loss ``f``: changes below it are round-off."""
+    return ROUNDOFF * jnp.finfo(f.dtype).eps * jnp.abs(f)
+
+
 def _dtype(y):
     return jnp.result_type(*jax.tree_util.tree_leaves(y))
 
@@ -73,7 +78,7 @@ class RoundoffTrustRegion(optx.ClassicalTrustRegion):
         )
         step_size = step_size.astype(_dtype(y))
         f_min = f_info.as_min()
-        tol = ROUNDOFF * jnp.finfo(f_min.dtype).eps * jnp.abs(f_min)
+        tol = roundoff_tolerance(f_min)
         y_diff = jax.tree_util.tree_map(lambda a, b: a - b, y_eval, y)
         predicted = self.predict_reduction(y_diff, f_info)
         noise = f_eval_info.as_min() - f_min <= tol
@@ -257,9 +262,10 @@ class NormalEquationsLevenbergMarquardt(optx.AbstractLeastSquaresSolver):
             # RoundoffTrustRegion) ends the solve: the point is stationary to working
             # precision. float64 keeps optimistix's test (its r test sits far above
             # round-off).
-            N_prev = state.f_info.hessian.as_matrix()
-            predicted = state.f_info.grad @ y_diff + 0.5 * y_diff @ (N_prev @ y_diff)
-            tol = ROUNDOFF * jnp.finfo(y.dtype).eps * jnp.abs(state.f_info.f)
+            # The Gauss-Newton model's reduction, as the trust region predicts it.
+            prev = state.f_info
+            predicted = prev.grad @ y_diff + 0.5 * y_diff @ prev.hessian.mv(y_diff)
+            tol = roundoff_tolerance(prev.f)
             stationary = ~state.first_step & y_converged & (predicted >= -tol)
             converged = converged | stationary
         keep = partial(jax.tree_util.tree_map, partial(jnp.where, accept))
