@@ -172,38 +172,38 @@ for better, worse in CLAIMS:
 # ### What we found
 #
 # The cell after this one states the outcome for the run you are looking at, computed from
-# the tables above. What we saw in our own runs (same key; the linear methods at 1000
-# trials for n = 3, 5, 10, 15, 20, 25, 30; the refinement at 100 trials for n = 5 and 20;
-# jaxcal at commit 60a34d6; numbers are medians):
+# the tables above. What we saw in our own run (same key, every method at 1000 trials for
+# n = 3, 5, 10, 15, 20, 25, 30, on 2 CPU devices in 39 s; jaxcal at commit 5b95b96;
+# numbers are medians). An earlier run of this notebook (commit 60a34d6, before the
+# Kronecker translations were re-solved given the projected `R_Z`) had the first claim the
+# other way round: dual quaternion lower in all 21 cells, 3.19 against Kronecker's 3.70 at
+# n = 30, noise on A.
 #
-# * **"Kronecker is more accurate than dual quaternion": not reproduced** for the paper's
-#   `σ1 + σ2`: the dual-quaternion method has the lower median in all 21 (condition, n)
-#   cells (Kronecker / dual-quaternion ratio 1.0 to 1.5; e.g. 3.70 vs 3.19 at n = 30, noise
-#   on A; 6.00 vs 4.55 with noise on both). Split up, Kronecker *is* better in `σ1` (that is
-#   the translation of X) for n ≥ 5 (0.59 vs 0.92 at n = 30, noise on A), but worse in `σ2`
-#   (3.11 vs 2.22) and, by 5-10%, in both rotation errors, everywhere.
-# * **"Both are better than Zhuang's quaternion method": reproduced for the rotations**:
-#   in every cell the rotation errors of X and Z rank dual quaternion < Kronecker < Zhuang
-#   (e.g. X: 0.150, 0.161, 0.192 degrees at n = 30, noise on A). In `σ1 + σ2` it holds for
-#   the dual-quaternion method in all 21 cells, but for Kronecker only in 5 of 21 (n = 5,
-#   and n = 10 with noise on one side): Zhuang's method gets its translations from a
-#   separate least-squares step and beats the joint Kronecker solution in `σ` from n = 15.
-# * Shah's method (not in the paper) has the lowest `σ1 + σ2` for large n (3.09 at n = 30,
-#   noise on A), with rotations between Kronecker's and Zhuang's.
-# * The LM refinement (ours, `jaxcal.calibrate`'s default `weighting="auto"`, noise frame
-#   chosen by leave-one-out loop errors; measured at commit 3dfba83, 100 trials, same key)
-#   beats its Kronecker start in every cell and every measure: `σ1 + σ2` 5.6 vs 11.2 (n = 5)
-#   and 1.45 vs 3.09 (n = 20) with noise on A, 2.08 vs 4.01 at n = 20 with noise on both;
-#   rotation of Z 0.056 vs 0.170 degrees (n = 20, A); it wins 58-98% of the paired trials
-#   (least in `σ1`, the translation of X, at n = 20: 0.53 vs 0.57 mm with noise on B).
-#   (With the earlier in-sample frame choice it was worse than Kronecker in translation.)
-# * The refinement of the paper's own `E` (`refined_paper`, `weighting="paper"`; measured at
-#   commit db3fa39, 100 trials, same key, n = 5 and 20) also beats its Kronecker start in
-#   every cell and measure (it wins 60-99% of the paired trials: `σ1 + σ2` 4.74 vs 11.2 at
-#   n = 5 and 1.62 vs 3.09 at n = 20, noise on A). Against the default refinement it is
-#   mixed: better with noise on B (`σ1 + σ2` 3.87 vs 5.61 at n = 5, 1.34 vs 1.49 at n = 20),
-#   worse with noise on A at n = 20 (1.62 vs 1.45; it wins 32% of the paired trials there).
-#   It costs ~0.1-1 ms per problem in the study against ~3-5 ms for the default refinement.
+# * **"Kronecker is more accurate than dual quaternion": reproduced** for the paper's
+#   `σ1 + σ2`, in 18 of 21 (condition, n) cells, all but n = 3 (Kronecker / dual-quaternion
+#   ratio 0.82-0.95 for n ≥ 5, 1.05-1.06 at n = 3; e.g. 2.73 vs 3.19 at n = 30, noise on A;
+#   3.83 vs 4.55 with noise on both); Kronecker wins 62% of the paired trials. Split up, the
+#   gain is the translation of X (`σ1`, 20 of 21 cells: 0.53 vs 0.92 at n = 30, noise on A);
+#   `σ2` is mixed (10 of 21 cells, 2.25 vs 2.22), and in both rotation errors the
+#   dual-quaternion method is better in every cell, by 5-20%.
+# * **"Both are better than Zhuang's quaternion method": reproduced.** Kronecker beats
+#   Zhuang's method in all 21 cells in every measure (`σ1 + σ2` ratio 0.80-0.88). The
+#   dual-quaternion method does in `σ1 + σ2`, `σ2` and both rotations (all 21 cells; X:
+#   0.150, 0.161, 0.192 degrees for dual quaternion, Kronecker, Zhuang at n = 30, noise on
+#   A), but not in `σ1` (3 of 21 cells): Zhuang's method gets its translations from a
+#   separate least-squares step given the rotations (0.57 vs 0.92 mm at n = 30, noise on A).
+# * Shah's method (not in the paper; same key, 1000 trials, run apart) lies between: `σ1 + σ2`
+#   3.09 at n = 30 with noise on A (Kronecker 2.73, dual quaternion 3.19), rotations between
+#   Kronecker's and Zhuang's (X: 0.183 degrees).
+# * The LM refinement (ours, `jaxcal.calibrate`'s default `weighting="auto"`) beats its
+#   Kronecker start in all 21 cells in every measure: `σ1 + σ2` ratio 0.41-0.48 for n ≥ 5
+#   (1.52 vs 3.52 at n = 20, noise on A; 2.19 vs 4.80 with noise on both), 0.77-0.83 at
+#   n = 3; it wins 66-89% of the paired trials (least in `σ1`).
+# * The refinement of the paper's own `E` (`refined_paper`, `weighting="paper"`) also beats
+#   the Kronecker start in every cell and measure (ratio 0.38-0.48 for n ≥ 5). Against the
+#   default refinement it is mixed (it wins 49% of the paired trials): better with noise on
+#   B (ratio 0.75-0.97) and on both (0.84-0.99), worse with noise on A from n = 10
+#   (1.10-1.14).
 
 # %%
 for (better, worse, measure), (share, paired) in verdicts.items():
@@ -265,10 +265,12 @@ else:
         print(f"{name:<16}{n:>4}  {method:<28}{E:>14.2f}{E_rot:>12.4f}{E_trans:>14.2f}")
 
 # %% [markdown]
-# In our run (commit 60a34d6) `E` was almost entirely its translation part (mm²) on both
+# In our run (commit 5b95b96) `E` was almost entirely its translation part (mm²) on both
 # data sets, and the linear methods ranked dual quaternion < Kronecker < Zhuang ≈ Shah on
 # both (Tabb DS1, 88 pairs: 19594, 19757, 21046, 21042; KUKA, 30 pairs: 40.8, 47.1, 65.8,
 # 65.9), the same order as their rotation accuracy in the simulations. The paper-weighted
-# refinement had the smallest `E` (19257 and 14.3), as it must, since it minimises `E`;
-# the default refinement's `E` (20474 and 69.9) was larger than that of the two linear
-# methods of the paper, because it minimises whitened residuals, not `E`.
+# refinement had the smallest `E` (19257 and 14.3), as it must, since it minimises `E`.
+# The default refinement minimises whitened residuals, not `E`: its `E` (19647 and 70.2)
+# lies between the dual-quaternion and Kronecker values on Tabb DS1 and above every linear
+# method on KUKA. (Which estimate predicts *held-out* poses best is another question:
+# `benchmarks/bench_crossval.py` answers it.)
