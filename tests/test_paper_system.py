@@ -21,6 +21,10 @@ from jaxcal import _lm, _refine
 from jaxcal._se3 import se3_exp_minus_identity
 from jaxcal._solution import translation_scale
 
+# The whitened log residuals with their closed-form linearisation, as optimistix's own LM
+# needs them (the library's LM works on _log_gauss_newton instead).
+_DENSE_LOG_RESIDUALS = _lm.dense_jacobian(_refine._residuals, _refine._log_residuals_and_jacobian)
+
 
 def _problem(seed, n=7, noise=1e-2):
     p = jaxcal.simulate_problem(jax.random.key(seed), n)
@@ -257,7 +261,7 @@ def test_dense_jacobian_matches_autodiff(residual):
         W = jnp.broadcast_to(jnp.eye(6), (n, 6, 6)) * 3.0
         fn, args = _refine._residuals, (A, B, X, Z, W, jnp.linspace(0.5, 1.0, n))
         # the LM's own (closed-form Jacobian), and jacfwd's
-        dense = _refine._dense_residuals if residual == "log" else _lm.dense_jacobian(fn)
+        dense = _DENSE_LOG_RESIDUALS if residual == "log" else _lm.dense_jacobian(fn)
     keys = iter(jax.random.split(jax.random.key(5), 20))
     y = 1e-2 * jax.random.normal(next(keys), (12,))
     dy = jax.random.normal(next(keys), (12,))
@@ -376,7 +380,7 @@ def test_normal_equations_lm_follows_optimistix_lm(dtype):
         solver = _lm.levenberg_marquardt(rtol, atol, fused, gauss_newton)
         y0 = jnp.zeros(12, dtype)
         sol = optx.least_squares(
-            _refine._dense_residuals, solver, y0, args=args, max_steps=100, throw=False
+            _DENSE_LOG_RESIDUALS, solver, y0, args=args, max_steps=100, throw=False
         )
         return sol.value, sol.stats["num_steps"], sol.result
 

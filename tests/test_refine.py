@@ -184,14 +184,27 @@ def test_lm_loop_of_one_problem_compiles_as_one_kernel(weighting):
     np.testing.assert_allclose(one.Z, batched.Z[0], rtol=0, atol=1e-8)
 
 
-@pytest.mark.parametrize(("weighting", "rtol"), [("paper", 1e-3), ("given", 1e-3), ("auto", 1e-2)])
-def test_gradient_matches_finite_differences(weighting, rtol):
+@pytest.mark.parametrize(
+    ("weighting", "loss"),
+    [
+        ("paper", "squared"),
+        ("given", "squared"),
+        ("auto", "squared"),
+        ("auto", "cauchy"),
+        ("auto", "huber"),
+    ],
+)
+def test_gradient_matches_finite_differences(weighting, loss):
     """d(f(refined X, Z))/dA by optimistix's implicit adjoint vs central differences.
 
-    With fixed weights (``paper``, ``given``) the derivative is the implicit-function one and
-    agrees to 1e-3 (the finite difference's own noise). ``auto`` differentiates through its
-    four reweighting rounds; there the agreement measured is 0.4%, not understood yet, so
-    the bound is 1%.
+    ``paper`` and ``given`` fix the weights: the implicit-function derivative. ``auto`` and the
+    robust losses differentiate through the reweighting rounds and the frame choice, whose
+    first rounds stop after ``FRAME_CHOICE_STEPS`` LM steps (the implicit derivative there is
+    the optimum's, which is all the next round's whitening sees). Measured on this problem,
+    largest relative difference over the four entries: 4e-8 (``auto``) to 7e-7 (Cauchy) at
+    ``eps = 1e-5``. Larger steps measure the finite difference's own truncation error, which
+    the robust weights make large: at ``eps = 1e-3`` 4e-4 (``auto``), 2e-3 (Huber), 1e-2
+    (Cauchy); an earlier version of this test took that for a 0.4% error of the derivative.
     """
     A, B, _, _ = _problems(jax.random.key(3), 1, 8, 0.003, 0.3, side="AB")
     A, B = A[0], B[0]
@@ -207,6 +220,7 @@ def test_gradient_matches_finite_differences(weighting, rtol):
             X0,
             Z0,
             weighting=weighting,
+            loss=loss,
             rotation_sigma=0.003,
             translation_sigma=0.3,
             check=False,
@@ -214,17 +228,16 @@ def test_gradient_matches_finite_differences(weighting, rtol):
         return jnp.sum(r.X * w1) + 1e-3 * jnp.sum(r.Z * w2)
 
     xi0 = jnp.zeros((8, 6), jnp.float64)
-    g = jax.grad(f)(xi0)
+    value_and_grad = jax.jit(jax.value_and_grad(f))  # one compile for the values too
+    g = value_and_grad(xi0)[1]
     assert jnp.all(jnp.isfinite(g))
-    # The LM stops near, not at, the optimum (its tolerance is on the step, and the paper's
-    # E is poorly conditioned in rotation), so the step must be large against that for the
-    # finite difference to resolve the derivative; the truncation error ~eps^2 stays small.
-    eps = 1e-3
-    f_jit = jax.jit(f)
+    # The LM converges far below its step tolerance here (quadratically), so a small step
+    # resolves the derivative; its round-off is ~1e-15 |f| / eps.
+    eps = 1e-5
     for i, j in [(0, 0), (3, 4), (7, 2), (5, 5)]:
         e = xi0.at[i, j].set(eps)
-        fd = (f_jit(e) - f_jit(-e)) / (2 * eps)
-        np.testing.assert_allclose(g[i, j], fd, rtol=rtol, atol=1e-7)
+        fd = (value_and_grad(e)[0] - value_and_grad(-e)[0]) / (2 * eps)
+        np.testing.assert_allclose(g[i, j], fd, rtol=1e-5, atol=1e-8)
 
 
 def test_gradient_finite_at_zero_noise():

@@ -208,7 +208,9 @@ class NormalEquationsLevenbergMarquardt(optx.AbstractLeastSquaresSolver):
     matrix; for the refinement's whitened log residuals, whose normal equations are sums of
     6 x 6 products over poses (``jaxcal._refine._log_gauss_newton``), one step at n = 30
     took 43.3 us that way and takes 20.1 us this way (one problem at a time, 500 problems).
-    ``fn`` itself serves ``optimistix.least_squares``'s implicit-function gradients only.
+    The steps never evaluate ``fn`` (``optimistix.least_squares``'s implicit-function
+    gradients would differentiate it; the refinement gives its own,
+    ``jaxcal._refine._at_optimum``).
     The descent is queried at every step with the last accepted point's information (for
     ``optimistix.DampedNewtonDescent``, which only stores it, the same as querying it on
     acceptance).

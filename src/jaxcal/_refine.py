@@ -321,7 +321,8 @@ def _loop_linearisation(E, B, W, sqrt_w):
 
 def _log_residuals_and_jacobian(y, args):
     """``(r, dr/dy)`` of :func:`_residuals` for a per-pose whitening ``W`` (n, 6, 6): the
-    (n, 6, 12) Jacobian of :func:`_log_linearisation`."""
+    (n, 6, 12) Jacobian of :func:`_log_linearisation`, formed (the reference that
+    :func:`_log_gauss_newton`'s sums over poses are tested against)."""
     r, P, Ad, Jx, Jz = _log_linearisation(y, args)
     return r, jnp.concatenate([P @ Jx, -(P @ Ad) @ Jz], axis=-1)
 
@@ -443,10 +444,9 @@ def _paper_residuals(y, args, fused: bool = False):
     return r_c + (matvec(R[:, :24], d) if fused else R[:, :24] @ d)
 
 
-# The LM's residuals, linearised once per step (see dense_jacobian; the log residuals' for the
-# implicit-function gradients only: their LM works on _log_gauss_newton), and the paper
-# system's form for an LM loop compiled as one kernel (see _solve_round).
-_dense_residuals = dense_jacobian(_residuals, _log_residuals_and_jacobian)
+# The paper system's residuals, linearised once per step (see dense_jacobian), and their form
+# for an LM loop compiled as one kernel (see _solve_round). (The whitened log residuals' LM
+# works on _log_gauss_newton and their gradients come from _at_optimum: no linearisation.)
 _dense_paper_residuals = dense_jacobian(_paper_residuals)
 _fused_dense_paper_residuals = dense_jacobian(partial(_paper_residuals, fused=True), fused=True)
 
@@ -474,15 +474,65 @@ def _solve_round(A, B, Xc, Zc, W, sqrt_w, max_steps: int, fused: bool = False, l
         args = (R, R @ v_c, Xc, Zc)
         solver = levenberg_marquardt(*tolerances, fused=fused)
     else:
-        fn, args = _dense_residuals, (A, B, Xc, Zc, W, sqrt_w)
+        fn, args = _residuals, (A, B, Xc, Zc, W, sqrt_w)
         solver = levenberg_marquardt(*tolerances, fused, _log_gauss_newton)
     if limit is not None:
         solver = StepLimit(solver, limit)
+    whitened = W.ndim != 1
     sol = optx.least_squares(
-        fn, solver, jnp.zeros(12, A.dtype), args=args, max_steps=max_steps, throw=False
+        fn,
+        solver,
+        jnp.zeros(12, A.dtype),
+        # whitened: no tangents into the solve; _at_optimum gives y's derivative
+        args=jax.lax.stop_gradient(args) if whitened else args,
+        max_steps=max_steps,
+        throw=False,
     )
-    y = sol.value
+    y = _at_optimum(sol.value, args) if whitened else sol.value
     return Xc @ se3_exp(y[:6]), Zc @ se3_exp(y[6:]), sol.stats["num_steps"], sol.result
+
+
+@jax.custom_jvp
+def _at_optimum(y, args):
+    """``y``, the LM's solution of the whitened problem ``args``, with the tangent of the
+    implicit function theorem: ``dy = -H^-1 dg`` for the gradient ``g(y, args) = J^T r`` in
+    closed form (:func:`_log_gauss_newton`), ``H = dg/dy`` the exact Hessian (``jacfwd`` of
+    ``g``) and ``dg`` the JVP of ``g`` in ``args``.
+
+    The derivative optimistix's implicit adjoint gives (to 12 digits, measured), from a
+    smaller program: optimistix differentiates ``jax.grad`` of the sum of squares in
+    forward mode and solves with lineax, and reverse mode then transposes both. Measured,
+    ``jit(value_and_grad)`` of a function of the refined ``X, Z``, n = 8: one solve
+    (``weighting="given"``) traced in 3.9 s instead of 5.5 and compiled in 10.7 s instead of
+    12.4; ``refine()`` (two runs each, alternating, on a machine whose timings drifted by
+    40% meanwhile) trace 9.3 / 12.7 s against 10.9 / 14.2, compile within that noise
+    (23.8 / 34.4 against 28.7 / 29.3 s), the compiled gradient 5.9 / 3.8 ms per call
+    against 12.9 / 9.6. The LM's solve itself gets no
+    tangents (``stop_gradient`` on its arguments), so its loop is not differentiated.
+    Forward mode works too (``jax.jacfwd`` equals ``jax.grad`` to 1e-13).
+    """
+    return y
+
+
+@_at_optimum.defjvp
+def _at_optimum_jvp(primals, tangents):
+    y, args = primals
+    _, dargs = tangents
+
+    def gradient(y_, a):
+        return _log_gauss_newton(y_, a)[2]
+
+    H = jax.jacfwd(gradient)(y, args)
+    H = 0.5 * (H + H.T)
+    dg = jax.jvp(lambda a: gradient(y, a), (args,), (dargs,))[1]
+    # Positive definite at a minimum; the ridge (as linearised_statistics') keeps a singular
+    # H (unobservable directions) finite. Array operations, no LAPACK kernel.
+    dtype = y.dtype
+    ridge = relative_ridge(dtype, base=1e-12) * jnp.max(jnp.diagonal(H)) + jnp.finfo(dtype).tiny
+    eye = jnp.eye(12, dtype=dtype)
+    R = upper_cholesky(H + ridge * eye, floor=jnp.finfo(dtype).tiny)
+    H_inv = jax.vmap(partial(cholesky_solve, R))(eye)  # rows = columns: H_inv is symmetric
+    return y, -(H_inv @ dg)
 
 
 def _select(condition, a, b):
@@ -826,7 +876,9 @@ def refine(
     ``"paper"`` minimises the unweighted ``E = sum_i ||A_i X - Z B_i||_F^2``. ``loss``:
     ``"squared"``, ``"huber"`` or ``"cauchy"`` (iteratively reweighted per pose, threshold
     ``loss_scale`` on the whitened residual norm). Runs under ``jit``/``vmap``;
-    differentiable (optimistix's implicit adjoint) with respect to ``A``, ``B``, ``X0``,
+    differentiable (each LM solve by the implicit function theorem: :func:`_at_optimum` for
+    the whitened residuals, optimistix's implicit adjoint for ``"paper"``; the reweighting
+    rounds and noise scales by the chain rule) with respect to ``A``, ``B``, ``X0``,
     ``Z0``. ``weights`` (``(..., n)``, default all 1): relative per-pose weights of the
     squared residuals; a pose of weight 0 is left out of the fit (the noise scales and the
     covariance count the poses of positive weight). After validation it runs as one jitted
