@@ -22,7 +22,7 @@ import numpy as np
 jax.config.update("jax_enable_x64", True)
 
 import jaxcal  # noqa: E402
-from jaxcal._opencv import opencv_solve  # noqa: E402
+from jaxcal.io._opencv import opencv_solve  # noqa: E402
 
 LINEAR = ("kronecker", "dual_quaternion", "zhuang", "shah")
 REFINED = {

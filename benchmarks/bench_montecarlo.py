@@ -31,7 +31,7 @@ jax.config.update("jax_enable_x64", True)
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
-from jaxcal._montecarlo import (  # noqa: E402
+from jaxcal.studies._montecarlo import (  # noqa: E402
     STUDY_METHODS,
     STUDY_REFINED_METHODS,
     run_study,

@@ -29,7 +29,7 @@ import numpy as np
 jax.config.update("jax_enable_x64", True)
 
 import jaxcal  # noqa: E402
-from jaxcal._jit_options import FAST_COMPILE  # noqa: E402
+from jaxcal.linear._jit_options import FAST_COMPILE  # noqa: E402
 
 
 def _err(T, T0):
@@ -105,7 +105,7 @@ def _residual_25(y, R, X0, Z0):
 
 
 def _system_25(A, B):
-    """NumPy twin of ``jaxcal._refine.paper_system`` (unit weights): SciPy must not call JAX."""
+    """NumPy twin of ``jaxcal.refinement._refine.paper_system`` (unit weights): SciPy must not call JAX."""
     n = len(A)
     MX = np.einsum("nrk,cd->nrckd", A[:, :3, :3], np.eye(4)).reshape(n, 12, 12)
     MZ = np.einsum("rs,nkc->nrcsk", np.eye(3), B).reshape(n, 12, 12)
@@ -221,7 +221,7 @@ def call_times(n=20):
 def compile_times(n=20):
     """Cold compile time of each jitted entry point on one problem, with XLA's default
     options and with those jaxcal's plain calls use for one problem on CPU
-    (``jaxcal._jit_options.FAST_COMPILE``), then ``calibrate`` again from JAX's persistent
+    (``jaxcal.linear._jit_options.FAST_COMPILE``), then ``calibrate`` again from JAX's persistent
     compilation cache (a fresh process that finds it warm)."""
     import tempfile
 

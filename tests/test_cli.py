@@ -13,8 +13,8 @@ import pytest
 
 from jaxcal import io
 from jaxcal.__main__ import main
-from jaxcal._conventions import _inv
-from jaxcal._demo import demo_scene, solution_errors
+from jaxcal.calibration._conventions import _inv
+from jaxcal.cli._demo import demo_scene, solution_errors
 
 N = 20
 
@@ -134,7 +134,7 @@ def test_exclude_leaves_poses_out_and_reports_them_held_out(files, scene, tmp_pa
 def test_noise_model_options(files, scene, tmp_path, capsys):
     """--weighting given/paper and --noise-frame reach calibrate, the report and the file."""
     import jaxcal
-    from jaxcal import _cli
+    from jaxcal.cli import _commands as _cli
 
     assert _cli.NOISE_FRAMES == jaxcal.NOISE_FRAMES
     robot, camera = files
@@ -304,7 +304,7 @@ def test_command_line_keeps_compiled_programs(tmp_path):
 
 
 def test_command_line_cache_switches(tmp_path, monkeypatch):
-    from jaxcal._compile_cache import (
+    from jaxcal.cli._compile_cache import (
         command_line_cache,
         default_cache_dir,
         enable_compilation_cache,
@@ -363,8 +363,8 @@ def test_eye_to_hand(tmp_path, capsys):
 
 def planar_files(tmp_path, noise):
     """Rotations about one axis only: t_X.z and t_Z.z are not determined."""
-    from jaxcal._demo import _noisy, _pose, _rot
-    from jaxcal._simulate import NoiseModel
+    from jaxcal.cli._demo import _noisy, _pose, _rot
+    from jaxcal.studies._simulate import NoiseModel
 
     s = demo_scene(N, seed=11, noise=None)
     angles = np.random.default_rng(0).uniform(-90, 90, N)

@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 
 import jaxcal
-from jaxcal._conventions import FRAMES, _inv, convention_check, pose_pairs
-from jaxcal._demo import demo_scene
+from jaxcal.calibration._conventions import FRAMES, _inv, convention_check, pose_pairs
+from jaxcal.cli._demo import demo_scene
 
 N = 20
 

@@ -10,7 +10,7 @@ from hypothesis import given, settings
 
 import jaxcal
 from helpers import ROT180, jaxlie_call, pose, random_poses, rotation_angle_np
-from jaxcal._quaternion import quaternion_canonical
+from jaxcal.geometry._quaternion import quaternion_canonical
 
 AXES = {
     "x": (1.0, 0.0, 0.0),

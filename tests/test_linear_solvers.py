@@ -201,7 +201,7 @@ def test_jit_vmap_and_batch_dims(name):
 
 def test_map_in_chunks_pads_to_equal_chunks():
     """15 problems in chunks of at most 4: 4 chunks of 4 (one padded copy), reshaped back."""
-    from jaxcal._chunks import map_in_chunks
+    from jaxcal.linear._batching import map_in_chunks
 
     x = jnp.arange(3 * 5 * 2, dtype=jnp.float64).reshape(3, 5, 2)
     seen = []
@@ -222,7 +222,7 @@ def test_map_in_chunks_pads_to_equal_chunks():
 def test_large_batches_in_chunks(name):
     """A batch of 2 x 700 noisy problems (n = 5: chunks of 512 on CPU, so 3 chunks of 467
     with one padded copy) equals the solver vmapped over single problems (never chunked)."""
-    from jaxcal._chunks import chunk_size
+    from jaxcal.linear._batching import chunk_size
 
     prob = random_problem(11, (2, 700), 5)
     A = perturb(12, prob.A, 0.01, 0.01)
@@ -355,7 +355,7 @@ def test_array_cholesky_against_numpy():
     """``upper_cholesky`` and ``cholesky_solve`` (the LAPACK-free factorisation of the fused
     LM loop) against numpy on a 12 x 12 SPD matrix of condition ~1e6; NaN, as LAPACK's,
     for an indefinite one."""
-    from jaxcal._small_linalg import cholesky_solve, upper_cholesky
+    from jaxcal.geometry._linalg import cholesky_solve, upper_cholesky
 
     rng = np.random.default_rng(7)
     Q, _ = np.linalg.qr(rng.normal(size=(12, 12)))
@@ -373,7 +373,7 @@ def test_translation_pair_inverse():
     """The closed-form inverse of ``[[W I, -M], [-M^T, W I]] + delta I`` (the translations'
     normal matrix) against numpy: well posed and nearly singular with the ridge
     ``16 eps W``, singular (a single rotation) with ``RIDGE W``."""
-    from jaxcal._small_linalg import RIDGE, translation_pair_inverse
+    from jaxcal.geometry._linalg import RIDGE, translation_pair_inverse
 
     R = jaxcal.random_rotation(jax.random.key(5), (6,))
     w = jnp.linspace(0.5, 2.0, 6)
@@ -406,7 +406,7 @@ def test_translation_pair_inverse():
 def test_translation_moments_from_pose_product():
     """The moments read from the poses' product ``sum w B (x) A`` (the Kronecker solver's
     path) equal the direct sums (Shah's and Zhuang's), weights included."""
-    from jaxcal._translation import pose_product, translation_moments
+    from jaxcal.linear._translation import pose_product, translation_moments
 
     prob = random_problem(21, (), 7)
     A, B = jnp.asarray(prob.A), jnp.asarray(prob.B)
@@ -540,8 +540,8 @@ def test_kronecker_solves_the_papers_tall_system(weighted):
     """The block-eliminated normal equations give the least-squares solution of eq. (19):
     the explicit 12n x 24 system (translations divided by the solver's scale, rows weighted
     by sqrt(w_i)) solved by numpy's lstsq, before the projection onto SO(3)."""
-    from jaxcal._kronecker import _unprojected_solution
-    from jaxcal._solution import translation_scale
+    from jaxcal.linear._kronecker import _unprojected_solution
+    from jaxcal.linear._solution import translation_scale
 
     prob = noisy_problem()
     A, B = prob.A[0], prob.B[0]
@@ -566,7 +566,7 @@ def test_kronecker_solves_the_papers_tall_system(weighted):
 def test_dual_quaternion_gram_equals_the_stacked_systems_gram():
     """The Gram matrix from the dual quaternions' second moment equals ``sum_i w_i T_i^T T_i``
     of the stacked 8n x 16 system (numpy), on noisy data and at SO(3)'s special points."""
-    from jaxcal._dual_quaternion_solver import dual_quaternion_gram, dual_quaternion_system
+    from jaxcal.linear._dual_quaternion import dual_quaternion_gram, dual_quaternion_system
 
     prob = noisy_problem()
     cases = [(prob.A[0], prob.B[0])]

@@ -1,4 +1,4 @@
-"""Monte Carlo studies (jaxcal._montecarlo) and the Figure 1 plot (jaxcal._plot).
+"""Monte Carlo studies (jaxcal.studies._montecarlo) and the Figure 1 plot (jaxcal.studies._plot).
 
 Compile time dominates here (the refinement's program takes ~20 s to compile on a small
 CPU), so the tests share one small study and reuse its shapes: every refined run at
@@ -24,8 +24,8 @@ import numpy as np  # noqa: E402
 import pytest  # noqa: E402
 
 import jaxcal  # noqa: E402
-from jaxcal import _montecarlo as mc  # noqa: E402
-from jaxcal._montecarlo import STUDY_METHODS, STUDY_METRICS, StudyResult, run_study  # noqa: E402
+from jaxcal.studies import _montecarlo as mc  # noqa: E402
+from jaxcal.studies._montecarlo import STUDY_METHODS, STUDY_METRICS, StudyResult, run_study  # noqa: E402
 
 KEY = 20240611
 N_POSES = (4, 12)
@@ -375,7 +375,7 @@ def test_plot_figure1(study):
 
 
 def jaxcal_plot():
-    from jaxcal import _plot
+    from jaxcal.studies import _plot
 
     return _plot
 
@@ -408,7 +408,7 @@ _SHARDED_SCRIPT = textwrap.dedent(
     jax.config.update("jax_numpy_rank_promotion", "raise")
     jax.config.update("jax_numpy_dtype_promotion", "strict")
     jax.config.update("jax_disable_most_optimizations", {noopt})
-    from jaxcal._montecarlo import run_study
+    from jaxcal.studies._montecarlo import run_study
     assert len(jax.devices()) == 2, jax.devices()
     kw = dict(n_poses=(4,), trials={trials}, chunk_size={chunk}, progress=False)
     dispatch = run_study(jax.random.key({key}), methods=("kronecker", "refined"), **kw)
@@ -421,7 +421,7 @@ _SHARDED_SCRIPT = textwrap.dedent(
     import numpy as np
     assert np.all(np.isfinite(big.sigma_sum)), "non-finite errors in the large study"
     # Where loading the program on the other device fails, it is compiled there.
-    import jaxcal._montecarlo as mc
+    import jaxcal.studies._montecarlo as mc
     mc.copy_to_device = lambda compiled, device: None
     fallback = run_study(jax.random.key({key}), methods=("kronecker",), **kw)
     dispatch.save(sys.argv[1] + "/dispatch.npz")
@@ -458,7 +458,7 @@ def test_sharded_two_cpu_devices_subprocess(study, sharded_run):
     assert proc.returncode == 0, stderr[-4000:]
     modes = json.loads(stdout.strip().splitlines()[-1])
     assert modes[0] == "dispatch" and len(modes[1]) == 2 and modes[2] == "spmd"
-    # Each method's program compiled once, loaded on the second device (jaxcal._executables):
+    # Each method's program compiled once, loaded on the second device (jaxcal.studies._executables):
     # the results below are then the copies' on device 1.
     assert modes[3] == 2
     assert modes[4] == 0  # copy_to_device made to fail: compiled on each device instead

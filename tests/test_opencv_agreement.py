@@ -12,7 +12,7 @@ import pytest
 
 import jaxcal
 from helpers import JIT, Problem, perturb, random_problem, rotation_error, solution_errors
-from jaxcal._opencv import opencv_solve as _opencv_solve
+from jaxcal.io._opencv import opencv_solve as _opencv_solve
 
 cv2 = pytest.importorskip("cv2")
 if not hasattr(cv2, "calibrateRobotWorldHandEye"):

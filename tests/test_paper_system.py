@@ -17,9 +17,9 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 import jaxcal
-from jaxcal import _lm, _refine
-from jaxcal._se3 import se3_exp_minus_identity
-from jaxcal._solution import translation_scale
+from jaxcal.geometry._se3 import se3_exp_minus_identity
+from jaxcal.linear._solution import translation_scale
+from jaxcal.refinement import _lm, _refine
 
 # The whitened log residuals with their closed-form linearisation, as optimistix's own LM
 # needs them (the library's LM works on _log_gauss_newton instead).

@@ -14,10 +14,10 @@ import numpy as np
 import pytest
 
 import jaxcal
-from jaxcal._cli import calibrate_with_settings
-from jaxcal._conventions import _inv, convention_check
-from jaxcal._opencv import opencv_solve
-from jaxcal._report import status_name
+from jaxcal.calibration._conventions import _inv, convention_check
+from jaxcal.calibration._report import status_name
+from jaxcal.cli._commands import calibrate_with_settings
+from jaxcal.io._opencv import opencv_solve
 
 DATA = jaxcal.find_datasets_dir()
 

@@ -123,10 +123,10 @@ def test_vmap_and_jit_match_batched(noisy_batch):
 
 
 def test_fused_loops_for_one_problem_outside_vmap():
-    """The LM loops take their fused form (jaxcal._lm.FusedNormalCholesky) on CPU for one
+    """The LM loops take their fused form (jaxcal.refinement._lm.FusedNormalCholesky) on CPU for one
     problem inside jit and for a batch (one problem at a time), not for a plain call on one
     problem or under vmap, and as fused_loops_as says."""
-    from jaxcal._jit_options import fused_loops, fused_loops_as
+    from jaxcal.linear._jit_options import fused_loops, fused_loops_as
 
     one, batch = jnp.zeros((5, 4, 4)), jnp.zeros((3, 5, 4, 4))
     cpu = jax.default_backend() == "cpu"
@@ -502,7 +502,7 @@ def test_noise_frame_choice_is_reported_with_its_leave_one_out_errors():
     chose it agree with exact one-round refits without each pose (measured 0.3% here; on
     three other seeds up to 5.7% in translation: the exact refit also re-estimates the noise
     scales without the pose, which the first-order formula leaves out)."""
-    from jaxcal._refine import FRAME_TIE, loop_errors
+    from jaxcal.refinement._refine import FRAME_TIE, loop_errors
 
     n = 15
     A, B, _, _ = (v[0] for v in _problems(jax.random.key(0), 1, n, 0.005, 0.5, side="B"))
@@ -569,7 +569,7 @@ def test_float32_refinement_converges(loss):
     """float32 LM stops at the optimum instead of running to ``max_steps``: its test on the
     residual change (``rtol = 1e-4``) lies below the whitened residuals' round-off, so a step
     below the tolerance on ``y`` whose predicted reduction is round-off ends the solve
-    (:class:`jaxcal._lm.NormalEquationsLevenbergMarquardt`). Before: 21 of 64 such problems
+    (:class:`jaxcal.refinement._lm.NormalEquationsLevenbergMarquardt`). Before: 21 of 64 such problems
     ended with ``max_steps_reached`` after up to 312 LM steps (float64: at most 28)."""
     A, B, X, Z = _problems(jax.random.key(31), 32, 20, 0.003, 0.3, side="AB")
     kw = {} if loss == "squared" else dict(loss=loss)
@@ -629,10 +629,10 @@ def test_plain_calls_compile_once_per_shape():
 
 def test_plain_calls_compile_options(monkeypatch):
     """Plain calls compile a single problem with XLA:CPU's fast-compile options and a batch
-    with the faster-compiling fusion emitter only (``jaxcal._jit_options``); under a
+    with the faster-compiling fusion emitter only (``jaxcal.linear._jit_options``); under a
     caller's ``jit`` none are passed (JAX refuses them on nested programs), and the results
     agree with the caller-jitted ones to round-off."""
-    from jaxcal import _jit_options as opts
+    from jaxcal.linear import _jit_options as opts
 
     A = jnp.zeros((5, 4, 4))
     if jax.default_backend() == "cpu":

@@ -11,9 +11,10 @@ import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 import pytest  # noqa: E402
 
-from jaxcal._euler import euler_zyz_to_matrix, matrix_to_euler_zyz  # noqa: E402
-from jaxcal._se3 import make_pose, se3_inverse, se3_log  # noqa: E402
-from jaxcal._simulate import (  # noqa: E402
+from jaxcal.geometry._euler import euler_zyz_to_matrix, matrix_to_euler_zyz  # noqa: E402
+from jaxcal.geometry._se3 import make_pose, se3_inverse, se3_log  # noqa: E402
+from jaxcal.geometry._so3 import random_rotation, rotation_angle  # noqa: E402
+from jaxcal.studies._simulate import (  # noqa: E402
     NO_NOISE,
     PAPER_NOISE,
     NoiseModel,
@@ -22,7 +23,6 @@ from jaxcal._simulate import (  # noqa: E402
     simulate_batch,
     simulate_problem,
 )
-from jaxcal._so3 import random_rotation, rotation_angle  # noqa: E402
 
 FIELDS = ("A", "B", "A_true", "B_true", "X", "Z")
 # One problem size throughout: eager JAX compiles each primitive once per shape, so reusing

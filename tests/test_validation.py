@@ -7,7 +7,7 @@ import pytest
 
 import jaxcal
 from helpers import JIT, METHOD_NAMES, SOLVERS, random_problem
-from jaxcal._validate import POSES_NONFINITE, POSES_NOT_RIGID, POSES_OK
+from jaxcal.geometry._validate import POSES_NONFINITE, POSES_NOT_RIGID, POSES_OK
 
 
 @pytest.fixture(scope="module")

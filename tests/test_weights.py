@@ -15,7 +15,7 @@ from hypothesis import strategies as st
 
 import jaxcal
 from jaxcal import LINEAR_METHODS
-from jaxcal._refine import trimmed_mean, weighted_median
+from jaxcal.refinement._refine import trimmed_mean, weighted_median
 
 N = 12
 

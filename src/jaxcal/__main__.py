@@ -14,12 +14,12 @@ def main(argv=None) -> int:
     ``~/.cache/jaxcal/xla`` or ``$JAXCAL_CACHE_DIR``; ``JAXCAL_COMPILE_CACHE=0`` switches it
     off), so that the next run with the same number of poses and options loads them.
     """
-    from ._cli import main as cli_main
+    from .cli._commands import main as cli_main
 
     if argv is None:
         import jax
 
-        from ._compile_cache import command_line_cache
+        from .cli._compile_cache import command_line_cache
 
         if "JAX_DISABLE_MOST_OPTIMIZATIONS" not in os.environ:
             jax.config.update("jax_disable_most_optimizations", True)

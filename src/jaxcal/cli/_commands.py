@@ -71,7 +71,7 @@ def calibrate_with_settings(
     Inputs must already be validated (``check=False``, ``warn=False`` inside): read the
     returned ``status`` and ``unobservable`` instead of warnings.
     """
-    from ._calibrate import calibrate
+    from ..calibration._calibrate import calibrate
 
     rotation_sigma, translation_sigma = sigmas or (None, None)
 
@@ -143,7 +143,7 @@ and writes no files.
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from ._conventions import CAMERA_DIRECTIONS, ROBOT_DIRECTIONS, SETUPS
+    from ..calibration._conventions import CAMERA_DIRECTIONS, ROBOT_DIRECTIONS, SETUPS
 
     parser = _Parser(
         prog="jaxcal",
@@ -157,7 +157,7 @@ def build_parser() -> argparse.ArgumentParser:
         ),
         formatter_class=_Formatter,
     )
-    from . import __version__
+    from .. import __version__
 
     parser.add_argument("--version", action="version", version=f"jaxcal {__version__}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
@@ -435,7 +435,7 @@ def _rescale(T, src: str | None, dst: str | None):
 
 
 def _check_output_path(path: str) -> str:
-    from . import io
+    from .. import io
 
     suffix = Path(path).suffix.lower()
     kind = {".json": "json", ".yaml": "yaml", ".yml": "yaml"}.get(suffix)
@@ -474,7 +474,7 @@ def _noise_options(args) -> tuple[str, str | None, tuple[float, float] | None]:
 
 
 def cmd_calibrate(args) -> int:
-    from . import io
+    from .. import io
 
     try:
         noise = _noise_options(args)
@@ -563,10 +563,10 @@ def _calibrate_poses(
     import jax.numpy as jnp
     import numpy as np
 
-    from . import io
-    from ._conventions import FRAMES, convention_check, pose_pairs
-    from ._report import format_report, status_message, status_name
-    from ._validate import check_pose_pairs
+    from .. import io
+    from ..calibration._conventions import FRAMES, convention_check, pose_pairs
+    from ..calibration._report import format_report, status_message, status_name
+    from ..geometry._validate import check_pose_pairs
 
     n = robot_poses.shape[0]
     if n < 3:
@@ -614,7 +614,7 @@ def _calibrate_poses(
         if excluded:
             weights = jnp.ones(n, jnp.float64).at[jnp.asarray(excluded)].set(0.0)
         if args.method == "kronecker" and not refine:
-            from ._kronecker import check_robot_translations
+            from ..linear._kronecker import check_robot_translations
 
             check_robot_translations(A, B, weights)
         cal = calibrate_with_settings(args.method, refine, args.loss, *noise)(
@@ -656,7 +656,7 @@ def _calibrate_poses(
             EXIT_NOT_CONVERGED,
         )
     if args.output:
-        from ._report import outliers
+        from ..calibration._report import outliers
 
         io.save_result(
             args.output,
@@ -762,7 +762,7 @@ class _Progress:
 def _simulate_fn(trials: int, n: int, condition: str):
     import jax
 
-    from ._simulate import simulate_batch
+    from ..studies._simulate import simulate_batch
 
     return jax.jit(
         lambda key, noise: simulate_batch(key, trials, n, noise=noise, condition=condition)
@@ -797,9 +797,9 @@ def run_simple_study(
     import jax.numpy as jnp
     import numpy as np
 
+    from ..io._poses import _float64
+    from ..studies._simulate import NoiseModel
     from ._demo import _linear_fn, solution_errors
-    from ._simulate import NoiseModel
-    from .io import _float64
 
     rows: list[dict] = []
     bar = _Progress(len(conditions) * len(ns) * len(methods), progress)
@@ -865,7 +865,7 @@ def _write_csv(path: str, rows: list[dict]) -> None:
     import csv
     import io as stdio
 
-    from .io import _atomic_write
+    from ..io._poses import _atomic_write
 
     buf = stdio.StringIO()
     w = csv.DictWriter(buf, fieldnames=list(COLUMNS), lineterminator="\n")

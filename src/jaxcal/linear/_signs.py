@@ -14,7 +14,7 @@ so the choice is exact on noise-free data for any rotations and robust under noi
 import jax.numpy as jnp
 from jaxtyping import Array, Float
 
-from ._quaternion import quaternion_from_matrix, quaternion_multiply
+from ..geometry._quaternion import quaternion_from_matrix, quaternion_multiply
 from ._shah import shah_rotations
 
 

@@ -63,10 +63,8 @@ import numpy as np
 import optimistix as optx
 from jaxtyping import Array, Float, Int
 
-from ._chunks import map_each
-from ._jit_options import compile_options, filter_jit_with, fused_loops
-from ._lm import StepLimit, dense_jacobian, levenberg_marquardt
-from ._se3 import (
+from ..geometry._linalg import cholesky_solve, matvec, relative_ridge, upper_cholesky
+from ..geometry._se3 import (
     _blocks,
     se3_exp,
     se3_exp_minus_identity,
@@ -75,10 +73,12 @@ from ._se3 import (
     se3_log,
     se3_right_jacobian,
 )
-from ._small_linalg import cholesky_solve, matvec, relative_ridge, upper_cholesky
-from ._so3 import hat
-from ._solution import prepare_pose_pairs, translation_scale
-from ._validate import drop_unused_poses
+from ..geometry._so3 import hat
+from ..geometry._validate import drop_unused_poses
+from ..linear._batching import map_each
+from ..linear._jit_options import compile_options, filter_jit_with, fused_loops
+from ..linear._solution import prepare_pose_pairs, translation_scale
+from ._lm import StepLimit, dense_jacobian, levenberg_marquardt
 
 Weighting = Literal["auto", "given", "paper"]
 Loss = Literal["squared", "huber", "cauchy"]

@@ -6,32 +6,20 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
-import optimistix as optx
 from jaxtyping import Array, Bool, Float, Int
 
-from ._jit_options import compile_options, filter_jit_with, fused_loops, fused_loops_as
-from ._refine import NOISE_FRAMES, Loss, Weighting, refine
-from ._residuals import pose_residuals
-from ._solution import prepare_pose_pairs, translation_scale
-from ._validate import (
+from ..geometry._validate import (
     POSES_NONFINITE,
     POSES_NOT_RIGID,
     drop_unused_poses,
     is_traced,
     pose_pairs_status,
 )
-
-
-class RESULTS(optx.RESULTS):  # pyright: ignore[reportGeneralTypeIssues]
-    """Status of :func:`calibrate` (extends optimistix's ``RESULTS``)."""
-
-    degenerate = (
-        "The poses do not determine X and Z: some degrees of freedom are unobservable "
-        "(too few poses, or rotations about a single axis, or pure translations)."
-    )
-    nonfinite_poses = "Some pose contains a non-finite value (nan or inf)."
-    not_rigid_poses = "Some pose is not a rigid transform (rotation block not orthonormal)."
-
+from ..linear._jit_options import compile_options, filter_jit_with, fused_loops, fused_loops_as
+from ..linear._solution import prepare_pose_pairs, translation_scale
+from ..refinement._refine import NOISE_FRAMES, Loss, Weighting, refine
+from ..refinement._residuals import pose_residuals
+from ._status import RESULTS
 
 #: Names of the 12 tangent coordinates of ``(X, Z)``: ``X_true = X exp(dx)``, body frame.
 TANGENT_NAMES = (
@@ -174,7 +162,7 @@ def calibrate(
     inside ``jit`` read ``status``. The solve itself is one jitted program, compiled once per
     shape, dtype, method and options (inlined into a caller's ``jit``).
     """
-    from . import LINEAR_METHODS
+    from ..linear import LINEAR_METHODS
 
     if method not in LINEAR_METHODS:
         raise ValueError(f"method must be one of {sorted(LINEAR_METHODS)}, got {method!r}")
@@ -216,7 +204,7 @@ def _calibrate_jitted(
     """:func:`calibrate` after validation (one jitted program per method and options;
     ``fused``: the LM loops' form, decided where ``calibrate`` was called, see
     :func:`jaxcal._jit_options.fused_loops`)."""
-    from . import LINEAR_METHODS
+    from ..linear import LINEAR_METHODS
 
     As, Bs = drop_unused_poses(A, B, pose_weights) if weighted else (A, B)
     X0, Z0 = LINEAR_METHODS[method](As, Bs, weights=pose_weights, check=False)

@@ -282,8 +282,8 @@ def _fit_fn(method: str):
     """Jitted ``(A, B) -> (X, Z, rotation_deg, translation)`` for stacked interpretations."""
     import jax
 
-    from . import LINEAR_METHODS
-    from ._residuals import pose_residuals
+    from ..linear import LINEAR_METHODS
+    from ..refinement._residuals import pose_residuals
 
     solver = LINEAR_METHODS[method]
 
@@ -299,7 +299,7 @@ def _fit_fn(method: str):
 def _fit_all(A, B, method: str):
     import jax.numpy as jnp
 
-    from .io import _float64
+    from ..io._poses import _float64
 
     with _float64():
         out = _fit_fn(method)(jnp.asarray(A, jnp.float64), jnp.asarray(B, jnp.float64))
@@ -356,7 +356,7 @@ def convention_check(
     directions are not the ones that close the loop, and ``report.message`` says what to
     pass instead.
     """
-    from . import LINEAR_METHODS
+    from ..linear import LINEAR_METHODS
 
     _check_setup(setup)
     _check_direction(robot_direction, ROBOT_DIRECTIONS, "robot_direction")

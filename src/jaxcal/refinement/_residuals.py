@@ -4,7 +4,7 @@ import equinox as eqx
 import jax.numpy as jnp
 from jaxtyping import Array, Float
 
-from ._so3 import rotation_angle, safe_norm
+from ..geometry._so3 import rotation_angle, safe_norm
 
 
 def _broadcast_pose(X, A):

@@ -7,9 +7,9 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float
 
-from ._dual_quaternion import dual_quaternion_from_se3, dual_quaternion_to_se3
-from ._eigh import eigh_extreme
-from ._quaternion import quaternion_left_matrix, quaternion_right_matrix
+from ..geometry._dual_quaternion import dual_quaternion_from_se3, dual_quaternion_to_se3
+from ..geometry._eigh import eigh_extreme
+from ..geometry._quaternion import quaternion_left_matrix, quaternion_right_matrix
 from ._signs import consistent_signs
 from ._solution import LinearSolution, solve_batched, translation_scale
 

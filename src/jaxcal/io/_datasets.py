@@ -14,8 +14,8 @@ from pathlib import Path
 
 import numpy as np
 
-from . import io as _io
-from ._validate import check_poses
+from ..geometry._validate import check_poses
+from . import _poses as _io
 
 __all__ = [
     "CalibrationDataset",

@@ -3,10 +3,10 @@
 import jax.numpy as jnp
 from jaxtyping import Array, Float
 
-from ._eigh import eigh_extreme
+from ..geometry._eigh import eigh_extreme
+from ..geometry._se3 import make_pose
+from ..geometry._so3 import project_to_so3
 from ._kronecker import _unvec
-from ._se3 import make_pose
-from ._so3 import project_to_so3
 from ._solution import LinearSolution, solve_batched
 from ._translation import translations_given_rotation
 

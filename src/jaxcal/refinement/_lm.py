@@ -40,7 +40,7 @@ import optimistix as optx
 from jax.custom_derivatives import SymbolicZero
 from jax.scipy.linalg import cho_factor
 
-from ._small_linalg import cholesky_solve, matvec, ridged_cholesky, upper_cholesky
+from ..geometry._linalg import cholesky_solve, matvec, ridged_cholesky, upper_cholesky
 
 #: Loss changes below this many epsilons of the loss count as round-off.
 ROUNDOFF = 64.0

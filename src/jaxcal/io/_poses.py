@@ -67,10 +67,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ._quaternion import quaternion_from_matrix, quaternion_to_matrix
-from ._se3 import se3_inverse
-from ._so3 import so3_exp, so3_log
-from ._validate import RIGID_TOLERANCE, check_poses
+from ..geometry._quaternion import quaternion_from_matrix, quaternion_to_matrix
+from ..geometry._se3 import se3_inverse
+from ..geometry._so3 import so3_exp, so3_log
+from ..geometry._validate import RIGID_TOLERANCE, check_poses
 
 __all__ = [
     "FORMATS",

@@ -19,10 +19,10 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Float, PRNGKeyArray
 
-from ._euler import euler_zyz_to_matrix, matrix_to_euler_zyz
-from ._quaternion import quaternion_to_matrix
-from ._se3 import make_pose, se3_exp, se3_inverse
-from ._so3 import so3_exp
+from ..geometry._euler import euler_zyz_to_matrix, matrix_to_euler_zyz
+from ..geometry._quaternion import quaternion_to_matrix
+from ..geometry._se3 import make_pose, se3_exp, se3_inverse
+from ..geometry._so3 import so3_exp
 
 #: Noise kinds understood by :func:`perturb_poses`.
 NOISE_KINDS = ("uniform_euler", "gaussian_tangent")

@@ -18,7 +18,7 @@ WEAK_FACTOR = 10.0
 
 def status_name(status) -> str:
     """Name of a (scalar) solver status, e.g. ``"successful"`` or ``"degenerate"``."""
-    from .io import _enumeration_names
+    from ..io._poses import _enumeration_names
 
     name = _enumeration_names(status)
     return name if isinstance(name, str) else str(name)
@@ -75,7 +75,7 @@ def _matrix_lines(T, indent: str) -> list[str]:
 
 
 def _pose_block(name, frame, meaning, T, t_std, r_std, units: str) -> list[str]:
-    from .io import _matrices_to_quaternions
+    from ..io._poses import _matrices_to_quaternions
 
     q = _matrices_to_quaternions(T[None, :3, :3])[0]
     if q[0] < 0:
@@ -109,7 +109,7 @@ _FRAME_MEANING = {
 
 def _noise_lines(cal, units: str, weighting: str | None = None) -> list[str]:
     """The noise model: scales per coordinate, frame, and the held-out errors that chose it."""
-    from ._refine import NOISE_FRAMES
+    from ..refinement._refine import NOISE_FRAMES
 
     std, k = _get(cal, "noise_std"), getattr(cal, "noise_frame", None)
     if std is None or k is None:

@@ -3,10 +3,14 @@
 import jax.numpy as jnp
 from jaxtyping import Array, Float
 
-from ._quaternion import quaternion_left_matrix, quaternion_right_matrix, quaternion_to_matrix
-from ._se3 import make_pose
+from ..geometry._linalg import solve_normal_equations
+from ..geometry._quaternion import (
+    quaternion_left_matrix,
+    quaternion_right_matrix,
+    quaternion_to_matrix,
+)
+from ..geometry._se3 import make_pose
 from ._signs import consistent_signs
-from ._small_linalg import solve_normal_equations
 from ._solution import LinearSolution, solve_batched
 from ._translation import translations_given_rotation
 

@@ -6,9 +6,9 @@ import equinox as eqx
 import jax.numpy as jnp
 from jaxtyping import Array, Float
 
-from ._chunks import vectorize_pose_problems
+from ..geometry._validate import as_pose_array, as_pose_weights, check_pose_pairs, drop_unused_poses
+from ._batching import vectorize_pose_problems
 from ._jit_options import compile_options, filter_jit_with
-from ._validate import as_pose_array, as_pose_weights, check_pose_pairs, drop_unused_poses
 
 
 class LinearSolution(eqx.Module):

@@ -6,8 +6,7 @@ import numpy as np
 from jax.scipy.linalg import cho_solve
 from jaxtyping import Array, Float
 
-from ._se3 import make_pose
-from ._small_linalg import (
+from ..geometry._linalg import (
     lstsq_by_qr,
     matmul,
     matvec,
@@ -15,10 +14,11 @@ from ._small_linalg import (
     translation_pair_inverse,
     translation_pair_matrix,
 )
-from ._so3 import project_to_so3
+from ..geometry._se3 import make_pose
+from ..geometry._so3 import project_to_so3
+from ..geometry._validate import is_traced
 from ._solution import LinearSolution, prepare_pose_pairs, solve_batched, translation_scale
 from ._translation import pose_product, translation_moments, translations_given_rotation
-from ._validate import is_traced
 
 
 def _unvec(v):

@@ -153,15 +153,15 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ._calibrate import calibrate
-from ._dual_quaternion_solver import dual_quaternion
+from ..calibration._calibrate import calibrate
+from ..geometry._so3 import rotation_angle
+from ..linear._dual_quaternion import dual_quaternion
+from ..linear._jit_options import BATCH, FAST_COMPILE
+from ..linear._kronecker import kronecker
+from ..linear._shah import shah
+from ..linear._zhuang import zhuang
 from ._executables import copy_to_device
-from ._jit_options import BATCH, FAST_COMPILE
-from ._kronecker import kronecker
-from ._shah import shah
 from ._simulate import NOISE_CONDITIONS, PAPER_NOISE, NoiseModel, simulate_problem
-from ._so3 import rotation_angle
-from ._zhuang import zhuang
 
 MapMode = Literal["auto", "vmap", "map"]
 ShardMode = Literal["auto", "dispatch", "spmd"]

@@ -9,12 +9,12 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Float, PRNGKeyArray
 
+from ._linalg import matmul, symmetric_3x3_adjugate
 from ._quaternion import (
     quaternion_canonical,
     quaternion_from_matrix,
     quaternion_to_matrix,
 )
-from ._small_linalg import matmul, symmetric_3x3_adjugate
 
 # Below this squared angle the trigonometric ratios are replaced by Taylor series whose
 # truncation error is below float64 round-off (theta^6 / 5040 < 2e-16 for theta^2 < 1e-4).

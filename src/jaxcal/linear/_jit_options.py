@@ -23,7 +23,7 @@ from functools import cache
 import equinox as eqx
 import jax
 
-from ._validate import is_traced
+from ..geometry._validate import is_traced
 
 #: Options for one problem on CPU: fast to compile, ~4x slower to run.
 FAST_COMPILE = (("xla_backend_optimization_level", 0), ("xla_cpu_use_fusion_emitters", False))

@@ -10,8 +10,8 @@ pose), ``X = T_world<-base`` (``R_base2world``) and ``Z = T_cam<-gripper``
 import jax.numpy as jnp
 import numpy as np
 
-from ._se3 import make_pose
-from ._so3 import so3_exp
+from ..geometry._se3 import make_pose
+from ..geometry._so3 import so3_exp
 
 
 def _rotations(R, name: str):

@@ -73,7 +73,7 @@ def _look_at(centre, target, roll_deg) -> np.ndarray:
 
 
 def _inv(T):
-    from ._conventions import _inv
+    from ..calibration._conventions import _inv
 
     return _inv(T)
 
@@ -96,7 +96,7 @@ def _views(rng, n: int, distance=(450.0, 700.0), cone_deg=35.0, jitter=60.0, rol
 def _perturb_fn():
     import jax
 
-    from ._simulate import perturb_poses
+    from ..studies._simulate import perturb_poses
 
     return jax.jit(perturb_poses)
 
@@ -105,7 +105,7 @@ def _noisy(seed: int, T: np.ndarray, noise) -> np.ndarray:
     import jax
     import jax.numpy as jnp
 
-    from .io import _float64
+    from ..io._poses import _float64
 
     with _float64():
         out = _perturb_fn()(jax.random.key(seed), jnp.asarray(T, jnp.float64), noise)
@@ -120,7 +120,7 @@ def demo_scene(
     ``noise``: ``"paper"`` (:data:`jaxcal.PAPER_NOISE` on both lists), ``None`` (exact
     poses) or a :class:`jaxcal.NoiseModel` (applied to both lists).
     """
-    from ._conventions import SETUPS
+    from ..calibration._conventions import SETUPS
 
     if setup not in SETUPS:
         raise ValueError(f"setup must be one of {list(SETUPS)}, got {setup!r}")
@@ -167,7 +167,7 @@ def demo_scene(
     if isinstance(noise, str):
         if noise != "paper":
             raise ValueError(f"noise must be 'paper', None or a NoiseModel, got {noise!r}")
-        from ._simulate import PAPER_NOISE
+        from ..studies._simulate import PAPER_NOISE
 
         noise = PAPER_NOISE
     if noise is None:
@@ -207,8 +207,8 @@ def solution_errors(X, Z, X_true, Z_true) -> dict[str, np.ndarray]:
 def _linear_fn(method: str):
     import jax
 
-    from . import LINEAR_METHODS
-    from ._residuals import total_error
+    from ..linear import LINEAR_METHODS
+    from ..refinement._residuals import total_error
 
     solver = LINEAR_METHODS[method]
 
@@ -227,10 +227,10 @@ def run_demo(n: int = 20, seed: int = 0, *, report: bool = False, out=None) -> d
     """
     import jax.numpy as jnp
 
-    from . import LINEAR_METHODS
-    from ._cli import calibrate_with_settings
-    from ._conventions import FRAMES, convention_check, pose_pairs
-    from .io import _float64
+    from ..calibration._conventions import FRAMES, convention_check, pose_pairs
+    from ..io._poses import _float64
+    from ..linear import LINEAR_METHODS
+    from ._commands import calibrate_with_settings
 
     out = sys.stdout if out is None else out
     scene = demo_scene(n, seed=seed)
@@ -302,7 +302,7 @@ def run_demo(n: int = 20, seed: int = 0, *, report: bool = False, out=None) -> d
             file=out,
         )
     if report:
-        from ._report import format_report
+        from ..calibration._report import format_report
 
         print("", file=out)
         print(

@@ -5,7 +5,7 @@ from typing import NamedTuple
 import jax.numpy as jnp
 from jaxtyping import Array, Float
 
-from ._small_linalg import (
+from ..geometry._linalg import (
     lstsq_by_qr,
     matmul,
     matvec,

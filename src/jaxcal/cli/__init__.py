@@ -1,0 +1,1 @@
+"""The ``jaxcal`` command line."""

@@ -1,0 +1,31 @@
+"""Rigid-body geometry: SO(3), SE(3), quaternions, dual quaternions, Euler angles, pose checks."""
+
+from ._dual_quaternion import dual_quaternion_from_se3 as dual_quaternion_from_se3
+from ._dual_quaternion import dual_quaternion_multiply as dual_quaternion_multiply
+from ._dual_quaternion import dual_quaternion_to_se3 as dual_quaternion_to_se3
+from ._euler import euler_zyz_to_matrix as euler_zyz_to_matrix
+from ._euler import matrix_to_euler_zyz as matrix_to_euler_zyz
+from ._quaternion import quaternion_conjugate as quaternion_conjugate
+from ._quaternion import quaternion_from_matrix as quaternion_from_matrix
+from ._quaternion import quaternion_multiply as quaternion_multiply
+from ._quaternion import quaternion_to_matrix as quaternion_to_matrix
+from ._quaternion import wxyz_to_xyzw as wxyz_to_xyzw
+from ._quaternion import xyzw_to_wxyz as xyzw_to_wxyz
+from ._se3 import make_pose as make_pose
+from ._se3 import random_pose as random_pose
+from ._se3 import se3_exp as se3_exp
+from ._se3 import se3_inverse as se3_inverse
+from ._se3 import se3_inverse_right_jacobian as se3_inverse_right_jacobian
+from ._se3 import se3_log as se3_log
+from ._se3 import se3_right_jacobian as se3_right_jacobian
+from ._so3 import hat as hat
+from ._so3 import nearest_rotation as nearest_rotation
+from ._so3 import project_to_so3 as project_to_so3
+from ._so3 import random_rotation as random_rotation
+from ._so3 import rotation_angle as rotation_angle
+from ._so3 import so3_exp as so3_exp
+from ._so3 import so3_log as so3_log
+from ._so3 import vee as vee
+from ._validate import RIGID_TOLERANCE as RIGID_TOLERANCE
+from ._validate import check_pose_pairs as check_pose_pairs
+from ._validate import pose_pairs_status as pose_pairs_status
