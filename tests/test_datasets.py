@@ -9,13 +9,13 @@ import numpy as np
 import pytest
 
 import jaxcal
+from jaxcal.geometry._host import rigid_inverse as _invert
 from jaxcal.io._datasets import (
     CalibrationDataset,
     find_datasets_dir,
     load_ali2019_kuka,
     load_tabb_ds1,
 )
-from jaxcal.io._poses import _invert
 
 DATA = Path(__file__).resolve().parents[1].parent / "shared" / "datasets"
 

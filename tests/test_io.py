@@ -1,16 +1,18 @@
 """jaxcal.io: pose files in every format, units, inversion, quaternion orders, bad input."""
 
 import json
+import os
 import pickle
 import sys
+import zipfile
 
 import numpy as np
 import pytest
 
-import jaxcal.io
 from helpers import se3_inverse_np as inverse
 from jaxcal import io
 from jaxcal.io import PoseFileError
+from jaxcal.io._load import read_pose_table
 
 R11 = [f"r{i}{j}" for i in (1, 2, 3) for j in (1, 2, 3)]
 
@@ -314,7 +316,7 @@ def test_headerless_table_with_columns_and_extra_columns(tmp_path):
     path = write(tmp_path / "extrinsics.txt", "\n".join(lines))
     T = io.load_poses(path, columns=["index", *R11, "t1", "t2", "t3"])
     np.testing.assert_array_equal(T, T5)
-    poses, extra = jaxcal.io._read_pose_table(path, columns=["index", *R11, "t1", "t2", "t3"])
+    poses, extra = read_pose_table(path, columns=["index", *R11, "t1", "t2", "t3"])
     assert extra == {"index": ["0", "1", "2", "3", "4"]}
     with pytest.raises(
         PoseFileError,
@@ -468,7 +470,7 @@ def test_failed_write_leaves_nothing(tmp_path, monkeypatch):
     def failing_replace(src, dst):
         raise OSError("disk full")
 
-    monkeypatch.setattr(jaxcal.io.os, "replace", failing_replace)
+    monkeypatch.setattr(os, "replace", failing_replace)
     with pytest.raises(OSError, match="disk full"):
         io.save_poses(old, T5[:2])
     with pytest.raises(OSError, match="disk full"):
@@ -749,15 +751,15 @@ def test_npy_malformed(tmp_path):
     np.save(tmp_path / "obj.npy", obj, allow_pickle=True)
     with pytest.raises(
         PoseFileError,
-        match=r"obj\.npy: cannot read the array .*pickled or object arrays are never loaded",
+        match=r"obj\.npy: it holds Python objects \(an object array\).*never unpickles files",
     ):
         io.load_poses(tmp_path / "obj.npy")
     (tmp_path / "pickle.npy").write_bytes(pickle.dumps(T5))
-    with pytest.raises(PoseFileError, match=r"pickle\.npy: cannot read the array .*pickled"):
+    with pytest.raises(PoseFileError, match=r"pickle\.npy: holds pickled Python data"):
         io.load_poses(tmp_path / "pickle.npy")
     np.savez(tmp_path / "obj.npz", poses=obj, allow_pickle=True)
     with pytest.raises(
-        PoseFileError, match=r"obj\.npz: .*pickled or object arrays are never loaded"
+        PoseFileError, match=r"obj\.npz: array 'poses': it holds Python objects .*never unpickles"
     ):
         io.load_poses(tmp_path / "obj.npz", key="poses")
     np.save(tmp_path / "str.npy", np.array([["a"] * 4] * 4))
@@ -776,8 +778,44 @@ def test_npy_malformed(tmp_path):
     ):
         io.load_poses(tmp_path / "scaled.npy")
     (tmp_path / "junk.npy").write_bytes(b"\x93NUMPY garbage")
-    with pytest.raises(PoseFileError, match=r"junk\.npy: "):
+    with pytest.raises(PoseFileError, match=r"junk\.npy: truncated or corrupted \.npy file"):
         io.load_poses(tmp_path / "junk.npy")
+
+
+def _damaged_numpy_files(folder):
+    """``{name: expected message}`` of truncated, corrupted and foreign .npy/.npz files."""
+    np.save(folder / "good.npy", T5)
+    np.savez(folder / "good.npz", poses=T5)
+    npy, npz = (folder / "good.npy").read_bytes(), (folder / "good.npz").read_bytes()
+    corrupt = bytearray(npz)
+    member = npz.index(b"\x93NUMPY")  # inside the archive's (stored) member
+    corrupt[member + 200] ^= 0xFF  # a changed byte of the array: the CRC no longer matches
+    noise = bytes(np.random.default_rng(0).integers(0, 256, 300, dtype=np.uint8))
+    files = {
+        "short.npz": (npz[: len(npz) // 2], r"truncated or corrupted \.npz archive"),
+        "crc.npz": (bytes(corrupt), r"truncated or corrupted \.npz archive \(array 'poses'\)"),
+        "short.npy": (npy[:-40], r"truncated or corrupted \.npy file"),
+        "header.npy": (npy[:20], r"truncated or corrupted \.npy file"),
+        "noise.npy": (b"\x01" + noise, r"not a NumPy \.npy or \.npz file"),
+        "noise.npz": (b"\x01" + noise, r"not a NumPy \.npy or \.npz file"),
+        "empty.npy": (b"", r"the file is empty"),
+    }
+    for name, (payload, _) in files.items():
+        (folder / name).write_bytes(payload)
+    return {name: message for name, (_, message) in files.items()}
+
+
+def test_damaged_numpy_files_give_one_line_errors(tmp_path):
+    """Truncated or corrupted .npz/.npy files and random bytes: a PoseFileError naming the
+    file and the problem, never zipfile's BadZipFile or NumPy's allow_pickle advice."""
+    for name, message in _damaged_numpy_files(tmp_path).items():
+        with pytest.raises(PoseFileError) as info:
+            io.load_poses(tmp_path / name)
+        text = str(info.value)
+        assert text.startswith(str(tmp_path / name) + ": "), text
+        assert "\n" not in text and "allow_pickle" not in text, text
+        assert not isinstance(info.value, zipfile.BadZipFile)
+        assert info.match(message), (name, text)
 
 
 def test_binary_file_as_text_and_missing_file(tmp_path):

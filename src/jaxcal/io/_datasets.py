@@ -14,8 +14,11 @@ from pathlib import Path
 
 import numpy as np
 
+from ..geometry._host import rigid_inverse
 from ..geometry._validate import check_poses
-from . import _poses as _io
+from ._common import parse_number
+from ._errors import PoseFileError
+from ._load import load_poses, read_pose_table
 
 __all__ = [
     "CalibrationDataset",
@@ -116,20 +119,20 @@ def _labelled_matrices(path: Path) -> dict[str, np.ndarray]:
         if not s:
             continue
         tokens = s.split()
-        numbers = [_io._parse_number(t) for t in tokens]
+        numbers = [parse_number(t) for t in tokens]
         if any(v is None for v in numbers):
             if rows:
-                raise _io.PoseFileError(
+                raise PoseFileError(
                     path, f"matrix {label!r} has {len(rows)} rows, expected 4", f"line {i}"
                 )
             label, label_line = s, i
             continue
         if label is None:
-            raise _io.PoseFileError(
+            raise PoseFileError(
                 path, "expected a label line (e.g. 'X') before the matrix", f"line {i}"
             )
         if len(numbers) != 4:
-            raise _io.PoseFileError(
+            raise PoseFileError(
                 path, f"expected 4 numbers per matrix row, got {len(numbers)}", f"line {i}"
             )
         rows.append(numbers)
@@ -138,11 +141,11 @@ def _labelled_matrices(path: Path) -> dict[str, np.ndarray]:
             try:
                 check_poses(T[None], label)
             except ValueError as e:
-                raise _io.PoseFileError(path, str(e), f"line {label_line}") from None
+                raise PoseFileError(path, str(e), f"line {label_line}") from None
             out[label] = T
             label, rows = None, []
     if rows:
-        raise _io.PoseFileError(
+        raise PoseFileError(
             path, f"matrix {label!r} has {len(rows)} rows, expected 4", "end of file"
         )
     return out
@@ -154,7 +157,7 @@ def _indices(path: Path, values: list[str], column: str) -> np.ndarray:
         try:
             out.append(int(v))
         except ValueError:
-            raise _io.PoseFileError(
+            raise PoseFileError(
                 path, f"column {column!r} is not an integer: {v!r}", f"row {r}"
             ) from None
     return np.asarray(out, dtype=np.int64)
@@ -169,19 +172,20 @@ def load_tabb_ds1(root=None) -> CalibrationDataset:
     published AA_RPI result (``transformations_rwhe_AA_RPI.txt``). This is OpenCV's
     ``calibrateRobotWorldHandEye`` convention.
 
-    Args:
-      root: the ``shared/datasets`` folder or the ``tabb_ds1`` folder itself; default
-        :func:`find_datasets_dir`.
+    **Arguments:** ``root``: the ``shared/datasets`` folder or the ``tabb_ds1`` folder
+    itself; default :func:`find_datasets_dir`.
+
+    **Returns:** the :class:`CalibrationDataset` (88 pairs, ``units="mm"``, with ``X``,
+    ``Z``). **Raises:** ``FileNotFoundError`` without the data; :class:`PoseFileError` for a
+    damaged file.
     """
     folder = _folder(root, "tabb_ds1", "robot_cali.txt")
-    robot = _io.load_poses(folder / "robot_cali.txt", format="txt")
+    robot = load_poses(folder / "robot_cali.txt", format="txt")
     camera_path = folder / "cali_extrinsics.txt"
-    camera, extra = _io._read_pose_table(
-        camera_path, columns=["index", *_R_COLUMNS, "tx", "ty", "tz"]
-    )
+    camera, extra = read_pose_table(camera_path, columns=["index", *_R_COLUMNS, "tx", "ty", "tz"])
     index = _indices(camera_path, extra["index"], "index")
     if len(set(index.tolist())) != index.size or index.min() < 0 or index.max() >= robot.shape[0]:
-        raise _io.PoseFileError(
+        raise PoseFileError(
             camera_path, f"image indices must be distinct and in 0..{robot.shape[0] - 1}"
         )
     ref = _labelled_matrices(folder / "transformations_rwhe_AA_RPI.txt")
@@ -211,29 +215,32 @@ def load_ali2019_kuka(root=None) -> CalibrationDataset:
     detection are simply absent). Then ``X = T_tcp<-camera`` (hand-eye) and
     ``Z = T_base<-board``. There is no reference solution.
 
-    Args:
-      root: the ``shared/datasets`` folder or the ``ali2019_kuka_1`` folder itself; default
-        :func:`find_datasets_dir`.
+    **Arguments:** ``root``: the ``shared/datasets`` folder or the ``ali2019_kuka_1`` folder
+    itself; default :func:`find_datasets_dir`.
+
+    **Returns:** the :class:`CalibrationDataset` (``units="m"``, no reference solution).
+    **Raises:** ``FileNotFoundError`` without the data; :class:`PoseFileError` for a damaged
+    file.
     """
     folder = _folder(root, "ali2019_kuka_1", "RobotPosesVec.txt")
-    robot = _io.load_poses(folder / "RobotPosesVec.txt", format="txt")
+    robot = load_poses(folder / "RobotPosesVec.txt", format="txt")
     camera_path = folder / "camera_poses_opencv.txt"
-    camera, extra = _io._read_pose_table(
+    camera, extra = read_pose_table(
         camera_path, columns=["pose_index", "image", *_R_COLUMNS, "tx", "ty", "tz", "rms_px"]
     )
     index = _indices(camera_path, extra["pose_index"], "pose_index")
     if index.min() < 0 or index.max() >= robot.shape[0]:
         bad = int(index[(index < 0) | (index >= robot.shape[0])][0])
-        raise _io.PoseFileError(
+        raise PoseFileError(
             camera_path,
             f"pose_index {bad} is out of range: RobotPosesVec.txt holds {robot.shape[0]} poses",
         )
     if len(set(index.tolist())) != index.size:
-        raise _io.PoseFileError(camera_path, "pose_index values must be distinct")
+        raise PoseFileError(camera_path, "pose_index values must be distinct")
     return CalibrationDataset(
         name="ali2019_kuka_1",
         A=robot[index],
-        B=_io._invert(camera),
+        B=rigid_inverse(camera),
         units="m",
         pose_index=index,
         description=(

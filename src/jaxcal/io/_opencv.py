@@ -10,6 +10,7 @@ pose), ``X = T_world<-base`` (``R_base2world``) and ``Z = T_cam<-gripper``
 import jax.numpy as jnp
 import numpy as np
 
+from ..geometry._host import rigid_inverse
 from ..geometry._se3 import make_pose
 from ..geometry._so3 import so3_exp
 
@@ -83,7 +84,7 @@ def opencv_solve(A, B, method: str = "shah", *, invert: bool = False):
         raise ValueError(f"method must be 'shah' or 'li', got {method!r}")
     A, B = np.asarray(A, dtype=np.float64), np.asarray(B, dtype=np.float64)
     if invert:
-        A, B = _inverse(B), _inverse(A)
+        A, B = rigid_inverse(B), rigid_inverse(A)
     R_b2w, t_b2w, R_g2c, t_g2c = cv2.calibrateRobotWorldHandEye(
         list(A[:, :3, :3]),
         list(A[:, :3, 3:4]),
@@ -94,13 +95,4 @@ def opencv_solve(A, B, method: str = "shah", *, invert: bool = False):
     X, Z = np.eye(4), np.eye(4)
     X[:3, :3], X[:3, 3] = R_b2w, np.ravel(t_b2w)
     Z[:3, :3], Z[:3, 3] = R_g2c, np.ravel(t_g2c)
-    return (_inverse(Z), _inverse(X)) if invert else (X, Z)
-
-
-def _inverse(T):
-    Ti = np.zeros_like(T)
-    R = np.swapaxes(T[..., :3, :3], -1, -2)
-    Ti[..., :3, :3] = R
-    Ti[..., :3, 3] = -np.einsum("...ij,...j->...i", R, T[..., :3, 3])
-    Ti[..., 3, 3] = 1.0
-    return Ti
+    return (rigid_inverse(Z), rigid_inverse(X)) if invert else (X, Z)
