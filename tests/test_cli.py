@@ -5,6 +5,7 @@ convention check compile once for the whole module.
 """
 
 import os
+import re
 import subprocess
 import sys
 
@@ -13,10 +14,23 @@ import pytest
 
 from jaxcal import io
 from jaxcal.__main__ import main
-from jaxcal.calibration._conventions import _inv
 from jaxcal.cli._demo import demo_scene, solution_errors
+from jaxcal.geometry._host import rigid_inverse as _inv
+from test_io import _damaged_numpy_files
 
 N = 20
+
+
+@pytest.fixture(scope="module", autouse=True)
+def fast_compile():
+    """Compile as the ``jaxcal`` command does (XLA's fast-compile options), restored after
+    the module; a test below checks that ``main([...])`` itself sets nothing."""
+    import jax
+
+    before = jax.config.read("jax_disable_most_optimizations")
+    jax.config.update("jax_disable_most_optimizations", True)
+    yield
+    jax.config.update("jax_disable_most_optimizations", before)
 
 
 @pytest.fixture(scope="module")
@@ -47,8 +61,8 @@ def one_line_error(err: str) -> str:
     return lines[0]
 
 
-def test_demo_prints_every_method(capsys):
-    assert main(["demo"]) == 0
+def test_demo_prints_every_method_and_the_report(capsys):
+    assert main(["demo", "--report"]) == 0
     out = capsys.readouterr().out
     for label in ("dual_quaternion", "kronecker", "zhuang", "shah", "calibrate (kronecker + LM)"):
         assert label in out
@@ -56,11 +70,6 @@ def test_demo_prints_every_method(capsys):
     row = next(ln for ln in out.splitlines() if ln.startswith("calibrate (kronecker"))
     rot_x, trans_x, rot_z, trans_z = (float(v) for v in row[28:].split()[:4])
     assert rot_x < 1.0 and rot_z < 1.0 and trans_x < 10.0 and trans_z < 10.0
-
-
-def test_demo_report_names_the_noise_model(capsys):
-    assert main(["demo", "--report"]) == 0
-    out = capsys.readouterr().out
     assert "jaxcal calibration report" in out
     noise = next(ln for ln in out.splitlines() if ln.startswith("Noise:"))
     assert noise.startswith("Noise:    estimated, per coordinate rotation")
@@ -106,9 +115,9 @@ def test_exclude_leaves_poses_out_and_reports_them_held_out(files, scene, tmp_pa
     robot, camera = files
     cam = io.load_poses(camera)
     cam[5] = cam[12]  # the board pose of another station: a gross outlier
-    bad = tmp_path / "camera_bad.npy"
-    np.save(bad, cam)
-    args = ["calibrate", str(robot), str(bad), *UNITS]
+    bad = tmp_path / "camera_bad.npz"
+    np.savez(bad, other=cam[:3], poses=cam)  # two arrays: --camera-key chooses
+    args = ["calibrate", str(robot), str(bad), *UNITS, "--camera-key", "poses"]
     assert main([*args, "-o", str(tmp_path / "plain.json")]) in (0, 3)
     plain = capsys.readouterr().out
     assert any(ln.split()[:1] == ["5"] and "OUTLIER" in ln for ln in plain.splitlines())
@@ -133,10 +142,6 @@ def test_exclude_leaves_poses_out_and_reports_them_held_out(files, scene, tmp_pa
 
 def test_noise_model_options(files, scene, tmp_path, capsys):
     """--weighting given/paper and --noise-frame reach calibrate, the report and the file."""
-    import jaxcal
-    from jaxcal.cli import _commands as _cli
-
-    assert _cli.NOISE_FRAMES == jaxcal.NOISE_FRAMES
     robot, camera = files
     base = ["calibrate", str(robot), str(camera), *UNITS]
     out = tmp_path / "given.json"
@@ -267,12 +272,206 @@ def test_help(command, capsys):
             assert flag in out
 
 
-def test_module_help_subprocess():
+def test_parser_choices_match_the_library():
+    """The parser spells out the library's choices (it imports no JAX); they agree."""
+    import jaxcal
+    from jaxcal.cli import _parser
+
+    assert set(_parser.METHODS) == set(jaxcal.LINEAR_METHODS)
+    assert _parser.NOISE_FRAMES == jaxcal.NOISE_FRAMES
+    assert _parser.SETUPS == jaxcal.SETUPS
+    assert _parser.ROBOT_DIRECTIONS == jaxcal.ROBOT_DIRECTIONS
+    assert _parser.CAMERA_DIRECTIONS == jaxcal.CAMERA_DIRECTIONS
+    assert _parser.FORMATS == jaxcal.io.FORMATS
+
+
+_HELP_WITHOUT_JAX = """
+import contextlib, io, runpy, sys
+for argv in ([], ["calibrate"], ["simulate"], ["demo"]):
+    sys.argv = ["jaxcal", *argv, "--help"]
+    out = io.StringIO()
+    with contextlib.redirect_stdout(out), contextlib.suppress(SystemExit):
+        runpy.run_module("jaxcal", run_name="__main__", alter_sys=True)
+    assert out.getvalue().startswith("usage: jaxcal"), out.getvalue()
+    loaded = sorted(m for m in sys.modules if m == "jax" or m.startswith(("jax.", "jaxlib")))
+    assert not loaded, (argv, loaded[:5])
+# The library itself leaves JAX's process-wide settings alone.
+import jax
+import jaxcal
+jaxcal.calibrate, jaxcal.io.load_poses, jaxcal.enable_compilation_cache
+assert jax.config.read("jax_disable_most_optimizations") is False
+assert jax.config.jax_compilation_cache_dir is None
+print("ok")
+"""
+
+
+def test_help_imports_no_jax():
+    """``jaxcal --help`` and ``jaxcal COMMAND --help`` (run as ``python -m jaxcal``) import no
+    JAX; ``import jaxcal`` and its names change no JAX setting."""
+    env = {k: v for k, v in os.environ.items() if not k.startswith(("JAX_", "JAXCAL_"))}
     r = subprocess.run(
-        [sys.executable, "-m", "jaxcal", "--help"], capture_output=True, text=True, timeout=120
-    )
-    assert r.returncode == 0, r.stderr
-    assert "calibrate" in r.stdout and "simulate" in r.stdout and "demo" in r.stdout
+        [sys.executable, "-c", _HELP_WITHOUT_JAX],
+        capture_output=True, text=True, timeout=120, env=env,
+    )  # fmt: skip
+    assert r.returncode == 0 and r.stdout.strip() == "ok", r.stderr
+
+
+def test_command_line_bad_file_is_one_line(files, tmp_path):
+    """The ``jaxcal`` process itself: a corrupted .npz is one line on stderr, exit code 1,
+    no traceback, nothing written."""
+    robot, _ = files
+    message = _damaged_numpy_files(tmp_path)["crc.npz"]
+    out = tmp_path / "result.json"
+    env = {**os.environ, "JAXCAL_COMPILE_CACHE": "0"}
+    r = subprocess.run(
+        [sys.executable, "-m", "jaxcal", "calibrate", str(robot), str(tmp_path / "crc.npz"),
+         "-o", str(out)],
+        capture_output=True, text=True, timeout=300, env=env,
+    )  # fmt: skip
+    assert r.returncode == 1, r.stderr
+    line = one_line_error(r.stderr)
+    assert line.startswith(f"jaxcal calibrate: error: {tmp_path / 'crc.npz'}: ")
+    assert re.search(message, line), line
+    assert not out.exists()
+
+
+@pytest.mark.parametrize("name", ["short.npz", "crc.npz", "noise.npy", "header.npy", "empty.npy"])
+def test_damaged_numpy_file(files, tmp_path, capsys, name):
+    """Truncated or corrupted .npz/.npy and random bytes: exit code 1, one line naming the
+    file and the problem."""
+    robot, _ = files
+    message = _damaged_numpy_files(tmp_path)[name]
+    out = tmp_path / "result.json"
+    code = main(["calibrate", str(robot), str(tmp_path / name), *UNITS, "-o", str(out)])
+    line = one_line_error(capsys.readouterr().err)
+    assert code == 1 and line.startswith(f"jaxcal calibrate: error: {tmp_path / name}: ")
+    assert re.search(message, line) and "allow_pickle" not in line, line
+    assert not out.exists()
+
+
+def _flag_case(tmp_path, scene, case):
+    """``(arguments after ROBOT_FILE CAMERA_FILE, robot, camera, expected text)``."""
+    robot, camera = tmp_path / "robot.txt", tmp_path / "camera.csv"
+    io.save_poses(robot, scene.robot_poses)
+    io.save_poses(camera, scene.camera_poses, rotation="quaternion")
+    rows = camera.read_text().splitlines()
+    if case == "no header":
+        camera.write_text("\n".join(rows[1:]) + "\n")
+        return [], robot, camera, "pass --camera-columns"
+    if case == "columns count":
+        camera.write_text("\n".join(rows[1:]) + "\n")
+        return (
+            ["--camera-columns", "x,y,z,qw,qx,qy"],
+            robot,
+            camera,
+            ("missing quaternion column(s) 'qz'"),
+        )
+    if case == "columns width":
+        camera.write_text("\n".join(rows[1:]) + "\n")
+        return (
+            ["--camera-columns", "i,x,y,z,qw,qx,qy,qz"],
+            robot,
+            camera,
+            ("as in the --camera-columns list"),
+        )
+    if case == "q0..q3":
+        camera.write_text("\n".join(["x,y,z,q0,q1,q2,q3", *rows[1:]]) + "\n")
+        return [], robot, camera, "pass --quaternion-order wxyz or --quaternion-order xyzw"
+    if case == "order contradicts":
+        return (
+            ["--quaternion-order", "xyzw"],
+            robot,
+            camera,
+            ("--quaternion-order xyzw contradicts the column names"),
+        )
+    if case == "declared units":
+        robot = tmp_path / "robot.json"
+        io.save_poses(robot, scene.robot_poses, units="mm")
+        return ["--robot-units", "m"], robot, camera, "--robot-units m was passed"
+    if case == "extension":
+        robot = tmp_path / "robot.pose"
+        robot.write_bytes((tmp_path / "robot.txt").read_bytes())
+        return [], robot, camera, "pass --robot-format one of"
+    if case == "columns on npy":
+        robot = tmp_path / "robot.npy"
+        np.save(robot, scene.robot_poses)
+        return ["--robot-columns", "x,y,z"], robot, camera, "--robot-columns describes a table"
+    if case == "npz arrays":
+        robot = tmp_path / "robot.npz"
+        np.savez(robot, a=scene.robot_poses, b=scene.robot_poses)
+        return [], robot, camera, "choose one with --robot-key"
+    if case == "key on list":
+        robot = tmp_path / "robot.json"
+        robot.write_text("[" + ",".join(str(T.tolist()) for T in scene.robot_poses) + "]")
+        return ["--robot-key", "poses"], robot, camera, "--robot-key poses given"
+    if case == "json quaternion":
+        robot = tmp_path / "robot.json"
+        io.save_poses(robot, scene.robot_poses, rotation="quaternion")
+        robot.write_text(robot.read_text().replace('"quaternion_order": "wxyz",', ""))
+        return [], robot, camera, "or pass --quaternion-order"
+    if case == "text width":
+        robot.write_text("0 1 2 3 4 5 6\n")
+        return [], robot, camera, "pass --robot-columns"
+    if case == "empty columns":
+        return ["--robot-columns", ","], robot, camera, "--robot-columns: empty column list"
+    raise AssertionError(case)
+
+
+FLAG_CASES = ["no header", "columns count", "columns width", "q0..q3", "order contradicts",
+              "declared units", "extension", "columns on npy", "npz arrays", "key on list",
+              "json quaternion", "text width", "empty columns"]  # fmt: skip
+
+
+@pytest.mark.parametrize("case", FLAG_CASES)
+def test_messages_name_flags_not_parameters(tmp_path, scene, capsys, case):
+    """A bad file or option: one line with exit code 1 that names the command-line flag to
+    change (``--camera-columns``), never the Python parameter (``columns=``)."""
+    extra, robot, camera, expected = _flag_case(tmp_path, scene, case)
+    code = main(["calibrate", str(robot), str(camera), *extra])
+    line = one_line_error(capsys.readouterr().err)
+    assert code == 1 and line.startswith("jaxcal calibrate: error:"), line
+    assert expected in line, line
+    assert not re.search(r"\b(format|units|to_units|columns|quaternion_order|key)=", line), line
+
+
+def test_kronecker_without_translations_names_flags(tmp_path, scene, capsys):
+    """``--method kronecker --no-refine`` on robot poses without translations: the message
+    names the flags to pass instead of the Python method names."""
+    R = scene.robot_poses.copy()
+    R[:, :3, 3] = 0.0
+    robot, camera = tmp_path / "robot.txt", tmp_path / "camera.txt"
+    io.save_poses(robot, R)
+    io.save_poses(camera, _inv(_inv(scene.Z) @ R @ scene.X))  # T_cam<-board
+    code = main(["calibrate", str(robot), str(camera), "--no-refine", "--convention-mismatch",
+                 "warn"])  # fmt: skip
+    line = one_line_error(capsys.readouterr().err)
+    assert code == 1 and "--method kronecker --no-refine" in line, line
+    assert "--method dual_quaternion" in line and "drop --no-refine" in line, line
+
+
+def test_main_in_process_leaves_jax_settings(files, capsys, monkeypatch):
+    """``main([...])`` called by a program changes no JAX setting; the ``jaxcal`` process's
+    settings are opt-ins with switches."""
+    import jax
+
+    from jaxcal.cli._compile_cache import configure_command_line
+
+    jax.config.update("jax_disable_most_optimizations", False)
+    before = False
+    robot, camera = files
+    assert main(["calibrate", str(robot), str(camera), "--robot-columns", "x"]) == 1
+    capsys.readouterr()
+    assert jax.config.read("jax_disable_most_optimizations") == before
+    monkeypatch.setenv("JAXCAL_COMPILE_CACHE", "0")
+    monkeypatch.setenv("JAX_DISABLE_MOST_OPTIMIZATIONS", "0")
+    assert configure_command_line() is None  # both switched off: nothing changed
+    assert jax.config.read("jax_disable_most_optimizations") == before
+    monkeypatch.delenv("JAX_DISABLE_MOST_OPTIMIZATIONS")
+    try:
+        assert configure_command_line() is None
+        assert jax.config.read("jax_disable_most_optimizations") is True
+    finally:
+        jax.config.update("jax_disable_most_optimizations", True)  # the module's setting
 
 
 def _demo_rows(stdout: str) -> list[list[str]]:
@@ -282,6 +481,7 @@ def _demo_rows(stdout: str) -> list[list[str]]:
     return [r[:-1] for r in rows]
 
 
+@pytest.mark.slow
 def test_command_line_keeps_compiled_programs(tmp_path):
     """``jaxcal demo`` twice: the first run fills the compilation cache, the second loads
     from it and prints the same calibration."""

@@ -16,7 +16,7 @@ import pytest
 import jaxcal
 from jaxcal.calibration._conventions import _inv, convention_check
 from jaxcal.calibration._report import status_name
-from jaxcal.cli._commands import calibrate_with_settings
+from jaxcal.cli._solve import calibrate_with_settings
 from jaxcal.io._opencv import opencv_solve
 
 DATA = jaxcal.find_datasets_dir()

@@ -22,7 +22,12 @@ import time
 
 import numpy as np
 
-__all__ = ["DemoScene", "demo_scene", "run_demo", "solution_errors"]
+from ..geometry._host import float64, rigid_inverse
+from ._messages import fail
+from ._parser import EXIT_OK, EXIT_USAGE
+from ._solve import calibrate_with_settings
+
+__all__ = ["DemoScene", "demo_scene", "linear_fit", "run", "run_demo", "solution_errors"]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -31,7 +36,7 @@ class DemoScene:
 
     ``robot_poses``: ``T_base<-flange_i`` (noisy), ``camera_poses``: ``T_cam<-board_i``
     (noisy); ``X``, ``Z``: the truth in the set-up's convention (see
-    :data:`jaxcal._conventions.FRAMES`); ``robot_poses_true``, ``camera_poses_true``: the
+    :data:`jaxcal.FRAMES`); ``robot_poses_true``, ``camera_poses_true``: the
     poses without noise.
     """
 
@@ -72,12 +77,6 @@ def _look_at(centre, target, roll_deg) -> np.ndarray:
     return R @ _rot([0, 0, 1], roll_deg)
 
 
-def _inv(T):
-    from ..calibration._conventions import _inv
-
-    return _inv(T)
-
-
 def _views(rng, n: int, distance=(450.0, 700.0), cone_deg=35.0, jitter=60.0, roll=60.0):
     """``n`` viewpoints on a cap of half-angle ``cone_deg`` around +z: (centres, targets, rolls)."""
     # Spread the viewing directions: uniform on the cap (area-uniform in cos).
@@ -105,9 +104,7 @@ def _noisy(seed: int, T: np.ndarray, noise) -> np.ndarray:
     import jax
     import jax.numpy as jnp
 
-    from ..io._poses import _float64
-
-    with _float64():
+    with float64():
         out = _perturb_fn()(jax.random.key(seed), jnp.asarray(T, jnp.float64), noise)
         return np.asarray(out, dtype=np.float64)
 
@@ -142,8 +139,8 @@ def demo_scene(
             c = centre_base + off  # above the table
             cams.append(_pose(_look_at(c, centre_base + tgt, roll), c))
         base_cam = np.stack(cams)
-        robot = base_cam @ _inv(X)  # T_base<-flange = T_base<-cam T_cam<-flange
-        camera = _inv(base_cam) @ Z  # T_cam<-board = T_cam<-base T_base<-board
+        robot = base_cam @ rigid_inverse(X)  # T_base<-flange = T_base<-cam T_cam<-flange
+        camera = rigid_inverse(base_cam) @ Z  # T_cam<-board = T_cam<-base T_base<-board
     else:
         # Camera fixed on a stand, board held by the flange.
         X = _pose(
@@ -160,10 +157,10 @@ def demo_scene(
             R = _look_at(c, tgt, roll)  # T_boardc<-cam rotation (boardc: z towards camera)
             board_cam = _pose(R, c)
             flip = _pose(_rot([1, 0, 0], 180.0), board_centre)  # T_board<-boardc
-            cam_board.append(_inv(flip @ board_cam))
+            cam_board.append(rigid_inverse(flip @ board_cam))
         camera = np.stack(cam_board)  # T_cam<-board
         # T_base<-flange = T_base<-cam T_cam<-board T_board<-flange
-        robot = X @ camera @ _inv(Z)
+        robot = X @ camera @ rigid_inverse(Z)
     if isinstance(noise, str):
         if noise != "paper":
             raise ValueError(f"noise must be 'paper', None or a NoiseModel, got {noise!r}")
@@ -204,7 +201,9 @@ def solution_errors(X, Z, X_true, Z_true) -> dict[str, np.ndarray]:
 
 
 @functools.cache
-def _linear_fn(method: str):
+def linear_fit(method: str):
+    """``fit(A, B) -> (X, Z, E)``: the linear solver ``method`` (jitted, without input checks)
+    and its ``E = sum_i ||A_i X - Z B_i||_F^2``."""
     import jax
 
     from ..linear import LINEAR_METHODS
@@ -228,9 +227,7 @@ def run_demo(n: int = 20, seed: int = 0, *, report: bool = False, out=None) -> d
     import jax.numpy as jnp
 
     from ..calibration._conventions import FRAMES, convention_check, pose_pairs
-    from ..io._poses import _float64
     from ..linear import LINEAR_METHODS
-    from ._commands import calibrate_with_settings
 
     out = sys.stdout if out is None else out
     scene = demo_scene(n, seed=seed)
@@ -257,11 +254,11 @@ def run_demo(n: int = 20, seed: int = 0, *, report: bool = False, out=None) -> d
     results: dict[str, dict[str, float]] = {}
     timings: dict[str, float] = {}
     cal = None
-    with _float64():
+    with float64():
         Aj, Bj = jnp.asarray(A, jnp.float64), jnp.asarray(B, jnp.float64)
         for method in LINEAR_METHODS:
             t0 = time.perf_counter()
-            X, Z, E = _linear_fn(method)(Aj, Bj)
+            X, Z, E = linear_fit(method)(Aj, Bj)
             X, Z, E = np.asarray(X), np.asarray(Z), float(E)
             timings[method] = time.perf_counter() - t0
             errs = solution_errors(X, Z, scene.X, scene.Z)
@@ -312,3 +309,11 @@ def run_demo(n: int = 20, seed: int = 0, *, report: bool = False, out=None) -> d
             file=out,
         )
     return results
+
+
+def run(args) -> int:
+    """Run ``jaxcal demo`` with the parsed ``args``; return the exit code."""
+    if args.n < 5:
+        return fail("demo", f"--n must be at least 5 stations, got {args.n}", EXIT_USAGE)
+    run_demo(args.n, args.seed, report=args.report)
+    return EXIT_OK
