@@ -316,6 +316,22 @@ def test_help_imports_no_jax():
     assert r.returncode == 0 and r.stdout.strip() == "ok", r.stderr
 
 
+def test_top_level_names_resolve_on_first_use():
+    """``jaxcal``'s names are imported on first use: every one of ``__all__`` resolves, and
+    ``dir(jaxcal)`` lists them."""
+    import jaxcal
+
+    assert {"calibrate", "Calibration", "RESULTS", "refine", "io", "run_study"} <= set(
+        jaxcal.__all__
+    )
+    assert set(jaxcal.__all__) <= set(dir(jaxcal))
+    for name in jaxcal.__all__:
+        assert getattr(jaxcal, name) is not None, name
+    assert jaxcal.io.load_poses is io.load_poses
+    with pytest.raises(AttributeError, match="no attribute 'calibrat'"):
+        jaxcal.calibrat  # noqa: B018
+
+
 def test_command_line_bad_file_is_one_line(files, tmp_path):
     """The ``jaxcal`` process itself: a corrupted .npz is one line on stderr, exit code 1,
     no traceback, nothing written."""

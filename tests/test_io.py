@@ -425,6 +425,34 @@ def test_result_object_fields_and_status_enumeration(tmp_path):
     assert list(raw)[:4] == ["equation", "quaternion_order", "X", "Z"]
 
 
+def test_status_names_of_every_status_and_of_a_batch(tmp_path):
+    """Every jaxcal.RESULTS status has its name (found through the public API), optimistix's
+    and lineax's statuses too, and a vmapped batch of statuses is written as names."""
+    import jax
+    import jax.numpy as jnp
+    import lineax as lx
+    import optimistix as optx
+
+    from jaxcal import RESULTS
+    from jaxcal.io._results import STATUS_NAMES, status_names
+
+    assert len(STATUS_NAMES) == len(set(STATUS_NAMES)) == len(RESULTS)
+    for name in STATUS_NAMES:
+        assert status_names(getattr(RESULTS, name)) == name
+    assert status_names(optx.RESULTS.nonlinear_divergence) == "nonlinear_divergence"
+    assert status_names(lx.RESULTS.singular) == "singular"
+
+    def pick(flag):
+        return RESULTS.where(flag, RESULTS.degenerate, RESULTS.successful)
+
+    batch = jax.vmap(jax.vmap(pick))(jnp.array([[True, False], [False, False]]))
+    expected = [["degenerate", "successful"], ["successful", "successful"]]
+    assert status_names(batch) == expected
+    d = io.save_result(tmp_path / "b.json", (T5[:2], T5[2:4]), status=batch)
+    assert d["status"] == expected
+    assert json.loads((tmp_path / "b.json").read_text())["status"] == expected
+
+
 def test_save_result_yaml_and_tuple(tmp_path):
     yaml = pytest.importorskip("yaml")
     d = io.save_result(tmp_path / "calib.yaml", (T5[0], T5[1]), rms=float("nan"), n_poses=5)
