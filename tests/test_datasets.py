@@ -19,7 +19,7 @@ from jaxcal.io._datasets import (
 
 DATA = Path(__file__).resolve().parents[1].parent / "shared" / "datasets"
 
-pytestmark = pytest.mark.skipif(
+needs_data = pytest.mark.skipif(
     not DATA.is_dir(),
     reason=f"real data sets not available: {DATA} does not exist (kept outside the repository)",
 )
@@ -58,6 +58,7 @@ def ali():
     return load_ali2019_kuka(DATA)
 
 
+@needs_data
 def test_find_datasets_dir(monkeypatch, tmp_path):
     monkeypatch.delenv("JAXCAL_DATASETS", raising=False)
     assert find_datasets_dir() == DATA.resolve()
@@ -67,6 +68,7 @@ def test_find_datasets_dir(monkeypatch, tmp_path):
         load_tabb_ds1(tmp_path)
 
 
+@needs_data
 def test_tabb_shapes_and_conventions(tabb):
     assert isinstance(tabb, CalibrationDataset)
     assert len(tabb) == 88 and tabb.units == "mm"
@@ -86,6 +88,7 @@ def test_tabb_shapes_and_conventions(tabb):
         tabb.units = "m"
 
 
+@needs_data
 def test_tabb_reference_solution_closes_the_loop(tabb):
     angle, dt, fro2 = loop_residuals(tabb.A, tabb.B, tabb.X, tabb.Z)
     # the figures the data set's README gives for Tabb's AA_RPI result
@@ -97,6 +100,7 @@ def test_tabb_reference_solution_closes_the_loop(tabb):
     assert angle_bad.mean() > 30 and dt_bad.mean() > 1000
 
 
+@needs_data
 def test_ali_shapes_and_conventions(ali):
     assert len(ali) == 30 and ali.units == "m"
     assert ali.X is None and ali.Z is None
@@ -124,6 +128,7 @@ def test_ali_shapes_and_conventions(ali):
     np.testing.assert_array_equal(ali.B[0, 3], [0, 0, 0, 1])
 
 
+@needs_data
 def test_ali_loop_closes_only_with_the_right_directions_and_units(ali):
     X, Z = solve(ali.A, ali.B)
     angle, dt, _ = loop_residuals(ali.A, ali.B, X, Z)
@@ -140,6 +145,7 @@ def test_ali_loop_closes_only_with_the_right_directions_and_units(ali):
     assert angle_u.mean() < 0.1 and dt_u_mm.mean() > 100 * (1000 * dt.mean())
 
 
+@needs_data
 def test_ali_pairs_by_pose_index(ali, tmp_path):
     src = DATA / "ali2019_kuka_1"
     dst = tmp_path / "ali2019_kuka_1"
@@ -162,3 +168,64 @@ def test_ali_pairs_by_pose_index(ali, tmp_path):
         ValueError, match=r"camera_poses_opencv\.txt: pose_index 30 is out of range"
     ):
         load_ali2019_kuka(dst)
+
+
+def _random_poses(rng, n, scale=300.0):
+    Q, _ = np.linalg.qr(rng.normal(size=(n, 3, 3)))
+    Q = Q * np.sign(np.linalg.det(Q))[:, None, None]
+    T = np.tile(np.eye(4), (n, 1, 1))
+    T[:, :3, :3] = Q
+    T[:, :3, 3] = scale * rng.normal(size=(n, 3))
+    return T
+
+
+def _rows(T):
+    """``r11..r33 t1 t2 t3`` of each pose, as text."""
+    return [" ".join(repr(float(v)) for v in [*P[:3, :3].ravel(), *P[:3, 3]]) for P in T]
+
+
+def _blocks(T):
+    return "\n\n".join("\n".join(" ".join(repr(float(v)) for v in row) for row in P) for P in T)
+
+
+def test_loaders_on_files_in_the_data_sets_layout(tmp_path):
+    """Without the real data: synthetic files in Tabb's and Ali's layouts load in
+    A_i X = Z B_i form, paired by their index columns, and the loop closes."""
+    rng = np.random.default_rng(3)
+    X, Z = _random_poses(rng, 2)
+    robot = _random_poses(rng, 7)
+    index = [0, 1, 2, 4, 5, 6]  # station 3 has no camera pose
+
+    tabb = tmp_path / "tabb_ds1"
+    tabb.mkdir()
+    (tabb / "robot_cali.txt").write_text(_blocks(robot) + "\n")  # B_i = T_hand<-base
+    A = Z @ robot[index] @ _invert(X)  # T_camera<-board
+    rows = [f"{i} {r}" for i, r in zip(index, _rows(A), strict=True)]
+    (tabb / "cali_extrinsics.txt").write_text("\n".join(rows) + "\n")
+    (tabb / "transformations_rwhe_AA_RPI.txt").write_text(
+        "X\n" + _blocks(X[None]) + "\nZ\n" + _blocks(Z[None]) + "\n"
+    )
+    ds = load_tabb_ds1(tmp_path)
+    assert len(ds) == 6 and ds.units == "mm"
+    np.testing.assert_array_equal(ds.pose_index, index)
+    np.testing.assert_array_equal(ds.B, robot[index])
+    np.testing.assert_allclose(ds.A, A, atol=1e-9)
+    np.testing.assert_array_equal(ds.X, X)
+    np.testing.assert_array_equal(ds.Z, Z)
+    np.testing.assert_allclose(ds.A @ ds.X, ds.Z @ ds.B, atol=1e-9)
+
+    ali = tmp_path / "ali2019_kuka_1"
+    ali.mkdir()
+    lines = [" ".join(repr(float(v)) for v in P.ravel()) for P in robot]  # T_base<-tcp
+    (ali / "RobotPosesVec.txt").write_text("\n".join(lines) + "\n")
+    B = _invert(Z) @ robot[index] @ X  # T_board<-camera
+    camera = _invert(B)  # T_camera<-board, as OpenCV's PnP gives it
+    rows = [f"{i} img{i}.png {r} 0.25" for i, r in zip(index, _rows(camera), strict=True)]
+    (ali / "camera_poses_opencv.txt").write_text("\n".join(rows) + "\n")
+    ds = load_ali2019_kuka(tmp_path)
+    assert len(ds) == 6 and ds.units == "m" and ds.X is None
+    np.testing.assert_array_equal(ds.pose_index, index)
+    np.testing.assert_array_equal(ds.A, robot[index])
+    np.testing.assert_allclose(ds.B, B, atol=1e-9)
+    np.testing.assert_allclose(ds.A @ X, Z @ ds.B, atol=1e-9)
+    assert not ds.A.flags.writeable

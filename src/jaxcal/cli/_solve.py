@@ -40,7 +40,7 @@ def calibrate_with_settings(
             B,
             method,
             refine_solution,
-            loss=loss,
+            loss=loss,  # type: ignore[arg-type]
             weighting=weighting,  # type: ignore[arg-type]
             noise_frame=noise_frame,
             rotation_sigma=rotation_sigma,

@@ -14,6 +14,7 @@ from pathlib import Path
 from typing import Any
 
 import jax
+import jax.core
 import lineax as lx
 import numpy as np
 import optimistix as optx
