@@ -99,9 +99,14 @@ _EXPORTS = {
 
 __all__ = sorted(_EXPORTS)
 
+#: The layers, also reachable as attributes (``jaxcal.geometry``) after ``import jaxcal``.
+_SUBPACKAGES = ("geometry", "linear", "refinement", "calibration", "studies", "io", "cli")
+
 
 def __getattr__(name: str):
     """Import the public ``name`` from its subpackage on first use (then it is cached)."""
+    if name in _SUBPACKAGES:
+        return importlib.import_module(f"{__name__}.{name}")
     try:
         module = _EXPORTS[name]
     except KeyError:
@@ -116,7 +121,7 @@ def __getattr__(name: str):
 
 
 def __dir__():
-    return sorted({*globals(), *_EXPORTS})
+    return sorted({*globals(), *_EXPORTS, *_SUBPACKAGES})
 
 
 if TYPE_CHECKING:  # the same names, for type checkers and editors
