@@ -562,6 +562,25 @@ def test_simulate_table_and_figure(tmp_path, capsys, monkeypatch):
     assert table.exists() and not (tmp_path / "fig2.png").exists()
 
 
+@pytest.mark.parametrize(
+    "extra, message",
+    [
+        (["--trials", "0"], "--trials must be >= 1"),
+        (["--n", "2"], "every --n must be >= 3"),
+        (["--rotation-noise", "-1"], "--rotation-noise and --translation-noise must be >= 0"),
+        (["--output", "table.json"], "--output writes CSV"),
+        (["--figure", "fig.xyz"], "--figure: use a name ending in .png"),
+        (["--figure", "missing/fig.png"], "--figure: the folder of"),
+    ],
+)
+def test_simulate_bad_options(tmp_path, capsys, monkeypatch, extra, message):
+    """Bad simulate options: exit code 2 and one line naming the flag, before any work."""
+    monkeypatch.chdir(tmp_path)
+    code = main(["simulate", "--no-progress", *extra])
+    line = one_line_error(capsys.readouterr().err)
+    assert code == 2 and message in line, line
+
+
 def test_eye_to_hand(tmp_path, capsys):
     s = demo_scene(N, seed=12, setup="eye-to-hand")
     robot, camera, out = tmp_path / "robot.json", tmp_path / "camera.txt", tmp_path / "r.yaml"

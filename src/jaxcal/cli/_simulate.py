@@ -12,6 +12,9 @@ from ._solve import calibrate_with_settings
 
 __all__ = ["COLUMNS", "run", "run_simple_study"]
 
+#: Figure formats of ``--figure`` (matplotlib's common ones).
+FIGURE_SUFFIXES = (".png", ".pdf", ".svg", ".jpg", ".jpeg", ".eps")
+
 
 class _Progress:
     """tqdm when it is installed, else a plain counter on stderr."""
@@ -225,6 +228,10 @@ def run(args) -> int:
             raise ValueError("--rotation-noise and --translation-noise must be >= 0")
         if args.output and Path(args.output).suffix.lower() not in (".csv", ".tsv", ".txt"):
             raise ValueError(f"--output writes CSV: use a .csv name, got {args.output!r}")
+        if args.figure and Path(args.figure).suffix.lower() not in FIGURE_SUFFIXES:
+            raise ValueError(
+                f"--figure: use a name ending in {', '.join(FIGURE_SUFFIXES)}, got {args.figure!r}"
+            )
         for f in (args.output, args.figure):
             if f and not Path(f).resolve().parent.is_dir():
                 flag = "--output" if f == args.output else "--figure"
@@ -247,7 +254,10 @@ def run(args) -> int:
     )
     print(_format_table(rows))
     if args.output:
-        _write_csv(args.output, rows)
+        try:
+            _write_csv(args.output, rows)
+        except OSError as e:
+            return fail("simulate", f"--output: cannot write {args.output!r}: {one_line(e)}")
         print(f"wrote {args.output}")
     if args.figure:
         try:
@@ -259,6 +269,9 @@ def run(args) -> int:
                 file=sys.stderr,
             )
         else:
-            _write_figure(args.figure, rows)
+            try:
+                _write_figure(args.figure, rows)
+            except (OSError, ValueError) as e:
+                return fail("simulate", f"--figure: cannot write {args.figure!r}: {one_line(e)}")
             print(f"wrote {args.figure}")
     return EXIT_OK
