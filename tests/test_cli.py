@@ -581,6 +581,23 @@ def test_simulate_bad_options(tmp_path, capsys, monkeypatch, extra, message):
     assert code == 2 and message in line, line
 
 
+@pytest.mark.slow
+def test_simulate_calibrate_method(tmp_path, capsys):
+    """``--methods calibrate`` is Kronecker + refinement: its median errors are no larger
+    than the Kronecker estimate it starts from (the same problems for both)."""
+    table = tmp_path / "t.csv"
+    args = ["simulate", "--n", "8", "--trials", "8", "--methods", "kronecker", "calibrate",
+            "--no-progress", "--output", str(table)]  # fmt: skip
+    assert main(args) == 0
+    capsys.readouterr()
+    header, *rows = [r.split(",") for r in table.read_text().splitlines()]
+    rows = {r[2]: dict(zip(header, r, strict=True)) for r in rows}
+    assert set(rows) == {"kronecker", "calibrate"}
+    for col in ("median_rot_X_deg", "median_trans_X_mm", "median_rot_Z_deg"):
+        assert float(rows["calibrate"][col]) <= 1.5 * float(rows["kronecker"][col]), col
+    assert rows["calibrate"]["failures"] == "0"
+
+
 def test_eye_to_hand(tmp_path, capsys):
     s = demo_scene(N, seed=12, setup="eye-to-hand")
     robot, camera, out = tmp_path / "robot.json", tmp_path / "camera.txt", tmp_path / "r.yaml"

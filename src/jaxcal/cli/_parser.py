@@ -107,11 +107,12 @@ example:
 """
 
 _SIMULATE_EPILOG = """\
-Each trial draws a random problem (jaxcal.simulate_batch: random X, Z, robot poses within 60
-deg of a mean orientation) with the noise of Li, Wang & Wu (2010) on A, B or both, solves it
-with every method (batched and jitted: one compilation per method and n) and records the
-rotation error (deg) and translation error (mm) of X and Z against the truth. The table holds
-the median over trials.
+The study is jaxcal.run_study: each trial draws a random problem (jaxcal.simulate_problem:
+random X, Z, robot poses within 60 deg of a mean orientation) with the noise of Li, Wang & Wu
+(2010) on A, B or both, solves it with every method (batched and jitted: one compilation per
+method and n) and records the rotation error (deg) and translation error (mm) of X and Z
+against the truth. The table holds the median over the trials whose errors are finite; the
+fail column counts the others.
 
 example:
   jaxcal simulate --condition AB --n 5 10 20 --trials 100 --output table.csv --figure fig.png

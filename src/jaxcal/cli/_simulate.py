@@ -1,63 +1,18 @@
-"""``jaxcal simulate``: a small Monte Carlo study of the solvers on synthetic problems."""
+"""``jaxcal simulate``: a small Monte Carlo study of the solvers on synthetic problems,
+run by :func:`jaxcal.run_study` and printed as a table of median errors."""
 
 from __future__ import annotations
 
-import functools
 import sys
 from pathlib import Path
 
 from ._messages import fail, one_line
 from ._parser import EXIT_OK, EXIT_USAGE, SIMULATE_METHODS
-from ._solve import calibrate_with_settings
 
-__all__ = ["COLUMNS", "run", "run_simple_study"]
+__all__ = ["COLUMNS", "run", "simulate_table"]
 
 #: Figure formats of ``--figure`` (matplotlib's common ones).
 FIGURE_SUFFIXES = (".png", ".pdf", ".svg", ".jpg", ".jpeg", ".eps")
-
-
-class _Progress:
-    """tqdm when it is installed, else a plain counter on stderr."""
-
-    def __init__(self, total: int, enabled: bool = True):
-        self.total, self.done, self.enabled = total, 0, enabled
-        self.bar = None
-        if enabled:
-            try:
-                from tqdm import tqdm
-
-                self.bar = tqdm(total=total, unit="cell", file=sys.stderr, leave=False)
-            except ImportError:
-                self.bar = None
-
-    def step(self, label: str):
-        self.done += 1
-        if not self.enabled:
-            return
-        if self.bar is not None:
-            self.bar.set_postfix_str(label)
-            self.bar.update(1)
-        else:
-            print(f"\r[{self.done}/{self.total}] {label:<40}", end="", file=sys.stderr, flush=True)
-
-    def close(self):
-        if not self.enabled:
-            return
-        if self.bar is not None:
-            self.bar.close()
-        else:
-            print(file=sys.stderr)
-
-
-@functools.cache
-def _simulate_fn(trials: int, n: int, condition: str):
-    import jax
-
-    from ..studies._simulate import simulate_batch
-
-    return jax.jit(
-        lambda key, noise: simulate_batch(key, trials, n, noise=noise, condition=condition)
-    )
 
 
 COLUMNS = (
@@ -72,8 +27,18 @@ COLUMNS = (
     "failures",
 )
 
+#: The command's method names -> :func:`jaxcal.run_study`'s (``calibrate``: Kronecker, then
+#: the Levenberg--Marquardt refinement).
+STUDY_NAMES = {"calibrate": "refined"}
+_MEDIANS = (
+    ("rotation_X_deg", "median_rot_X_deg"),
+    ("translation_X", "median_trans_X_mm"),
+    ("rotation_Z_deg", "median_rot_Z_deg"),
+    ("translation_Z", "median_trans_Z_mm"),
+)
 
-def run_simple_study(
+
+def simulate_table(
     conditions=("AB",),
     ns=(5, 10, 20),
     methods=SIMULATE_METHODS,
@@ -83,7 +48,8 @@ def run_simple_study(
     translation_noise: float = 1.0,
     progress: bool = True,
 ) -> list[dict]:
-    """The ``jaxcal simulate`` study: one row per (condition, n, method), median errors.
+    """The ``jaxcal simulate`` study, run by :func:`jaxcal.run_study` in float64: one row per
+    (condition, n, method) with the median errors over the trials.
 
     **Arguments:**
 
@@ -93,60 +59,46 @@ def run_simple_study(
     - ``trials``: problems per cell; ``seed``: the random seed.
     - ``rotation_noise``: half-width of the uniform noise on each Z-Y-Z Euler angle, deg.
     - ``translation_noise``: half-width of the uniform noise on each coordinate, mm.
-    - ``progress``: show a progress bar on stderr.
+    - ``progress``: show :func:`jaxcal.run_study`'s progress bar.
 
-    **Returns:** a list of rows ``{column: value}`` with the :data:`COLUMNS`.
+    **Returns:** a list of rows ``{column: value}`` with the :data:`COLUMNS`; ``failures``
+    counts the trials with a non-finite error, left out of the medians.
     """
     import jax
     import jax.numpy as jnp
     import numpy as np
 
     from ..geometry._host import float64
-    from ..studies._simulate import NoiseModel
-    from ._demo import linear_fit, solution_errors
+    from ..studies import NoiseModel, run_study
 
+    with float64():
+        noise = NoiseModel(
+            kind="uniform_euler",
+            rotation=jnp.asarray(rotation_noise, jnp.float64),
+            translation=jnp.asarray(translation_noise, jnp.float64),
+        )
+        study = run_study(
+            jax.random.key(seed),
+            conditions=tuple(conditions),
+            n_poses=tuple(int(n) for n in ns),
+            methods=tuple(STUDY_NAMES.get(m, m) for m in methods),
+            trials=int(trials),
+            noise=noise,
+            progress=progress,
+        )
     rows: list[dict] = []
-    bar = _Progress(len(conditions) * len(ns) * len(methods), progress)
-    try:
-        with float64():
-            noise = NoiseModel(
-                kind="uniform_euler",
-                rotation=jnp.asarray(rotation_noise, jnp.float64),
-                translation=jnp.asarray(translation_noise, jnp.float64),
-            )
-            for condition in conditions:
-                for n in ns:
-                    key = jax.random.fold_in(jax.random.key(seed), int(n))
-                    prob = _simulate_fn(int(trials), int(n), condition)(key, noise)
-                    for method in methods:
-                        if method == "calibrate":
-                            cal = calibrate_with_settings("kronecker", True, "squared")(
-                                prob.A, prob.B
-                            )
-                            X, Z = cal.X, cal.Z
-                        else:
-                            X, Z, _ = linear_fit(method)(prob.A, prob.B)
-                        errs = solution_errors(np.asarray(X), np.asarray(Z), prob.X, prob.Z)
-                        finite = np.all([np.isfinite(v) for v in errs.values()], axis=0)
-                        row = {
-                            "condition": condition,
-                            "n": int(n),
-                            "method": method,
-                            "trials": int(trials),
-                        }
-                        for k, col in (
-                            ("rot_X_deg", "median_rot_X_deg"),
-                            ("trans_X", "median_trans_X_mm"),
-                            ("rot_Z_deg", "median_rot_Z_deg"),
-                            ("trans_Z", "median_trans_Z_mm"),
-                        ):
-                            v = errs[k][finite]
-                            row[col] = float(np.median(v)) if v.size else float("nan")
-                        row["failures"] = int(np.sum(~finite))
-                        rows.append(row)
-                        bar.step(f"{condition} n={n} {method}")
-    finally:
-        bar.close()
+    for c, condition in enumerate(study.conditions):
+        for j, n in enumerate(study.n_poses):
+            for m, method in enumerate(methods):
+                errors = {k: study[k][c, j, m] for k, _ in _MEDIANS}
+                finite = np.all([np.isfinite(v) for v in errors.values()], axis=0)
+                row = {"condition": condition, "n": int(n), "method": method}
+                row["trials"] = int(study.trials)
+                for k, column in _MEDIANS:
+                    v = errors[k][finite]
+                    row[column] = float(np.median(v)) if v.size else float("nan")
+                row["failures"] = int(np.sum(~finite))
+                rows.append(row)
     return rows
 
 
@@ -238,7 +190,7 @@ def run(args) -> int:
                 raise ValueError(f"{flag}: the folder of {f!r} does not exist")
     except ValueError as e:
         return fail("simulate", one_line(e), EXIT_USAGE)
-    rows = run_simple_study(
+    rows = simulate_table(
         conditions=tuple(dict.fromkeys(args.condition)),
         ns=tuple(dict.fromkeys(args.n)),
         methods=tuple(dict.fromkeys(args.methods)),
