@@ -41,9 +41,14 @@ def _translations(t, name: str):
 def from_opencv(R_world2cam, t_world2cam, R_base2gripper, t_base2gripper):
     """``(A, B)`` for ``A_i X = Z B_i`` from ``calibrateRobotWorldHandEye``'s inputs.
 
-    Each argument is a sequence (or stacked array) over poses; rotations may be 3x3 matrices
-    or rotation vectors. The solution then has ``X = T_world<-base`` and
-    ``Z = T_cam<-gripper``; :func:`to_opencv` returns them in OpenCV's four outputs.
+    The solution then has ``X = T_world<-base`` and ``Z = T_cam<-gripper``;
+    :func:`to_opencv` returns them as OpenCV's four outputs.
+
+    **Arguments:** each a sequence (or stacked array) over poses: ``R_world2cam``,
+    ``R_base2gripper`` as 3x3 matrices or rotation vectors (3 or 3x1), ``t_world2cam``,
+    ``t_base2gripper`` as 3-vectors (3 or 3x1).
+
+    **Returns:** ``A = T_cam<-world`` and ``B = T_gripper<-base``, ``(n, 4, 4)`` JAX arrays.
     """
     A = make_pose(_rotations(R_world2cam, "R_world2cam"), _translations(t_world2cam, "t_world2cam"))
     B = make_pose(
@@ -59,7 +64,13 @@ def from_opencv(R_world2cam, t_world2cam, R_base2gripper, t_base2gripper):
 
 
 def to_opencv(X, Z):
-    """``(R_base2world, t_base2world, R_gripper2cam, t_gripper2cam)`` as NumPy, t as 3x1."""
+    """OpenCV's outputs for a solution of :func:`from_opencv`'s problem.
+
+    **Arguments:** ``X = T_world<-base``, ``Z = T_cam<-gripper`` (4 x 4, or batches).
+
+    **Returns:** ``(R_base2world, t_base2world, R_gripper2cam, t_gripper2cam)`` as NumPy,
+    rotations 3x3 and translations 3x1.
+    """
     X, Z = np.asarray(X), np.asarray(Z)
     return X[..., :3, :3], X[..., :3, 3:4], Z[..., :3, :3], Z[..., :3, 3:4]
 

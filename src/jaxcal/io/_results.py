@@ -201,6 +201,11 @@ def save_json(path, data) -> Path:
     """Write ``data`` (converted as in :func:`result_to_dict`) as JSON, atomically.
 
     Non-finite numbers become ``null``, as standard JSON has no NaN.
+
+    **Arguments:** ``path``, the file; ``data``, plain data, arrays, dataclasses, equinox
+    Modules or statuses.
+
+    **Returns:** the path written.
     """
     text = dump_json(json_safe(to_builtin(data))) + "\n"
     return atomic_write(path, text.encode("utf-8"))
@@ -210,18 +215,30 @@ def save_yaml(path, data) -> Path:
     """Write ``data`` (converted as in :func:`result_to_dict`) as YAML, atomically.
 
     Needs the optional dependency PyYAML.
+
+    **Arguments:** ``path``, the file; ``data``, as for :func:`save_json`.
+
+    **Returns:** the path written.
     """
     text = dump_yaml(to_builtin(data))
     return atomic_write(path, text.encode("utf-8"))
 
 
 def save_result(path, result, *, format: str | None = None, **extra) -> dict:
-    """Write a calibration result to JSON or YAML (by extension or ``format=``); return the dict.
+    """Write a calibration result of ``A_i X = Z B_i`` to JSON or YAML, atomically.
 
-    ``result`` is a jaxcal solution (anything with ``.X`` and ``.Z``; its other dataclass
-    fields are written too), an ``(X, Z)`` tuple, or a mapping with ``"X"`` and ``"Z"``.
-    Keyword arguments are extra fields, as for :func:`result_to_dict`, e.g.
-    ``save_result("calib.json", sol, units="mm", method="shah", residuals=res)``.
+    E.g. ``save_result("calib.json", cal, units="mm", method="shah")``.
+
+    **Arguments:**
+
+    - ``path``: the file, ``.json``, ``.yaml`` or ``.yml``.
+    - ``result``: a jaxcal solution (anything with ``.X`` and ``.Z``, e.g. a
+      :class:`jaxcal.Calibration`; its other dataclass fields are written too), an
+      ``(X, Z)`` tuple, or a mapping with ``"X"`` and ``"Z"``.
+    - ``format``: ``"json"`` or ``"yaml"`` to override the extension.
+    - ``**extra``: extra fields, as for :func:`result_to_dict`.
+
+    **Returns:** the dict written (:func:`result_to_dict`'s form).
     """
     path = Path(path)
     fmt = resolve_format(path, format)
@@ -233,9 +250,15 @@ def save_result(path, result, *, format: str | None = None, **extra) -> dict:
 
 
 def load_result(path, *, format: str | None = None) -> dict:
-    """Read a file written by :func:`save_result`; ``"X"`` and ``"Z"`` become NumPy matrices.
+    """Read a file written by :func:`save_result`.
 
-    The other entries are returned as read (lists, numbers, strings; ``null`` is ``None``).
+    **Arguments:** ``path``, the file; ``format``, ``"json"`` or ``"yaml"`` to override the
+    extension.
+
+    **Returns:** the mapping, with ``"X"`` and ``"Z"`` as NumPy ``(4, 4)`` (or batched)
+    matrices; the other entries as read (lists, numbers, strings; ``null`` is ``None``).
+
+    **Raises:** :class:`PoseFileError` for a file that is not a calibration result.
     """
     path = Path(path)
     fmt = resolve_format(path, format)
