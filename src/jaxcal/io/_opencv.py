@@ -10,6 +10,7 @@ pose), ``X = T_world<-base`` (``R_base2world``) and ``Z = T_cam<-gripper``
 import jax.numpy as jnp
 import numpy as np
 
+from ..geometry._host import rigid_inverse
 from ..geometry._se3 import make_pose
 from ..geometry._so3 import so3_exp
 
@@ -40,9 +41,14 @@ def _translations(t, name: str):
 def from_opencv(R_world2cam, t_world2cam, R_base2gripper, t_base2gripper):
     """``(A, B)`` for ``A_i X = Z B_i`` from ``calibrateRobotWorldHandEye``'s inputs.
 
-    Each argument is a sequence (or stacked array) over poses; rotations may be 3x3 matrices
-    or rotation vectors. The solution then has ``X = T_world<-base`` and
-    ``Z = T_cam<-gripper``; :func:`to_opencv` returns them in OpenCV's four outputs.
+    The solution then has ``X = T_world<-base`` and ``Z = T_cam<-gripper``;
+    :func:`to_opencv` returns them as OpenCV's four outputs.
+
+    **Arguments:** each a sequence (or stacked array) over poses: ``R_world2cam``,
+    ``R_base2gripper`` as 3x3 matrices or rotation vectors (3 or 3x1), ``t_world2cam``,
+    ``t_base2gripper`` as 3-vectors (3 or 3x1).
+
+    **Returns:** ``A = T_cam<-world`` and ``B = T_gripper<-base``, ``(n, 4, 4)`` JAX arrays.
     """
     A = make_pose(_rotations(R_world2cam, "R_world2cam"), _translations(t_world2cam, "t_world2cam"))
     B = make_pose(
@@ -58,7 +64,13 @@ def from_opencv(R_world2cam, t_world2cam, R_base2gripper, t_base2gripper):
 
 
 def to_opencv(X, Z):
-    """``(R_base2world, t_base2world, R_gripper2cam, t_gripper2cam)`` as NumPy, t as 3x1."""
+    """OpenCV's outputs for a solution of :func:`from_opencv`'s problem.
+
+    **Arguments:** ``X = T_world<-base``, ``Z = T_cam<-gripper`` (4 x 4, or batches).
+
+    **Returns:** ``(R_base2world, t_base2world, R_gripper2cam, t_gripper2cam)`` as NumPy,
+    rotations 3x3 and translations 3x1.
+    """
     X, Z = np.asarray(X), np.asarray(Z)
     return X[..., :3, :3], X[..., :3, 3:4], Z[..., :3, :3], Z[..., :3, 3:4]
 
@@ -83,7 +95,7 @@ def opencv_solve(A, B, method: str = "shah", *, invert: bool = False):
         raise ValueError(f"method must be 'shah' or 'li', got {method!r}")
     A, B = np.asarray(A, dtype=np.float64), np.asarray(B, dtype=np.float64)
     if invert:
-        A, B = _inverse(B), _inverse(A)
+        A, B = rigid_inverse(B), rigid_inverse(A)
     R_b2w, t_b2w, R_g2c, t_g2c = cv2.calibrateRobotWorldHandEye(
         list(A[:, :3, :3]),
         list(A[:, :3, 3:4]),
@@ -94,13 +106,4 @@ def opencv_solve(A, B, method: str = "shah", *, invert: bool = False):
     X, Z = np.eye(4), np.eye(4)
     X[:3, :3], X[:3, 3] = R_b2w, np.ravel(t_b2w)
     Z[:3, :3], Z[:3, 3] = R_g2c, np.ravel(t_g2c)
-    return (_inverse(Z), _inverse(X)) if invert else (X, Z)
-
-
-def _inverse(T):
-    Ti = np.zeros_like(T)
-    R = np.swapaxes(T[..., :3, :3], -1, -2)
-    Ti[..., :3, :3] = R
-    Ti[..., :3, 3] = -np.einsum("...ij,...j->...i", R, T[..., :3, 3])
-    Ti[..., 3, 3] = 1.0
-    return Ti
+    return (rigid_inverse(Z), rigid_inverse(X)) if invert else (X, Z)
