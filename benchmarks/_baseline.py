@@ -77,15 +77,22 @@ def trees(baseline):
     """``[("current", path), ("baseline", path)]``; the second only when asked for."""
     out = [("current", REPO)]
     if baseline and baseline.lower() != "none":
-        out.append(("baseline", baseline_tree(baseline)))
+        path = baseline_tree(baseline)
+        _REFS[path] = baseline
+        out.append(("baseline", path))
     return out
 
 
+_REFS = {}  # baseline tree -> the ref it was asked for
+
+
 def child_env(tree, extra=None):
-    """The parent's environment with ``PYTHONPATH=<tree>/src`` (and nothing else on it)."""
+    """The parent's environment with ``PYTHONPATH=<tree>/src`` (and nothing else on it),
+    without JAX's persistent compilation cache."""
     env = dict(os.environ)
     env["PYTHONPATH"] = str(Path(tree) / "src")
-    env.pop("PYTHONSTARTUP", None)
+    for var in ("PYTHONSTARTUP", "JAX_COMPILATION_CACHE_DIR"):  # every compile is cold
+        env.pop(var, None)
     env.update(extra or {})
     return env
 
@@ -266,7 +273,8 @@ def header(title, tree_list, reports=None):
         f" jaxlib {first.get('jaxlib', '?')}",
     ]
     for label, tree in tree_list:
-        lines.append(f"- {label} tree: commit `{tree_commit(tree)}` ({tree})")
+        ref = f" (`--baseline {_REFS[tree]}`)" if tree in _REFS else ""
+        lines.append(f"- {label} tree: commit `{tree_commit(tree)}`{ref}")
         flags = reports.get(label, {}).get("xla_flags")
         if flags:
             lines.append(f"  - XLA_FLAGS in the {label} process: `{flags}`")

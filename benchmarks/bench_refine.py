@@ -1,35 +1,31 @@
-"""Refinement: accuracy against the linear methods and speed against SciPy (printed tables).
+"""Refinement and batched ``calibrate``: speed against SciPy and a baseline commit, accuracy.
 
-    python benchmarks/bench_refine.py [--trials 1000] [--n 5 10 20 50] [--speed-batch 1000]
+    python benchmarks/bench_refine.py [--baseline 5dcc38c] [--speed-batch 1000]
+        [--calibrate-batch 1000] [--calibrate-n 20 30] [--trials 1000] [--n 3 5 10 20 50]
 
-Accuracy: medians over trials of the paper's setting (uniform noise on Z-Y-Z Euler angles
-+-0.5 deg and positions +-1 mm, noise on A and B), for each linear method and for
-``refine(weighting="paper")`` from Kronecker (the paper's unweighted E) and for
-``calibrate`` (Kronecker + LM, auto weighting): rotation error of X (deg) and translation
-error of X and Z (mm). Convergence: the fraction of problems on which the paper's ``E``
-refined from each linear start reaches the minimum refined from the truth (1e-9 relative),
-and the fraction on which it ends in a lower minimum than the truth's (a better fit, counted
-apart).
-Speed: ``refine(weighting="paper")`` of a batch under jit+vmap, jit+lax.map and jit (on CPU
-refine solves a batch one problem at a time itself) against
-``scipy.optimize.least_squares(method="lm")`` problem by problem, given both the 12n
-residuals of ``A_i X - Z B_i`` and the 25-residual form jaxcal solves (same ``E``). With
-``XLA_FLAGS=--xla_force_host_platform_device_count=2`` (one CPU "device" per core) the batch
-is also split over the devices, one piece each, run concurrently (lax.map inside: the
-vmapped LM hung when two such devices ran it at once). Then plain calls outside ``jit``
-(first and later calls) and the compile time of each jitted entry point.
+Every jaxcal measurement runs in a fresh process per tree (``_baseline.py``) on the same
+simulated float64 problems (the paper's noise on A and B).
+
+Speed (n = 20): ``refine(weighting="paper")`` from the Kronecker solution, per problem, warm
+(best of 3), under ``jit(vmap)``, ``jit(lax.map)`` and ``jit`` on the batch, against
+``scipy.optimize.least_squares(method="lm")`` problem by problem (NumPy residuals: the 12n
+entries of ``A_i X - Z B_i`` and the 25-residual form jaxcal solves, same ``E``).
+Batched ``calibrate`` (default options) per problem, warm: a plain call on the batch and
+``jit(vmap(calibrate))``; the issue's target: lose no more than 20% against the baseline.
+Accuracy: medians over trials for each linear method, ``refine(weighting="paper")`` from
+Kronecker and ``calibrate``: rotation error of X (deg), translation errors of X and Z (mm).
 """
 
 import argparse
+import sys
 import time
+from pathlib import Path
 
-import jax
 import numpy as np
 
-jax.config.update("jax_enable_x64", True)
+import _baseline as bl
 
-import jaxcal  # noqa: E402
-from jaxcal.linear._jit_options import FAST_COMPILE  # noqa: E402
+NO_REGRESSION = 1.2  # current / baseline time
 
 
 def _err(T, T0):
@@ -39,41 +35,10 @@ def _err(T, T0):
     return ang, np.linalg.norm(T[..., :3, 3] - T0[..., :3, 3], axis=-1)
 
 
-def accuracy(trials, ns):
-    print(f"\nMedian errors over {trials} trials, paper's noise on A and B")
-    print(
-        f"{'n':>3} {'method':>16} {'R_X deg':>9} {'t_X mm':>8} {'t_Z mm':>8} {'E reached':>10}"
-        f" {'E lower':>8}"
-    )
-    cal_fn = jax.jit(lambda A, B: jaxcal.calibrate(A, B, check=False, warn=False))
-    ref_fn = jax.jit(lambda A, B, X, Z: jaxcal.refine(A, B, X, Z, weighting="paper", check=False))
-    for n in ns:
-        p = jaxcal.simulate_batch(jax.random.key(n), trials, n)
-        E_truth = np.asarray(ref_fn(p.A, p.B, p.X, p.Z).E)
-        for m, f in jaxcal.LINEAR_METHODS.items():
-            X, Z = f(p.A, p.B, check=False)
-            E = np.asarray(ref_fn(p.A, p.B, X, Z).E)
-            reached = np.mean(np.abs(E / E_truth - 1) < 1e-9)
-            lower = np.mean(E < E_truth * (1 - 1e-9))  # a lower minimum than the truth's
-            rx, tx = _err(X, p.X)
-            _, tz = _err(Z, p.Z)
-            print(
-                f"{n:>3} {m:>16} {np.median(rx):>9.4f} {np.median(tx):>8.3f}"
-                f" {np.median(tz):>8.3f} {reached:>10.4f} {lower:>8.4f}"
-            )
-        X0, Z0 = jaxcal.kronecker(p.A, p.B, check=False)
-        refined = {"refine (paper E)": ref_fn(p.A, p.B, X0, Z0), "calibrate": cal_fn(p.A, p.B)}
-        for name, c in refined.items():
-            rx, tx = _err(c.X, p.X)
-            _, tz = _err(c.Z, p.Z)
-            print(
-                f"{n:>3} {name:>16} {np.median(rx):>9.4f} {np.median(tx):>8.3f}"
-                f" {np.median(tz):>8.3f} {'':>10}"
-            )
+# ----------------------------------------------------------------------------- SciPy (NumPy)
 
 
 def _se3_exp_np(xi):
-    """NumPy SE(3) exp of (rho, omega): SciPy's residual must not call into JAX."""
     rho, w = xi[:3], xi[3:]
     th = np.sqrt(w @ w)
     K = np.array([[0.0, -w[2], w[1]], [w[2], 0.0, -w[0]], [-w[1], w[0], 0.0]])
@@ -87,25 +52,20 @@ def _se3_exp_np(xi):
     return T
 
 
-def _increment(y, X0, Z0):
-    """``X = X0 exp(y[:6])``, ``Z = Z0 exp(y[6:])`` (as jaxcal's refinement)."""
-    return X0 @ _se3_exp_np(y[:6]), Z0 @ _se3_exp_np(y[6:])
-
-
 def _residual_full(y, A, B, X0, Z0):
-    """The 12 n entries of the top of ``A_i X - Z B_i``."""
-    X, Z = _increment(y, X0, Z0)
+    """The 12 n entries of the top of ``A_i X - Z B_i``, ``X = X0 exp(y[:6])`` (Z alike)."""
+    X, Z = X0 @ _se3_exp_np(y[:6]), Z0 @ _se3_exp_np(y[6:])
     return (A @ X - Z @ B)[:, :3, :].ravel()
 
 
 def _residual_25(y, R, X0, Z0):
     """``R [x; z; 1]``: the 25 residuals whose squares sum to the same E (as jaxcal's)."""
-    X, Z = _increment(y, X0, Z0)
+    X, Z = X0 @ _se3_exp_np(y[:6]), Z0 @ _se3_exp_np(y[6:])
     return R @ np.concatenate([X[:3].ravel(), Z[:3].ravel(), [1.0]])
 
 
 def _system_25(A, B):
-    """NumPy twin of ``jaxcal.refinement._refine.paper_system`` (unit weights): SciPy must not call JAX."""
+    """R of the QR of the 12n x 25 system of the paper's E (unit weights)."""
     n = len(A)
     MX = np.einsum("nrk,cd->nrckd", A[:, :3, :3], np.eye(4)).reshape(n, 12, 12)
     MZ = np.einsum("rs,nkc->nrcsk", np.eye(3), B).reshape(n, 12, 12)
@@ -115,160 +75,207 @@ def _system_25(A, B):
     return np.linalg.qr(M, mode="r")
 
 
-def _dispatch(f, devices):
-    """Run ``f`` on equal pieces of the batch, one per device, asynchronously; gather."""
-
-    def run(*arrays):
-        pieces = [np.array_split(np.asarray(a), len(devices)) for a in arrays]
-        outs = [f(*(jax.device_put(p[k], d) for p in pieces)) for k, d in enumerate(devices)]
-        jax.block_until_ready(outs)
-        return jax.tree_util.tree_map(lambda *x: np.concatenate([np.asarray(v) for v in x]), *outs)
-
-    return run
-
-
-def speed(batch, n):
+def scipy_times(A, B, X0, Z0, E_jax, m):
     from scipy.optimize import least_squares
 
-    p = jaxcal.simulate_batch(jax.random.key(99), batch, n)
-    X0, Z0 = jaxcal.kronecker(p.A, p.B)
-
-    def one(A, B, X, Z):
-        return jaxcal.refine(A, B, X, Z, weighting="paper", check=False)
-
-    mapped = jax.jit(lambda *a: jax.lax.map(lambda x: one(*x), a))
-    # refine on a batch inside jit runs on CPU one problem at a time (its own lax.map), the
-    # explicit vmap as one vmapped program.
-    modes = {
-        "jit+vmap": jax.jit(jax.vmap(one)),
-        "jit+lax.map": mapped,
-        "jit on the batch": jax.jit(one),
-    }
-    devices = jax.local_devices()
-    if len(devices) > 1:
-        # lax.map only: the vmapped LM, launched on two fake CPU devices at once, hung on
-        # its second call here (every thread idle), as reported for this XLA:CPU.
-        modes[f"jit+lax.map on {len(devices)} devices"] = _dispatch(mapped, devices)
-    timings = {}
-    for mode, f in modes.items():
-        t = time.perf_counter()
-        jax.block_until_ready(f(p.A, p.B, X0, Z0).X)
-        compile_s = time.perf_counter() - t
-        best = np.inf
-        for _ in range(3):  # best of three: this machine's timings vary by ~15%
-            t = time.perf_counter()
-            out = f(p.A, p.B, X0, Z0)
-            jax.block_until_ready(out.X)
-            best = min(best, time.perf_counter() - t)
-        timings[mode] = (best / batch, compile_s, np.asarray(out.E))
-
-    A, B, X0n, Z0n = (np.asarray(v) for v in (p.A, p.B, X0, Z0))
-    m = min(batch, 200)
-    scipy = {}
+    out = {}
     for label, make_args, fn in (
-        ("12n residuals of A_i X - Z B_i", lambda k: (A[k], B[k]), _residual_full),
-        (
-            "25 residuals (QR of the 12n x 25 system)",
-            lambda k: (_system_25(A[k], B[k]),),
-            _residual_25,
-        ),
+        ("12n residuals", lambda k: (A[k], B[k]), _residual_full),
+        ("25 residuals (QR)", lambda k: (_system_25(A[k], B[k]),), _residual_25),
     ):
-        E_scipy = np.empty(m)
+        E = np.empty(m)
         t = time.perf_counter()
         for k in range(m):
-            args = (*make_args(k), X0n[k], Z0n[k])
-            sol = least_squares(fn, np.zeros(12), method="lm", args=args)
-            E_scipy[k] = 2 * sol.cost
-        scipy[label] = ((time.perf_counter() - t) / m, E_scipy)
-    print(f"\nRefinement speed, n = {n}, weighting='paper' (both minimise the paper's E)")
-    backend = jax.default_backend()
-    print(f"  jaxcal solves the 25-residual form; devices here: {len(devices)} ({backend})")
-    for label, (scipy_s, E_scipy) in scipy.items():
-        agree = np.mean(np.abs(timings["jit+vmap"][2][:m] / E_scipy - 1) < 1e-6)
-        print(
-            f"  scipy least_squares(method='lm'), NumPy, {label}, one by one ({m} problems):"
-            f" {scipy_s * 1e3:.2f} ms/problem; same E as jaxcal (1e-6 relative) on {agree:.1%}"
+            sol = least_squares(fn, np.zeros(12), method="lm", args=(*make_args(k), X0[k], Z0[k]))
+            E[k] = 2 * sol.cost
+        out[label] = (
+            (time.perf_counter() - t) / m,
+            float(np.mean(np.abs(E_jax[:m] / E - 1) < 1e-6)),
         )
-    scipy_best = min(v[0] for v in scipy.values())
-    for mode, (jax_s, compile_s, _) in timings.items():
-        print(
-            f"  jaxcal refine, {mode}, batch {batch}: {jax_s * 1e3:.3f} ms/problem "
-            f"(compile {compile_s:.1f} s); faster scipy / jaxcal = {scipy_best / jax_s:.1f}x"
-        )
+    return out
 
 
-def call_times(n=20):
-    """Wall time of plain calls outside ``jit`` (validation, then the solver's own cached
-    jitted program): the first call compiles it, later ones (also on new data of the same
-    shape) reuse it."""
-    print(f"\nCalls outside jit, one problem, n = {n} (first call compiles)")
-    problems = [jaxcal.simulate_problem(jax.random.key(k), n) for k in (11, 12)]
-    entry = {
-        "kronecker": jaxcal.kronecker,
-        "dual_quaternion": jaxcal.dual_quaternion,
-        "calibrate (default)": lambda A, B: jaxcal.calibrate(A, B, warn=False),
-    }
-    print(f"  {'function':<22}{'first s':>9}{'again ms':>10}{'new data ms':>13}")
-    for name, f in entry.items():
-        times = []
-        for p in (problems[0], problems[0], problems[1]):
-            t = time.perf_counter()
-            jax.block_until_ready(f(p.A, p.B))
-            times.append(time.perf_counter() - t)
-        print(f"  {name:<22}{times[0]:>9.2f}{1e3 * times[1]:>10.1f}{1e3 * times[2]:>13.1f}")
+# ----------------------------------------------------------------------------- children
 
 
-def compile_times(n=20):
-    """Cold compile time of each jitted entry point on one problem, with XLA's default
-    options and with those jaxcal's plain calls use for one problem on CPU
-    (``jaxcal.linear._jit_options.FAST_COMPILE``), then ``calibrate`` again from JAX's persistent
-    compilation cache (a fresh process that finds it warm)."""
-    import tempfile
+def _timed(f, *args):
+    import jax
 
-    p = jaxcal.simulate_problem(jax.random.key(5), n)
-    entry = dict(jaxcal.LINEAR_METHODS)
-    X0, Z0 = jaxcal.kronecker(p.A, p.B)
-    entry["refine (paper)"] = lambda A, B: jaxcal.refine(A, B, X0, Z0, weighting="paper")
-    entry["refine (auto, one frame)"] = lambda A, B: jaxcal.refine(
-        A, B, X0, Z0, noise_frame="X.source"
-    )
-    entry["calibrate (default)"] = lambda A, B: jaxcal.calibrate(A, B, warn=False)
-    print(f"\nCompile time, one problem, n = {n} (jax.jit(f).lower(A, B).compile(options)):")
-    print("XLA's default options (inside your jit) / the options of jaxcal's plain calls")
-    fast = dict(FAST_COMPILE) if jax.default_backend() == "cpu" else None
-    for name, f in entry.items():
-        times = []
-        for options in (None, fast):
-            jax.clear_caches()  # cold: the inner jits' traces too (a user's first call)
-            t = time.perf_counter()
-            jax.jit(lambda A, B, f=f: f(A, B)).lower(p.A, p.B).compile(options)
-            times.append(time.perf_counter() - t)
-        print(f"  {name:<26} {times[0]:6.2f} s {times[1]:6.2f} s")
-    # Last in the run: JAX initialises the cache once per process and keeps the folder.
-    jax.config.update("jax_compilation_cache_dir", tempfile.mkdtemp(prefix="jaxcal-bench-"))
-    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
-    fn = entry["calibrate (default)"]
-    for label in ("cold, writing the cache", "warm persistent cache"):
-        jax.clear_caches()
+    t = time.perf_counter()
+    out = jax.block_until_ready(f(*args))
+    first = time.perf_counter() - t
+    best = float("inf")
+    for _ in range(3):
         t = time.perf_counter()
-        jax.jit(lambda A, B: fn(A, B)).lower(p.A, p.B).compile()
-        print(f"  calibrate (default), {label}: {time.perf_counter() - t:6.2f} s")
+        out = jax.block_until_ready(f(*args))
+        best = min(best, time.perf_counter() - t)
+    return first, best, out
+
+
+def child(spec):
+    import jax
+
+    jax.config.update("jax_enable_x64", True)
+    import jaxcal
+
+    def load(path):
+        with np.load(path) as f:
+            return {k: jax.numpy.asarray(f[k]) for k in ("A", "B", "X", "Z")}
+
+    def ref(A, B, X, Z):
+        kw = bl.kwargs_for(jaxcal.refine, check=False)
+        return jaxcal.refine(A, B, X, Z, weighting="paper", **kw)
+
+    out = {"refine": {}, "calibrate": {}, "accuracy": {}}
+    if spec.get("speed"):
+        p = load(spec["speed"])
+        X0, Z0 = jaxcal.kronecker(p["A"], p["B"], **bl.kwargs_for(jaxcal.kronecker, check=False))
+        args = (p["A"], p["B"], X0, Z0)
+        modes = {
+            "jit(vmap(refine))": jax.jit(jax.vmap(ref)),
+            "jit(lax.map(refine))": jax.jit(lambda *a: jax.lax.map(lambda x: ref(*x), a)),
+            "jit(refine) on the batch": jax.jit(ref),
+        }
+        batch = p["A"].shape[0]
+        for mode, f in modes.items():
+            first, best, _ = _timed(lambda *a, f=f: f(*a).X, *args)
+            out["refine"][mode] = {"first_s": first, "per_problem_s": best / batch}
+        E = np.asarray(modes["jit(vmap(refine))"](*args).E)
+        if spec.get("scipy"):
+            An, Bn, X0n, Z0n = (np.asarray(v) for v in args)
+            out["scipy"] = scipy_times(An, Bn, X0n, Z0n, E, min(spec["scipy"], batch))
+    for key, path in spec.get("calibrate", {}).items():
+        p = load(path)
+        batch = p["A"].shape[0]
+        for mode, f in (
+            ("calibrate(A, B) on the batch", lambda A, B: jaxcal.calibrate(A, B).X),
+            ("jit(vmap(calibrate))", jax.jit(lambda A, B: jax.vmap(jaxcal.calibrate)(A, B).X)),
+        ):
+            first, best, _ = _timed(f, p["A"], p["B"])
+            out["calibrate"][f"{key}/{mode}"] = {"first_s": first, "per_problem_s": best / batch}
+    if spec.get("accuracy"):
+        kw = bl.kwargs_for(jaxcal.calibrate, check=False, warn=False)
+        cal_fn = jax.jit(lambda A, B: jaxcal.calibrate(A, B, **kw))
+        ref_fn = jax.jit(ref)
+        for n, path in spec["accuracy"].items():
+            p = load(path)
+            sols = {m: f(p["A"], p["B"]) for m, f in jaxcal.LINEAR_METHODS.items()}
+            sols["refine (paper E)"] = ref_fn(p["A"], p["B"], *sols["kronecker"])
+            sols["calibrate"] = cal_fn(p["A"], p["B"])
+            E_truth = np.asarray(ref_fn(p["A"], p["B"], p["X"], p["Z"]).E)
+            out["accuracy"][n] = {}
+            for m, s in sols.items():
+                X, Z = tuple(s) if m in jaxcal.LINEAR_METHODS else (s.X, s.Z)
+                rx, tx = _err(X, p["X"])
+                _, tz = _err(Z, p["Z"])
+                row = [float(np.median(v)) for v in (rx, tx, tz)]
+                if m in jaxcal.LINEAR_METHODS:  # paper's E refined from this start vs truth's
+                    E = np.asarray(ref_fn(p["A"], p["B"], X, Z).E)
+                    row.append(float(np.mean(np.abs(E / E_truth - 1) < 1e-9)))
+                    row.append(float(np.mean(E < E_truth * (1 - 1e-9))))
+                out["accuracy"][n][m] = row
+    bl.report(**out)
+
+
+# ----------------------------------------------------------------------------- parent
+
+
+def _speed_rows(reports, labels, section, target):
+    rows = []
+    for key in reports["current"][section]:
+        v = [reports[lab][section].get(key, {}) for lab in labels]
+        per = [x.get("per_problem_s") for x in v]
+        r = [key.replace("/", ", ", 1) if section == "calibrate" else key]
+        r += [bl.fmt(1e3 * x if x else None, ".4f") for x in per]
+        r += [bl.fmt(x.get("first_s"), ".1f") for x in v]
+        if len(labels) > 1:
+            rat = bl.ratio(*per)
+            r.append(bl.fmt(rat, ".2f"))
+            if target:
+                r.append(bl.fmt(rat <= target) if rat else "-")
+        rows.append(r)
+    heads = [*(f"{lab} ms/problem" for lab in labels), *(f"{lab} first call s" for lab in labels)]
+    if len(labels) > 1:
+        heads += ["current/baseline"] + ([f"<= {target}"] if target else [])
+    return heads, rows
 
 
 def main():
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--trials", type=int, default=1000)
-    ap.add_argument("--n", type=int, nargs="+", default=[3, 5, 10, 20, 50])
-    ap.add_argument("--speed-batch", type=int, default=1000)
-    ap.add_argument("--quick", action="store_true", help="100 trials, n = 10, batch 100")
-    a = ap.parse_args()
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--speed-batch", type=int, default=1000, help="problems for the refine speed")
+    p.add_argument("--scipy-problems", type=int, default=200, help="problems SciPy solves")
+    p.add_argument("--calibrate-batch", type=int, default=1000, help="problems for calibrate")
+    p.add_argument("--calibrate-n", type=int, nargs="+", default=[20, 30])
+    p.add_argument("--trials", type=int, default=1000, help="problems per n (accuracy)")
+    p.add_argument("--n", type=int, nargs="+", default=[3, 5, 10, 20, 50], help="accuracy n")
+    p.add_argument("--quick", action="store_true", help="100 problems everywhere, n = 10 / 20")
+    bl.add_arguments(p)
+    a = p.parse_args()
+    if a.child:
+        return child(bl.json.loads(a.child))
     if a.quick:
-        a.trials, a.n, a.speed_batch = 100, [10], 100
-    print(f"jax {jax.__version__}, backend {jax.default_backend()}")
-    speed(a.speed_batch, 20)
-    accuracy(a.trials, a.n)
-    call_times()
-    compile_times()
+        a.speed_batch = a.calibrate_batch = a.trials = a.scipy_problems = 100
+        a.n, a.calibrate_n = [10], [20]
+    tree_list = bl.trees(a.baseline)
+    labels = [lab for lab, _ in tree_list]
+    spec = {
+        "speed": str(bl.problems(a.speed_batch, 20, seed=99)) if a.speed_batch else None,
+        "calibrate": {
+            f"n = {n}, {a.calibrate_batch} problems": str(
+                bl.problems(a.calibrate_batch, n, seed=300 + n)
+            )
+            for n in a.calibrate_n
+            if a.calibrate_batch
+        },
+        "accuracy": {str(n): str(bl.problems(a.trials, n, seed=n)) for n in a.n if a.trials},
+    }
+    reports = {}
+    for label, tree in tree_list:
+        print(f"[{label}] refine and calibrate ...", file=sys.stderr, flush=True)
+        s = dict(spec, scipy=a.scipy_problems if label == "current" else 0)
+        reports[label] = bl.run_child(tree, Path(__file__), s, timeout=a.timeout)
+    cur = reports["current"]
+    body = ""
+    if cur["refine"]:
+        heads, rows = _speed_rows(reports, labels, "refine", None)
+        sp = cur.get("scipy", {})
+        best = min((v[0] for v in sp.values()), default=None)
+        for r, key in zip(rows, cur["refine"], strict=True):
+            r.append(
+                bl.fmt(best / cur["refine"][key]["per_problem_s"] if best else None, ".1f") + "x"
+            )
+        body += f"### refine(weighting='paper'), n = 20, batch {a.speed_batch}\n\n"
+        body += bl.md_table(["mode", *heads, "x SciPy"], rows)
+        body += "\n\nSciPy `least_squares(method='lm')`, NumPy, one problem at a time "
+        body += f"({min(a.scipy_problems, a.speed_batch)} problems): " + "; ".join(
+            f"{k}: {1e3 * t:.2f} ms/problem, same E as jaxcal (1e-6 relative) on {agree:.1%}"
+            for k, (t, agree) in sp.items()
+        )
+        body += ". x SciPy = the faster SciPy form's time / the current tree's.\n\n"
+    if cur["calibrate"]:
+        heads, rows = _speed_rows(reports, labels, "calibrate", NO_REGRESSION)
+        body += "### Batched calibrate (default options), warm, per problem\n\n"
+        body += bl.md_table(["problems, call", *heads], rows) + "\n\n"
+    if cur["accuracy"]:
+        rows = []
+        for n, by_method in cur["accuracy"].items():
+            for m, v in by_method.items():
+                v = v + [None] * (5 - len(v))
+                base = reports.get("baseline", {}).get("accuracy", {}).get(n, {}).get(m, [])
+                rows.append([n, m, *(bl.fmt(x, ".4f") for x in v)])
+                if len(labels) > 1:
+                    rows[-1] += [bl.fmt(x, ".4f") for x in (base + [None] * 4)[:4]]
+        heads = ["n", "method", "R_X deg", "t_X mm", "t_Z mm", "E reached", "E lower"]
+        if len(labels) > 1:
+            heads += ["baseline R_X", "baseline t_X", "baseline t_Z", "baseline E reached"]
+        body += f"### Median errors over {a.trials} problems (paper's noise on A and B)\n\n"
+        body += bl.md_table(heads, rows)
+        body += (
+            "\n\nE reached: the fraction of problems on which the paper's E refined from this "
+            "linear start reaches the minimum refined from the truth (1e-9 relative); E lower: "
+            "the fraction on which it ends lower than the truth's (a better fit)."
+        )
+    bl.write_results("refine", "Refinement and batched calibrate", tree_list, body, reports)
 
 
 if __name__ == "__main__":
