@@ -269,8 +269,8 @@ def header(title, tree_list, reports=None):
         f"- command: `{cmd}`",
         f"- date: {datetime.datetime.now(datetime.UTC):%Y-%m-%d %H:%M} UTC",
         f"- machine: {platform.platform()}, os.cpu_count() = {os.cpu_count()}",
-        f"- python {platform.python_version()}, jax {first.get('jax', '?')},"
-        f" jaxlib {first.get('jaxlib', '?')}",
+        f"- python {platform.python_version()}, jax {first.get('jax', '?')}"
+        + (f", jaxlib {first['jaxlib']}" if first.get("jaxlib") else ""),
     ]
     for label, tree in tree_list:
         ref = f" (`--baseline {_REFS[tree]}`)" if tree in _REFS else ""

@@ -142,9 +142,9 @@ def main():
     if a.child:
         return child(bl.json.loads(a.child))
     tree_list = bl.trees(a.baseline)
-    one = bl.problems(2, a.n, seed=20)
-    many = bl.problems(a.batch, a.n, seed=21)
     only = a.only.split(",")
+    one = bl.problems(2, a.n, seed=20) if {"cold", "grad"} & set(only) else None
+    many = bl.problems(a.batch, a.n, seed=21) if "vmap" in only else None
     res, reports = {}, {}
     for kind in ("cold", "grad", "vmap"):
         if kind not in only:
@@ -206,16 +206,16 @@ def main():
         headers.append("ratio")
     headers += ["target", "met"]
     body = bl.md_table(headers, rows)
-    body += (
-        f"\n\nFresh process per measurement, float64, CPU; median of {a.repeat} run(s). "
-        "ratio = current / baseline time. (b)/(c) gradients and solutions finite: "
-        + ", ".join(
-            f"{k} {lab}: {bl.fmt(res[(k, lab)].get('finite'))}"
-            for k in ("grad", "vmap")
-            for lab in labels
-            if (k, lab) in res
-        )
-    )
+    finite = [
+        f"{k} {lab}: {bl.fmt(res[(k, lab)].get('finite'))}"
+        for k in ("grad", "vmap")
+        for lab in labels
+        if (k, lab) in res
+    ]
+    body += f"\n\nFresh process per measurement, float64, CPU; median of {a.repeat} run(s)."
+    body += " ratio = current / baseline time." if len(labels) > 1 else ""
+    if finite:
+        body += " Gradients (b) and solutions (c) finite: " + ", ".join(finite) + "."
     bl.write_results("compile", "Compile cost as a user meets it", tree_list, body, reports)
 
 
