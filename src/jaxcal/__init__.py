@@ -19,6 +19,7 @@ from .calibration import calibrate as calibrate
 from .calibration import convention_check as convention_check
 from .calibration import format_report as format_report
 from .calibration import pose_pairs as pose_pairs
+from .calibration import status_names as status_names
 from .cli._compile_cache import default_cache_dir as default_cache_dir
 from .cli._compile_cache import enable_compilation_cache as enable_compilation_cache
 from .geometry import RIGID_TOLERANCE as RIGID_TOLERANCE

@@ -1,48 +1,38 @@
-"""Named set-ups (eye-in-hand, eye-to-hand), pose directions, and a check of both.
+"""Which directions of the robot and camera pose lists close the loop ``A_i X = Z B_i``.
 
-Frames and names (``T_a<-b`` maps coordinates in frame ``b`` to frame ``a``):
-
-* ``base``: the robot's base frame; ``flange``: its flange (or tool, TCP) frame;
-* ``cam``: the camera frame (OpenCV: ``z`` along the optical axis);
-* ``board``: the calibration target (chessboard, ChArUco, AprilTag grid).
-
-Inputs are the robot poses (from the controller, usually ``T_base<-flange``) and the camera
-poses (from PnP / ``solvePnP`` / ``calibrateCamera``, usually ``T_cam<-board``), one pair per
-station, in the same order.
-
-**Eye-in-hand** (camera on the flange, board fixed in the world)::
-
-    T_base<-flange_i . T_flange<-cam = T_base<-board . T_board<-cam_i
-          A_i               X               Z              B_i
-
-so ``A_i = T_base<-flange_i``, ``B_i = inv(T_cam<-board_i)``, ``X = T_flange<-cam`` (the
-hand-eye transform) and ``Z = T_base<-board`` (where the board is).
-
-**Eye-to-hand** (camera fixed in the world, board on the flange)::
-
-    T_flange<-base_i . T_base<-cam = T_flange<-board . T_board<-cam_i
-          A_i              X               Z              B_i
-
-so ``A_i = inv(T_base<-flange_i)``, ``B_i = inv(T_cam<-board_i)``, ``X = T_base<-cam``
-(where the camera is) and ``Z = T_flange<-board`` (where the board sits on the flange).
-
-Which combinations can the data tell apart? Inverting *both* lists turns
-``A_i X = Z B_i`` into ``A_i^-1 Z = X B_i^-1``: the loop closes just as well, with ``X`` and
-``Z`` swapped. Loop closure therefore only tells whether the two directions are *consistent*;
-:func:`convention_check` breaks the remaining tie by two cues: a camera pose
-``T_cam<-board`` has the board in front of the camera (``t_z > 0``, cheirality), which
-decides the camera direction whenever the camera poses come from PnP; failing that, the
-hand-eye offset (the flange-to-camera, or flange-to-board, transform) is normally the
-shorter of the two unknown translations.
+Inverting *both* lists turns ``A_i X = Z B_i`` into ``A_i^-1 Z = X B_i^-1``: the loop
+closes just as well, with ``X`` and ``Z`` swapped. Loop closure therefore only tells whether
+the two directions are *consistent*; :func:`convention_check` breaks the remaining tie by two
+cues: a camera pose ``T_cam<-board`` has the board in front of the camera (``t_z > 0``,
+cheirality), which decides the camera direction whenever the camera poses come from PnP;
+failing that, the hand-eye offset (the flange-to-camera, or flange-to-board, transform) is
+normally the shorter of the two unknown translations. Frames and set-ups:
+:mod:`jaxcal.calibration._setups`.
 """
 
 from __future__ import annotations
 
-import dataclasses
 import functools
-from collections.abc import Sequence
 
+import jax
+import jax.numpy as jnp
 import numpy as np
+
+from ..geometry._host import float64, rigid_inverse
+from ..linear import LINEAR_METHODS
+from ..refinement._residuals import pose_residuals
+from ._convention_report import ConventionReport, ConventionRow
+from ._setups import (
+    CAMERA_DIRECTIONS,
+    FRAMES,
+    ROBOT_DIRECTIONS,
+    SETUPS,
+    _as_poses,
+    _check_direction,
+    _check_setup,
+    _flip,
+    pose_pairs,
+)
 
 __all__ = [
     "CAMERA_DIRECTIONS",
@@ -55,33 +45,9 @@ __all__ = [
     "pose_pairs",
 ]
 
-#: Named set-ups.
-SETUPS = ("eye-in-hand", "eye-to-hand")
-#: Directions of the robot poses: the usual controller output ``T_base<-flange``, or its
-#: inverse.
-ROBOT_DIRECTIONS = ("base<-flange", "flange<-base")
-#: Directions of the camera poses: PnP's ``T_cam<-board``, or its inverse.
-CAMERA_DIRECTIONS = ("cam<-board", "board<-cam")
-
-#: Frame names of ``A_i``, ``B_i``, ``X`` and ``Z`` per set-up, and a description of X, Z.
-FRAMES = {
-    "eye-in-hand": {
-        "A": "T_base<-flange",
-        "B": "T_board<-cam",
-        "X": "T_flange<-cam",
-        "Z": "T_base<-board",
-        "X_meaning": "hand-eye: the camera's pose in the flange frame",
-        "Z_meaning": "robot-world: the board's pose in the robot base frame",
-    },
-    "eye-to-hand": {
-        "A": "T_flange<-base",
-        "B": "T_board<-cam",
-        "X": "T_base<-cam",
-        "Z": "T_flange<-board",
-        "X_meaning": "the fixed camera's pose in the robot base frame",
-        "Z_meaning": "the board's pose in the flange frame (how it is mounted)",
-    },
-}
+#: Former name of :func:`jaxcal.geometry._host.rigid_inverse`, kept for the callers that
+#: still import it from here.
+_inv = rigid_inverse
 
 #: Scale factors tried on the camera translations for the units hint.
 _UNIT_FACTORS = (1.0, 1000.0, 0.001)
@@ -94,197 +60,9 @@ CLEAR_MARGIN = 5.0
 UNITS_MARGIN = 5.0
 
 
-def _check_setup(setup: str) -> str:
-    if setup not in SETUPS:
-        raise ValueError(f"setup must be one of {list(SETUPS)}, got {setup!r}")
-    return setup
-
-
-def _check_direction(value: str, allowed: Sequence[str], what: str) -> str:
-    if value not in allowed:
-        raise ValueError(f"{what} must be one of {list(allowed)}, got {value!r}")
-    return value
-
-
-def _flip(value: str, allowed: Sequence[str]) -> str:
-    return allowed[1] if value == allowed[0] else allowed[0]
-
-
-def _as_poses(T, name: str) -> np.ndarray:
-    T = np.asarray(T, dtype=np.float64)
-    if T.ndim != 3 or T.shape[1:] != (4, 4):
-        raise ValueError(f"{name} must have shape (n, 4, 4), got {T.shape}")
-    return T
-
-
-def _inv(T: np.ndarray) -> np.ndarray:
-    """Rigid inverse ``[R^T, -R^T t]`` of ``(..., 4, 4)`` poses (NumPy, exact for rigid T)."""
-    R = T[..., :3, :3]
-    t = T[..., :3, 3]
-    Rt = np.swapaxes(R, -1, -2)
-    out = np.zeros_like(T)
-    out[..., :3, :3] = Rt
-    out[..., :3, 3] = -np.einsum("...ij,...j->...i", Rt, t)
-    out[..., 3, 3] = 1.0
-    return out
-
-
-def pose_pairs(
-    robot_poses,
-    camera_poses,
-    setup: str = "eye-in-hand",
-    robot_direction: str = "base<-flange",
-    camera_direction: str = "cam<-board",
-) -> tuple[np.ndarray, np.ndarray]:
-    """``(A, B)`` of ``A_i X = Z B_i`` for a named set-up (NumPy ``float64``, ``(n, 4, 4)``).
-
-    ``robot_poses``: the robot's poses, ``T_base<-flange`` (``robot_direction=
-    "base<-flange"``, what controllers report) or ``T_flange<-base``. ``camera_poses``: the
-    board's pose seen by the camera, ``T_cam<-board`` (``camera_direction="cam<-board"``,
-    what ``solvePnP`` returns) or ``T_board<-cam``. Pose ``i`` of both lists must be taken at
-    the same station. ``setup``:
-
-    * ``"eye-in-hand"``: ``A_i = T_base<-flange_i``, ``B_i = T_board<-cam_i``; then
-      ``X = T_flange<-cam`` and ``Z = T_base<-board``.
-    * ``"eye-to-hand"``: ``A_i = T_flange<-base_i``, ``B_i = T_board<-cam_i``; then
-      ``X = T_base<-cam`` and ``Z = T_flange<-board``.
-
-    See :data:`FRAMES`. Units are not touched: both lists must use the same length unit.
-    """
-    _check_setup(setup)
-    _check_direction(robot_direction, ROBOT_DIRECTIONS, "robot_direction")
-    _check_direction(camera_direction, CAMERA_DIRECTIONS, "camera_direction")
-    R = _as_poses(robot_poses, "robot_poses")
-    C = _as_poses(camera_poses, "camera_poses")
-    if R.shape[0] != C.shape[0]:
-        raise ValueError(
-            f"robot_poses and camera_poses must pair one to one, got {R.shape[0]} robot poses "
-            f"and {C.shape[0]} camera poses"
-        )
-    base_flange = R if robot_direction == "base<-flange" else _inv(R)
-    board_cam = _inv(C) if camera_direction == "cam<-board" else C
-    A = base_flange if setup == "eye-in-hand" else _inv(base_flange)
-    return np.ascontiguousarray(A), np.ascontiguousarray(board_cam)
-
-
-# ---------------------------------------------------------------------------------------
-# Convention check
-
-
-@dataclasses.dataclass(frozen=True)
-class ConventionRow:
-    """One interpretation of the two pose lists, fitted with a linear method.
-
-    ``rotation_deg`` / ``translation``: median per-pose loop residuals (degrees; the robot
-    poses' length unit). ``translation_relative``: ``translation`` over the RMS robot
-    translation. ``score``: ``rotation (rad) + translation_relative`` (lower is better).
-    ``board_in_front``: fraction of stations whose ``T_cam<-board`` (under this
-    interpretation) has the board in front of the camera (``t_z > 0``). ``t_X``, ``t_Z``:
-    lengths of the fitted translations. ``unit_factor``: the best factor on the camera
-    translations (1 unless the units look mismatched) and ``unit_translation`` the median
-    translation residual with it.
-    """
-
-    robot_direction: str
-    camera_direction: str
-    rotation_deg: float
-    translation: float
-    translation_relative: float
-    score: float
-    board_in_front: float
-    t_X: float
-    t_Z: float
-    unit_factor: float = 1.0
-    unit_translation: float = float("nan")
-
-
-@dataclasses.dataclass(frozen=True)
-class ConventionReport:
-    """Result of :func:`convention_check`.
-
-    ``rows``: the four direction combinations (the given one first). ``best``: index of the
-    one that closes the loop (after the tie-break between the two equivalent ones).
-    ``ok``: the given combination is the best. ``clear``: the best direction class beats the
-    other by :data:`CLEAR_MARGIN` (``margin`` is the ratio of scores). ``tie_break``: how
-    the choice between the two equivalent combinations was made. ``units_hint``: a sentence
-    when the camera translations look like a different unit than the robot's, else
-    ``None``. ``message``: what to do (empty when all is well).
-    """
-
-    setup: str
-    method: str
-    robot_direction: str
-    camera_direction: str
-    rows: tuple[ConventionRow, ...]
-    best: int
-    ok: bool
-    clear: bool
-    margin: float
-    tie_break: str
-    units_hint: str | None
-    message: str
-    units: str | None = None
-
-    @property
-    def best_row(self) -> ConventionRow:
-        return self.rows[self.best]
-
-    @property
-    def recommended(self) -> tuple[str, str]:
-        """``(robot_direction, camera_direction)`` that close the loop."""
-        r = self.best_row
-        return r.robot_direction, r.camera_direction
-
-    def format(self) -> str:
-        """The table and the verdict as text."""
-        u = self.units or "units"
-        lines = [
-            f"Convention check ({self.setup}, {self.method} fit of every interpretation):",
-            f"  {'robot poses':<14}{'camera poses':<14}{'rot (deg)':>10}{'trans (' + u + ')':>14}"
-            f"{'board in front':>16}  verdict",
-        ]
-        for i, r in enumerate(self.rows):
-            tags = []
-            if i == 0:
-                tags.append("given")
-            if i == self.best:
-                tags.append("closes the loop" if self.clear else "best (not clear)")
-            elif _same_class(r, self.best_row):
-                tags.append("equivalent (X, Z swapped)")
-            elif self.clear:
-                tags.append("does not close")
-            lines.append(
-                f"  {r.robot_direction:<14}{r.camera_direction:<14}{r.rotation_deg:>10.3g}"
-                f"{r.translation:>14.4g}{100 * r.board_in_front:>15.0f}%  {', '.join(tags)}"
-            )
-        if np.isfinite(self.margin):
-            lines.append(f"  tie-break: {self.tie_break}")
-        if self.units_hint and self.units_hint.lower() not in self.message.lower():
-            lines.append(f"  units: {self.units_hint}")
-        ok = "OK: the given directions close the loop."
-        lines.append("  " + (self.message or ok))
-        return "\n".join(lines)
-
-    def to_dict(self) -> dict:
-        d = dataclasses.asdict(self)
-        d["rows"] = [dataclasses.asdict(r) for r in self.rows]
-        d["recommended"] = list(self.recommended)
-        return d
-
-
-def _same_class(a: ConventionRow, b: ConventionRow) -> bool:
-    """Same direction class: both flipped or both kept relative to each other."""
-    return (a.robot_direction == b.robot_direction) == (a.camera_direction == b.camera_direction)
-
-
 @functools.cache
 def _fit_fn(method: str):
     """Jitted ``(A, B) -> (X, Z, rotation_deg, translation)`` for stacked interpretations."""
-    import jax
-
-    from ..linear import LINEAR_METHODS
-    from ..refinement._residuals import pose_residuals
-
     solver = LINEAR_METHODS[method]
 
     @jax.jit
@@ -297,11 +75,7 @@ def _fit_fn(method: str):
 
 
 def _fit_all(A, B, method: str):
-    import jax.numpy as jnp
-
-    from ..io._poses import _float64
-
-    with _float64():
+    with float64():
         out = _fit_fn(method)(jnp.asarray(A, jnp.float64), jnp.asarray(B, jnp.float64))
         return tuple(np.asarray(v, dtype=np.float64) for v in out)
 
@@ -356,8 +130,6 @@ def convention_check(
     directions are not the ones that close the loop, and ``report.message`` says what to
     pass instead.
     """
-    from ..linear import LINEAR_METHODS
-
     _check_setup(setup)
     _check_direction(robot_direction, ROBOT_DIRECTIONS, "robot_direction")
     _check_direction(camera_direction, CAMERA_DIRECTIONS, "camera_direction")
@@ -380,7 +152,7 @@ def convention_check(
     As, Bs, cam_board = [], [], []
     for rd, cd in combos:
         A, B = pose_pairs(robot, camera, setup, rd, cd)
-        cam_board.append(_inv(B))
+        cam_board.append(rigid_inverse(B))
         for f in _UNIT_FACTORS:
             Bf = B.copy()
             Bf[:, :3, 3] *= f

@@ -2,7 +2,15 @@
 
 from __future__ import annotations
 
+import functools
+
+import jax
 import numpy as np
+
+from ..geometry import quaternion_from_matrix
+from ..geometry._host import float64
+from ._status import status_message as status_message
+from ._status import status_names
 
 __all__ = ["format_report", "outliers", "status_message", "status_name"]
 
@@ -17,23 +25,23 @@ WEAK_FACTOR = 10.0
 
 
 def status_name(status) -> str:
-    """Name of a (scalar) solver status, e.g. ``"successful"`` or ``"degenerate"``."""
-    from ..io._poses import _enumeration_names
+    """Name of a single (unbatched) status, e.g. ``"successful"`` or ``"degenerate"``
+    (:func:`jaxcal.calibration.status_names` for a batch)."""
+    names = status_names(status)
+    if names.shape != ():
+        raise ValueError(f"status_name takes one status, got a batch of shape {names.shape}")
+    return str(names.item())
 
-    name = _enumeration_names(status)
-    return name if isinstance(name, str) else str(name)
+
+@functools.cache
+def _quaternion_of():
+    return jax.jit(quaternion_from_matrix)
 
 
-def status_message(status) -> str:
-    """Human-readable message of a (scalar) status (``"converged"`` for success)."""
-    try:
-        message = status._enumeration[status]
-    except Exception:  # pragma: no cover - not an equinox enumeration
-        message = ""
-    name = status_name(status)
-    if name == "successful":
-        return "successful"
-    return f"{name}: {message}" if message else name
+def _quaternion(R: np.ndarray) -> np.ndarray:
+    """Unit quaternion ``(w, x, y, z)``, ``w >= 0``, of a 3 x 3 rotation, in float64."""
+    with float64():
+        return np.asarray(_quaternion_of()(np.asarray(R, dtype=np.float64)), dtype=np.float64)
 
 
 def outliers(
@@ -75,11 +83,7 @@ def _matrix_lines(T, indent: str) -> list[str]:
 
 
 def _pose_block(name, frame, meaning, T, t_std, r_std, units: str) -> list[str]:
-    from ..io._poses import _matrices_to_quaternions
-
-    q = _matrices_to_quaternions(T[None, :3, :3])[0]
-    if q[0] < 0:
-        q = -q
+    q = _quaternion(T[:3, :3])
     head = f"{name} = {frame}" if frame else name
     lines = [head + (f"  ({meaning})" if meaning else "")]
     lines += _matrix_lines(T, "  ")
@@ -163,7 +167,7 @@ def format_report(
     summary, per-pose table with outliers flagged: residual above ``outlier_factor`` times
     the median, or robust weight below ``weight_threshold``), the status, the degeneracy
     verdict (unobservable coordinates), and the convention check (``convention``, a
-    :class:`jaxcal._conventions.ConventionReport`) when given. ``units`` labels lengths;
+    :class:`jaxcal.ConventionReport`) when given. ``units`` labels lengths;
     ``setup`` names the frames of ``X`` and ``Z``; ``pose_labels`` names the rows (default
     the pose index); ``max_rows`` shortens the table to the flagged and the worst poses.
     ``weighting`` (``"auto"``, ``"given"``, ``"paper"``) labels the noise line (estimated or
@@ -172,7 +176,7 @@ def format_report(
     left out of the fit (pose weight 0): marked ``EXCLUDED``, their residuals are held-out
     ones, and the summary, the medians and the outlier test cover the fitted poses only.
     """
-    from ._conventions import FRAMES
+    from ._setups import FRAMES
 
     X, Z = np.asarray(cal.X, dtype=np.float64), np.asarray(cal.Z, dtype=np.float64)
     if X.shape != (4, 4):

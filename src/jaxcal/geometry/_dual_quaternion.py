@@ -23,16 +23,30 @@ def _pure(v):
 
 
 def dual_quaternion_from_se3(T: Float[Array, "*batch 4 4"]) -> Float[Array, "*batch 8"]:
-    """``(r, d)`` with ``d = (1/2) (0, t) r``; ``r`` has ``w >= 0``."""
+    """The unit dual quaternion ``(r, d)`` of ``T = [[R, t], [0, 1]]``: ``r = q(R)`` with
+    ``w >= 0`` (:func:`quaternion_from_matrix`) and ``d = (1/2) (0, t) r``.
+
+    **Arguments:** ``T``, rigid poses ``(..., 4, 4)``.
+
+    **Returns:** dual quaternions ``(..., 8)``: ``r`` in ``[..., :4]``, ``d`` in ``[..., 4:]``,
+    both scalar first.
+    """
     r = quaternion_from_matrix(T[..., :3, :3])
     d = 0.5 * quaternion_multiply(_pure(T[..., :3, 3]), r)
     return jnp.concatenate([r, d], axis=-1)
 
 
 def dual_quaternion_to_se3(q: Float[Array, "*batch 8"]) -> Float[Array, "*batch 4 4"]:
-    """Rigid transform of ``(r, d)``; ``r`` need not be unit: ``t = 2 vec(d r*) / |r|^2``.
+    """The pose ``[[R(r), t], [0, 1]]`` of a dual quaternion ``(r, d)``, with
+    ``t = 2 vec(d r*) / |r|^2``.
 
-    The scalar part of ``d r*`` (``r . d``, zero for a unit dual quaternion) is discarded.
+    ``r`` need not be unit (:func:`quaternion_to_matrix` normalises it), and ``(r, d)`` and
+    ``(-r, -d)`` give the same pose. The scalar part of ``d r*`` (``r . d``, zero for a unit
+    dual quaternion) is discarded.
+
+    **Arguments:** ``q``, dual quaternions ``(..., 8)``, ``(r, d)``.
+
+    **Returns:** rigid poses ``(..., 4, 4)``.
     """
     r, d = q[..., :4], q[..., 4:]
     n2 = jnp.sum(r * r, axis=-1)
@@ -44,7 +58,13 @@ def dual_quaternion_to_se3(q: Float[Array, "*batch 8"]) -> Float[Array, "*batch 
 def dual_quaternion_multiply(
     p: Float[Array, "*batch 8"], q: Float[Array, "*batch 8"]
 ) -> Float[Array, "*batch 8"]:
-    """``p q = p_r q_r + eps (p_r q_d + p_d q_r)``."""
+    """Dual quaternion product ``p q = p_r q_r + eps (p_r q_d + p_d q_r)``: the pose of
+    ``p q`` is ``T(p) T(q)``.
+
+    **Arguments:** ``p``, ``q``, dual quaternions ``(..., 8)`` (broadcast against each other).
+
+    **Returns:** ``p q``, ``(..., 8)``.
+    """
     pr, pd, qr, qd = p[..., :4], p[..., 4:], q[..., :4], q[..., 4:]
     return jnp.concatenate(
         [

@@ -27,10 +27,20 @@ def _select(k: int, largest: bool, size: int) -> tuple[list[int], list[int]]:
 def eigh_extreme(
     G: Float[Array, "*batch m m"], k: int, largest: bool
 ) -> tuple[Float[Array, "*batch k"], Float[Array, "*batch m k"]]:
-    """The ``k`` largest (or smallest) eigenpairs of the symmetric ``G``.
+    """The ``k`` largest (or smallest) eigenpairs of the symmetric ``G``: ``G V = V diag(w)``.
 
-    Returns ``(w, V)`` with ``G V = V diag(w)``; largest first when ``largest``, else
-    smallest first.
+    The values are ``jnp.linalg.eigh``'s; the derivative (a custom JVP) uses only the gaps
+    between the selected and the other eigenvalues, so it is finite where the unselected
+    eigenvalues are repeated (see the module docstring).
+
+    **Arguments:**
+
+    - ``G``: symmetric matrices ``(..., m, m)``.
+    - ``k``: how many eigenpairs (static).
+    - ``largest``: the largest ``k`` (largest first) if true, else the smallest (smallest
+      first) (static).
+
+    **Returns:** ``(w, V)``, eigenvalues ``(..., k)`` and unit eigenvectors ``(..., m, k)``.
     """
     w, V = jnp.linalg.eigh(G)
     chosen, _ = _select(k, largest, G.shape[-1])

@@ -22,7 +22,12 @@ from jaxtyping import Array, Float
 
 
 def euler_zyz_to_matrix(angles: Float[Array, "*batch 3"]) -> Float[Array, "*batch 3 3"]:
-    """Rotation matrix ``Rz(a) Ry(b) Rz(c)`` of Z-Y-Z Euler angles ``(a, b, c)`` (radians)."""
+    """Rotation matrix ``R = Rz(a) Ry(b) Rz(c)`` of Z-Y-Z Euler angles (intrinsic z-y'-z'').
+
+    **Arguments:** ``angles``, ``(..., 3)``: ``(a, b, c)`` in radians.
+
+    **Returns:** rotation matrices ``(..., 3, 3)``.
+    """
     angles = jnp.asarray(angles)
     a, b, c = angles[..., 0], angles[..., 1], angles[..., 2]
     ca, sa = jnp.cos(a), jnp.sin(a)
@@ -62,6 +67,11 @@ def matrix_to_euler_zyz(R: Float[Array, "*batch 3 3"]) -> Float[Array, "*batch 3
 
     The gradient is finite everywhere (it grows like ``1 / sin b`` near gimbal lock, as the
     true derivative does, and is capped at ``~1 / eps``).
+
+    **Arguments:** ``R``, rotation matrices ``(..., 3, 3)``.
+
+    **Returns:** angles ``(..., 3)``: ``(a, b, c)``, ``b`` in ``[0, pi]``, ``a`` and ``c`` in
+    ``[-pi, pi]``.
     """
     R = jnp.asarray(R)
     eps = jnp.finfo(R.dtype).eps

@@ -13,17 +13,33 @@ from jaxtyping import Array, Float
 
 
 def wxyz_to_xyzw(q: Float[Array, "*batch 4"]) -> Float[Array, "*batch 4"]:
-    """Scalar-first ``(w, x, y, z)`` to scalar-last ``(x, y, z, w)``."""
+    """Scalar-first ``(w, x, y, z)`` to scalar-last ``(x, y, z, w)`` (ROS, SciPy order).
+
+    **Arguments:** ``q``, quaternions ``(..., 4)``, scalar first.
+
+    **Returns:** the same quaternions ``(..., 4)``, scalar last.
+    """
     return jnp.roll(q, -1, axis=-1)
 
 
 def xyzw_to_wxyz(q: Float[Array, "*batch 4"]) -> Float[Array, "*batch 4"]:
-    """Scalar-last ``(x, y, z, w)`` to scalar-first ``(w, x, y, z)``."""
+    """Scalar-last ``(x, y, z, w)`` to scalar-first ``(w, x, y, z)`` (jaxcal's order).
+
+    **Arguments:** ``q``, quaternions ``(..., 4)``, scalar last.
+
+    **Returns:** the same quaternions ``(..., 4)``, scalar first.
+    """
     return jnp.roll(q, 1, axis=-1)
 
 
 def quaternion_conjugate(q: Float[Array, "*batch 4"]) -> Float[Array, "*batch 4"]:
-    """``q* = (w, -x, -y, -z)``; the inverse of a unit quaternion."""
+    """Conjugate ``q* = (w, -x, -y, -z)``: the inverse of a unit quaternion,
+    ``R(q*) = R(q)^T``.
+
+    **Arguments:** ``q``, quaternions ``(..., 4)``, scalar first.
+
+    **Returns:** ``q*``, ``(..., 4)``.
+    """
     return jnp.concatenate([q[..., :1], -q[..., 1:]], axis=-1)
 
 
@@ -54,7 +70,16 @@ def quaternion_right_matrix(p: Float[Array, "*batch 4"]) -> Float[Array, "*batch
 def quaternion_multiply(
     p: Float[Array, "*batch 4"], q: Float[Array, "*batch 4"]
 ) -> Float[Array, "*batch 4"]:
-    """Hamilton product ``p q`` (scalar first); ``R(p q) = R(p) R(q)``."""
+    """Hamilton product ``p q = (p_w q_w - p_v . q_v, p_w q_v + q_w p_v + p_v x q_v)``.
+
+    Composition of rotations: ``R(p q) = R(p) R(q)``, so for ``p = q_a<-b`` and
+    ``q = q_b<-c`` the product is ``q_a<-c``.
+
+    **Arguments:** ``p``, ``q``, quaternions ``(..., 4)``, scalar first (broadcast against
+    each other).
+
+    **Returns:** ``p q``, ``(..., 4)``.
+    """
     pw, px, py, pz = p[..., 0], p[..., 1], p[..., 2], p[..., 3]
     qw, qx, qy, qz = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
     return jnp.stack(
@@ -69,7 +94,16 @@ def quaternion_multiply(
 
 
 def quaternion_to_matrix(q: Float[Array, "*batch 4"]) -> Float[Array, "*batch 3 3"]:
-    """Rotation matrix of ``q``; ``q`` need not be normalised (it is divided by ``|q|^2``)."""
+    """Rotation matrix ``R(q)`` with ``R v = q (0, v) q*`` for a unit ``q``.
+
+    ``R = I + 2 w hat(v) + 2 hat(v)^2`` (``q = (w, v)``), with ``2`` replaced by ``2 / |q|^2``:
+    ``q`` need not be normalised, and ``R(s q) = R(q)`` for any ``s != 0``. ``q = 0`` gives
+    the identity.
+
+    **Arguments:** ``q``, quaternions ``(..., 4)``, scalar first.
+
+    **Returns:** rotation matrices ``(..., 3, 3)``; for ``q = q_a<-b``, ``R = R_a<-b``.
+    """
     w, x, y, z = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
     n2 = w * w + x * x + y * y + z * z
     s = 2.0 / jnp.where(n2 > 0, n2, 1.0)
@@ -82,12 +116,18 @@ def quaternion_to_matrix(q: Float[Array, "*batch 4"]) -> Float[Array, "*batch 3 
 
 
 def quaternion_from_matrix(R: Float[Array, "*batch 3 3"]) -> Float[Array, "*batch 4"]:
-    """Unit quaternion ``(w, x, y, z)`` with ``w >= 0`` of a rotation matrix.
+    """Unit quaternion ``q = (w, x, y, z)`` with ``w >= 0`` and ``R(q) = R``.
 
-    Shepperd's method: of the four algebraically equivalent formulas the one dividing by the
-    largest of ``4w^2, 4x^2, 4y^2, 4z^2`` is used, so the result is accurate for every angle,
-    180 degrees included. All four are evaluated with clamped square roots and the choice is a
-    ``select``, so values and gradients are finite everywhere.
+    Shepperd's method: ``4 w^2 = 1 + tr R``, ``4 x^2 = 1 + R00 - R11 - R22`` (and so on), and
+    the off-diagonal sums and differences give the products ``4 w x = R21 - R12``,
+    ``4 x y = R10 + R01``, ...; the formula dividing by the largest of ``4w^2, 4x^2, 4y^2,
+    4z^2`` is used, so the result is accurate for every angle, 180 degrees included. All four
+    are evaluated with clamped square roots and the choice is a ``select``, so values and
+    gradients are finite everywhere.
+
+    **Arguments:** ``R``, rotation matrices ``(..., 3, 3)`` (``R_a<-b``).
+
+    **Returns:** unit quaternions ``(..., 4)``, scalar first, ``w >= 0`` (``q_a<-b``).
     """
     m00, m01, m02 = R[..., 0, 0], R[..., 0, 1], R[..., 0, 2]
     m10, m11, m12 = R[..., 1, 0], R[..., 1, 1], R[..., 1, 2]

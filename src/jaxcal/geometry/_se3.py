@@ -15,7 +15,14 @@ from ._so3 import _theta_from_squared, hat, random_rotation, so3_exp, so3_log
 def make_pose(
     R: Float[Array, "*batch 3 3"], t: Float[Array, "*batch 3"]
 ) -> Float[Array, "*batch 4 4"]:
-    """Homogeneous matrix from a rotation ``R`` and translation ``t``."""
+    """The homogeneous matrix ``T = [[R, t], [0, 1]]``, so that ``x_a = R x_b + t``.
+
+    **Arguments:** ``R``, rotations ``(..., 3, 3)``; ``t``, translations ``(..., 3)`` (same
+    batch shape).
+
+    **Returns:** poses ``(..., 4, 4)``: ``T_a<-b`` for ``R = R_a<-b`` and ``t`` the origin of
+    ``b`` in ``a``.
+    """
     R, t = jnp.asarray(R), jnp.asarray(t)
     top = jnp.concatenate([R, t[..., :, None]], axis=-1)
     bottom = jnp.zeros((*top.shape[:-2], 1, 4), dtype=top.dtype)
@@ -34,7 +41,12 @@ def translation(T: Float[Array, "*batch 4 4"]) -> Float[Array, "*batch 3"]:
 
 
 def se3_inverse(T: Float[Array, "*batch 4 4"]) -> Float[Array, "*batch 4 4"]:
-    """``T^-1 = [[R^T, -R^T t], [0, 1]]`` (exact, no general matrix inverse)."""
+    """Rigid inverse ``T^-1 = [[R^T, -R^T t], [0, 1]]`` (exact, no general matrix inverse).
+
+    **Arguments:** ``T``, rigid poses ``(..., 4, 4)``, ``T_a<-b``.
+
+    **Returns:** ``T_b<-a``, ``(..., 4, 4)``.
+    """
     Rt = jnp.swapaxes(rotation(T), -1, -2)
     return make_pose(Rt, -jnp.einsum("...ij,...j->...i", Rt, translation(T)))
 
@@ -70,7 +82,17 @@ def _left_jacobian_times(K, b, c, rho):
 
 
 def se3_exp(xi: Float[Array, "*batch 6"]) -> Float[Array, "*batch 4 4"]:
-    """``T = exp(xi)`` for ``xi = (rho, omega)``: ``R = exp(omega)``, ``t = V(omega) rho``."""
+    """``T = exp(xi) = expm([[hat(omega), rho], [0, 0]])`` for ``xi = (rho, omega)``.
+
+    ``R = exp(hat(omega))`` and ``t = V(omega) rho`` with SO(3)'s left Jacobian
+    ``V = I + (1 - cos t)/t^2 K + (t - sin t)/t^3 K^2`` (``K = hat(omega)``, ``t = |omega|``),
+    Taylor series at small angles: finite values and gradients at ``xi = 0``.
+
+    **Arguments:** ``xi``, tangent vectors ``(..., 6)``, translation part first.
+
+    **Returns:** poses ``(..., 4, 4)``. ``T exp(xi)`` perturbs ``T = T_a<-b`` in frame ``b``,
+    ``exp(xi) T`` in frame ``a``.
+    """
     rho, omega = xi[..., :3], xi[..., 3:]
     b, c = _left_jacobian_coefficients(jnp.sum(omega * omega, axis=-1))
     return make_pose(so3_exp(omega), _left_jacobian_times(hat(omega), b, c, rho))
@@ -95,7 +117,16 @@ def se3_exp_minus_identity(xi: Float[Array, "*batch 6"]) -> Float[Array, "*batch
 
 
 def se3_log(T: Float[Array, "*batch 4 4"]) -> Float[Array, "*batch 6"]:
-    """``xi = (rho, omega)`` with ``exp(xi) = T``, rotation angle in ``[0, pi]``."""
+    """``xi = log(T) = (rho, omega)`` with ``exp(xi) = T`` and ``|omega|`` in ``[0, pi]``.
+
+    ``omega = so3_log(R)`` and ``rho = V(omega)^-1 t`` with
+    ``V^-1 = I - K/2 + (1 - (t/2) cot(t/2))/t^2 K^2`` (``K = hat(omega)``, finite up to
+    ``t = pi``).
+
+    **Arguments:** ``T``, rigid poses ``(..., 4, 4)``.
+
+    **Returns:** tangent vectors ``(..., 6)``, translation part first.
+    """
     omega = so3_log(rotation(T))
     t = translation(T)
     d = _inverse_left_jacobian_coefficient(jnp.sum(omega * omega, axis=-1))
@@ -157,10 +188,15 @@ def _blocks(diag, corner):
 
 
 def se3_right_jacobian(xi: Float[Array, "*batch 6"]) -> Float[Array, "*batch 6 6"]:
-    """``J_r(xi)`` with ``exp(xi + d) = exp(xi) exp(J_r(xi) d + O(d^2))``.
+    """SE(3)'s right Jacobian: ``exp(xi + d) = exp(xi) exp(J_r(xi) d + O(d^2))``.
 
     ``J_r(xi) = J_l(-xi) = [[J(-omega), Q(-rho, -omega)], [0, J(-omega)]]`` in the
-    ``(rho, omega)`` order, with SO(3)'s left Jacobian ``J`` and Barfoot's ``Q``.
+    ``(rho, omega)`` order, with SO(3)'s left Jacobian ``J`` and Barfoot's ``Q``; series at
+    small angles keep it exact to round-off and differentiable at ``xi = 0``.
+
+    **Arguments:** ``xi``, tangent vectors ``(..., 6)``, translation part first.
+
+    **Returns:** ``J_r(xi)``, ``(..., 6, 6)``.
     """
     rho, omega = -xi[..., :3], -xi[..., 3:]
     b, c = _left_jacobian_coefficients(jnp.sum(omega * omega, axis=-1))
@@ -171,10 +207,14 @@ def se3_right_jacobian(xi: Float[Array, "*batch 6"]) -> Float[Array, "*batch 6 6
 
 
 def se3_inverse_right_jacobian(xi: Float[Array, "*batch 6"]) -> Float[Array, "*batch 6 6"]:
-    """``J_r(xi)^-1``: ``log(exp(xi) exp(eta)) = xi + J_r(xi)^-1 eta + O(eta^2)``.
+    """The inverse right Jacobian: ``log(exp(xi) exp(eta)) = xi + J_r(xi)^-1 eta + O(eta^2)``.
 
     ``J_l(-xi)^-1 = [[J^-1, -J^-1 Q J^-1], [0, J^-1]]`` at ``(-rho, -omega)``, with
     ``J^-1 = I - K/2 + D K^2`` (``K = hat(-omega)``, ``D`` finite up to ``theta = pi``).
+
+    **Arguments:** ``xi``, tangent vectors ``(..., 6)``, translation part first.
+
+    **Returns:** ``J_r(xi)^-1``, ``(..., 6, 6)``.
     """
     rho, omega = -xi[..., :3], -xi[..., 3:]
     d = _inverse_left_jacobian_coefficient(jnp.sum(omega * omega, axis=-1))
@@ -190,7 +230,17 @@ def random_pose(
     translation_scale: float = 1.0,
     dtype=None,
 ) -> Array:
-    """Poses with Haar-uniform rotation and ``N(0, translation_scale^2 I)`` translation."""
+    """Random poses: Haar-uniform rotations and ``N(0, translation_scale^2 I)`` translations.
+
+    **Arguments:**
+
+    - ``key``: a JAX random key.
+    - ``shape``: batch shape (default ``()``: one pose).
+    - ``translation_scale``: standard deviation of each translation coordinate.
+    - ``dtype``: floating dtype (default: JAX's default float).
+
+    **Returns:** poses of shape ``(*shape, 4, 4)``.
+    """
     dtype = jnp.zeros(()).dtype if dtype is None else dtype
     kr, kt = jax.random.split(key)
     R = random_rotation(kr, shape, dtype)

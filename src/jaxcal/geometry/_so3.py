@@ -22,7 +22,13 @@ _SMALL_ANGLE2 = 1e-4
 
 
 def hat(omega: Float[Array, "*batch 3"]) -> Float[Array, "*batch 3 3"]:
-    """Skew-symmetric matrix with ``hat(a) b = a x b``."""
+    """Skew-symmetric matrix ``hat(omega) = [[0, -z, y], [z, 0, -x], [-y, x, 0]]``, so that
+    ``hat(a) b = a x b``.
+
+    **Arguments:** ``omega``, vectors ``(..., 3)``.
+
+    **Returns:** ``hat(omega)``, ``(..., 3, 3)``.
+    """
     x, y, z = omega[..., 0], omega[..., 1], omega[..., 2]
     o = jnp.zeros_like(x)
     return jnp.stack(
@@ -36,7 +42,13 @@ def hat(omega: Float[Array, "*batch 3"]) -> Float[Array, "*batch 3 3"]:
 
 
 def vee(K: Float[Array, "*batch 3 3"]) -> Float[Array, "*batch 3"]:
-    """Inverse of :func:`hat` (of the skew part of ``K``)."""
+    """Inverse of :func:`hat`: ``vee(hat(a)) = a``; of a general ``K``, the vector of its skew
+    part ``(K - K^T) / 2``.
+
+    **Arguments:** ``K``, matrices ``(..., 3, 3)``.
+
+    **Returns:** ``(K21 - K12, K02 - K20, K10 - K01) / 2``, ``(..., 3)``.
+    """
     return 0.5 * jnp.stack(
         [K[..., 2, 1] - K[..., 1, 2], K[..., 0, 2] - K[..., 2, 0], K[..., 1, 0] - K[..., 0, 1]],
         axis=-1,
@@ -85,17 +97,44 @@ def quaternion_log(q: Float[Array, "*batch 4"]) -> Float[Array, "*batch 3"]:
 
 
 def so3_exp(omega: Float[Array, "*batch 3"]) -> Float[Array, "*batch 3 3"]:
-    """``R = exp(hat(omega))`` (Rodrigues), stable at ``omega = 0``."""
+    """``R = exp(hat(omega)) = I + sin(t)/t hat(omega) + (1 - cos t)/t^2 hat(omega)^2``,
+    ``t = |omega|`` (Rodrigues), through the unit quaternion
+    ``(cos(t/2), sin(t/2) omega / t)``; Taylor series below ``t = 1e-2`` keep it exact, with
+    finite gradients, at ``omega = 0``.
+
+    **Arguments:** ``omega``, rotation vectors ``(..., 3)`` (axis times angle, radians).
+
+    **Returns:** rotation matrices ``(..., 3, 3)``. In a frame ``a``, ``exp(hat(omega))``
+    rotates by ``|omega|`` about the axis ``omega`` (right-handed).
+    """
     return quaternion_to_matrix(quaternion_exp(omega))
 
 
 def so3_log(R: Float[Array, "*batch 3 3"]) -> Float[Array, "*batch 3"]:
-    """Rotation vector of ``R`` with angle in ``[0, pi]``, via Shepperd's quaternion."""
+    """``omega = log(R)``, with ``exp(hat(omega)) = R`` and ``|omega|`` in ``[0, pi]``.
+
+    Through the quaternion ``q = (w, v)`` of :func:`quaternion_from_matrix` (``w >= 0``):
+    ``omega = 2 atan2(|v|, w) v / |v|``, well conditioned at every angle (unlike ``arccos``
+    of the trace near 0 and ``arcsin`` near ``pi``). At ``pi`` both ``omega`` and ``-omega``
+    are valid; one of them is returned.
+
+    **Arguments:** ``R``, rotation matrices ``(..., 3, 3)``.
+
+    **Returns:** rotation vectors ``(..., 3)`` (radians).
+    """
     return quaternion_log(quaternion_from_matrix(R))
 
 
 def rotation_angle(R: Float[Array, "*batch 3 3"]) -> Float[Array, "*batch"]:
-    """Geodesic angle of ``R`` in radians, ``[0, pi]`` (atan2 form; no arccos)."""
+    """Geodesic angle ``theta = |log(R)|`` in ``[0, pi]``: ``cos(theta) = (tr R - 1) / 2``,
+    computed as ``2 atan2(|v|, |w|)`` of the quaternion ``(w, v)`` of ``R`` (no ``arccos``:
+    accurate, with finite gradients, at 0 and ``pi``). ``rotation_angle(R_1^T R_2)`` is the
+    angle between two rotations.
+
+    **Arguments:** ``R``, rotation matrices ``(..., 3, 3)``.
+
+    **Returns:** angles ``(...,)`` in radians.
+    """
     q = quaternion_from_matrix(R)
     return 2.0 * jnp.arctan2(safe_norm(q[..., 1:]), jnp.abs(q[..., 0]))
 
@@ -115,9 +154,9 @@ def _horn_matrix(M):
 
 #: Newton steps for the largest eigenvalue of Horn's matrix. From the upper bound the
 #: iterates decrease monotonically; a near-rotation ``M`` (what the solvers project) needs 2,
-#: and on 100 000 random normal ``M`` the worst relative error was 1.7e-5 after 12 steps,
-#: 1e-13 (round-off) after 15. Where the top eigenvalue is double (``M`` of rank <= 1, whose
-#: nearest rotation is not unique) convergence is linear, and the result any rotation.
+#: a general ``M`` at most 15 to reach round-off (docs/design-linear.md). Where the top
+#: eigenvalue is double (``M`` of rank <= 1, whose nearest rotation is not unique)
+#: convergence is linear, and the result any rotation.
 _HORN_NEWTON_STEPS = 20
 
 
@@ -144,7 +183,7 @@ def _horn_top_eigenvalue(K: Float[Array, "*batch 4 4"]) -> Float[Array, "*batch"
         positive = dp > 0
         return lam - jnp.where(positive, p / jnp.where(positive, dp, 1.0), 0.0)
 
-    # A loop, not unrolled: unrolled steps and cofactors doubled the solvers' compile times.
+    # A loop, not unrolled: it keeps the compiled program small.
     return jax.lax.fori_loop(0, _HORN_NEWTON_STEPS, newton_step, jnp.sqrt(0.75 * p2))
 
 
@@ -186,11 +225,9 @@ def _horn_top_quaternion(M: Float[Array, "*batch 3 3"]) -> Float[Array, "*batch 
     up to scale. The ``q`` it gives is only as good as ``l``, and ``l`` from the polynomial
     (:func:`_horn_top_eigenvalue`) carries its coefficients' round-off; so this is done
     twice, the second time with the Rayleigh quotient of the first ``q`` (error quadratic in
-    ``q``'s; one Rayleigh quotient iteration from an accurate shift). On 100 000 random
-    normal ``M`` the worst entry error against the SVD went from 2.5e-12 to 3.1e-13 in
-    float64 (LAPACK ``eigh``: 2.2e-13), from 5.1e-4 to 1.4e-5 in float32 (``eigh``: 3.4e-5).
-    (Rayleigh quotient iteration from the upper bound instead of Newton's ``l`` converged to
-    another eigenvector on over 1% of them.)
+    ``q``'s; one Rayleigh quotient iteration from an accurate shift), which brings the result
+    to the accuracy of LAPACK's ``eigh``. (Rayleigh quotient iteration started from the upper
+    bound instead of Newton's ``l`` can converge to another eigenvector.)
     """
     K = _horn_matrix(M)
     eye = jnp.broadcast_to(jnp.eye(4, dtype=M.dtype), K.shape)
@@ -202,27 +239,34 @@ def _horn_top_quaternion(M: Float[Array, "*batch 3 3"]) -> Float[Array, "*batch 
         q2 = jnp.sum(q * q, axis=-1)
         return jnp.sum(q * Kq, axis=-1) / jnp.where(q2 > 0, q2, 1.0), q
 
-    # A loop of two (compiled once): the cofactors, written out, are most of the compile time.
+    # A loop of two, so that the cofactors are compiled once.
     start = (_horn_top_eigenvalue(K), jnp.zeros(K.shape[:-1], dtype=M.dtype))
     return jax.lax.fori_loop(0, 2, rayleigh_step, start)[1]
 
 
 @jax.custom_jvp
 def nearest_rotation(M: Float[Array, "*batch 3 3"]) -> Float[Array, "*batch 3 3"]:
-    """The rotation ``R`` in SO(3) closest to ``M`` in Frobenius norm (max ``tr(R^T M)``).
+    """The rotation closest to ``M`` in the Frobenius norm: ``argmax_R tr(R^T M)`` over SO(3).
 
-    Equals ``U diag(1, 1, det(U V^T)) V^T`` from the SVD ``M = U S V^T``, but is computed as
-    ``R(q)`` for the top eigenvector ``q`` of Horn's symmetric 4 x 4 matrix ``K(M)``, with
-    ``q^T K q = tr(R(q)^T M)``: its eigenvalue by Newton's method on the characteristic
-    polynomial, ``q`` from the adjugate of ``K - l I`` (array operations only: under ``vmap``
-    on CPU they cost a tenth of a batched LAPACK ``eigh``). The eigenvalue gap is
-    ``2 (s_2 + s_3)`` (``2 (s_2 - s_3)`` for ``det M < 0``), never zero for a matrix of rank
-    >= 2, whereas the SVD's derivative divides by ``s_i^2 - s_j^2``, exactly zero for a scaled
-    rotation (the noise-free case). The derivative is the polar decomposition's:
-    ``dR = R hat(w)`` with ``(tr(H) I - H) w = vee(R^T dM - dM^T R)``, ``H = R^T M``
-    (symmetric at the optimum), set to 0 where that matrix is singular (rank <= 1, where the
-    nearest rotation is not unique). Sign of ``M`` is respected: use :func:`project_to_so3`
-    for the "fix the determinant sign first" convention.
+    Equals ``U diag(1, 1, det(U V^T)) V^T`` for the SVD ``M = U S V^T`` (the rotation factor of
+    the polar decomposition when ``det M > 0``). Computed as ``R(q)`` for the top eigenvector
+    ``q`` of Horn's symmetric 4 x 4 matrix ``K(M)``, ``q^T K q = tr(R(q)^T M)``: the
+    eigenvalue by Newton's method on the characteristic polynomial, ``q`` from the adjugate of
+    ``K - l I``, in array operations only (no LAPACK kernel).
+
+    The derivative is the polar decomposition's, ``dR = R hat(w)`` with
+    ``(tr(H) I - H) w = vee(R^T dM - dM^T R)``, ``H = R^T M``, which is finite wherever the
+    nearest rotation is unique (``M`` of rank >= 2): the SVD's derivative divides by
+    ``s_i^2 - s_j^2``, which is zero for a scaled rotation, the noise-free case of every
+    solver. Where the matrix is singular (rank <= 1) the derivative is set to 0.
+
+    The sign of ``M`` is respected: for ``det M < 0`` this is the nearest rotation, not the
+    nearest orthogonal matrix (for ``M = -R``, ``R`` a rotation, it is not ``R``);
+    :func:`project_to_so3` fixes the determinant's sign first.
+
+    **Arguments:** ``M``, matrices ``(..., 3, 3)``.
+
+    **Returns:** rotation matrices ``(..., 3, 3)``.
     """
     return quaternion_to_matrix(_horn_top_quaternion(M))
 
@@ -251,18 +295,31 @@ def det3(M: Float[Array, "*batch 3 3"]) -> Float[Array, "*batch"]:
 
 
 def project_to_so3(M: Float[Array, "*batch 3 3"]) -> Float[Array, "*batch 3 3"]:
-    """Nearest rotation to ``sign(det M) M``.
+    """``nearest_rotation(sign(det M) M)``: the rotation closest to ``M`` up to its sign.
 
-    This is what a linear solver whose rotation unknowns have an arbitrary sign (a singular
-    vector) or a slightly negative scale needs; it matches OpenCV's ``normalizeRotation``
-    (scale by ``sign(det)/|det|^(1/3)``, then ``U V^T``).
+    What a linear solver whose rotation unknowns have an arbitrary sign (a singular vector) or
+    a slightly negative scale needs; it matches OpenCV's ``normalizeRotation`` (scale by
+    ``sign(det) / |det|^(1/3)``, then ``U V^T``). Differentiable as :func:`nearest_rotation`.
+
+    **Arguments:** ``M``, matrices ``(..., 3, 3)``.
+
+    **Returns:** rotation matrices ``(..., 3, 3)``.
     """
     sign = jnp.where(det3(M) < 0, -1.0, 1.0).astype(M.dtype)
     return nearest_rotation(M * sign[..., None, None])
 
 
 def random_rotation(key: PRNGKeyArray, shape: tuple[int, ...] = (), dtype=None) -> Array:
-    """Rotations drawn uniformly (Haar measure) from SO(3), shape ``(*shape, 3, 3)``."""
+    """Rotations drawn uniformly (Haar measure) from SO(3): ``R(q)`` of Gaussian ``q``.
+
+    **Arguments:**
+
+    - ``key``: a JAX random key.
+    - ``shape``: batch shape (default ``()``: one rotation).
+    - ``dtype``: floating dtype (default: JAX's default float, float64 with x64 enabled).
+
+    **Returns:** rotation matrices of shape ``(*shape, 3, 3)``.
+    """
     dtype = jnp.zeros(()).dtype if dtype is None else dtype
     q = jax.random.normal(key, (*shape, 4), dtype=dtype)
     return quaternion_to_matrix(q)

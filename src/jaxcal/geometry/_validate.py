@@ -88,8 +88,23 @@ def check_poses(T, name: str = "A", atol: float = RIGID_TOLERANCE, used=None) ->
 def check_pose_pairs(A, B, atol: float = RIGID_TOLERANCE, min_poses: int = 3, used=None) -> None:
     """Validate the pose pairs of ``A_i X = Z B_i``; raise ``ValueError`` naming the problem.
 
-    Shapes are always checked (they are static under ``jit``); values only outside ``jit``,
-    and only of the poses ``used`` marks (default all; the others have weight 0).
+    Checks that ``A`` and ``B`` have the shape ``(..., n, 4, 4)``, the same shape, and
+    ``n >= min_poses``; and that every pose is a rigid transform: finite, last row
+    ``[0, 0, 0, 1]``, rotation block orthonormal (``max |R^T R - I| <= atol``) with
+    ``det R = +1`` (within ``atol``). Shapes are always checked (they are static under
+    ``jit``); values only for concrete arrays (outside ``jit``; traced values are unknown,
+    see :func:`pose_pairs_status` for a check inside ``jit``).
+
+    **Arguments:**
+
+    - ``A``, ``B``: the pose pairs, ``(..., n, 4, 4)``.
+    - ``atol``: tolerance of the rigidity checks (default :data:`RIGID_TOLERANCE`).
+    - ``min_poses``: fewest pose pairs accepted.
+    - ``used``: optional booleans ``(..., n)``; only the poses it marks are checked (the
+      others have weight 0 and may hold anything).
+
+    **Returns:** ``None``; raises ``ValueError`` naming the first bad pose, e.g.
+    ``"A[2] (pose 2) contains non-finite values (nan or inf)"``.
     """
     A = as_pose_array(A, "A")
     B = as_pose_array(B, "B")
@@ -166,8 +181,18 @@ def pose_pairs_status(
     atol: float = RIGID_TOLERANCE,
     weights: Float[Array, "*batch n"] | None = None,
 ) -> Int[Array, "*batch"]:
-    """Jittable check: ``POSES_OK``, ``POSES_NONFINITE`` or ``POSES_NOT_RIGID`` per problem
-    (poses of weight 0 in ``weights`` are not checked)."""
+    """The checks of :func:`check_pose_pairs` on values, as a status code per problem
+    (jittable: for use inside ``jit``, where nothing can be raised).
+
+    **Arguments:**
+
+    - ``A``, ``B``: the pose pairs, ``(..., n, 4, 4)``.
+    - ``atol``: tolerance on ``max |R^T R - I|``, ``|det R - 1|`` and the last row.
+    - ``weights``: optional per-pose weights ``(..., n)``; poses of weight 0 are not checked.
+
+    **Returns:** integers ``(...,)``: ``POSES_OK`` (0), ``POSES_NONFINITE`` (1, some pose has
+    a nan or inf; takes precedence) or ``POSES_NOT_RIGID`` (2).
+    """
     if weights is not None:
         A, B = drop_unused_poses(A, B, weights)
 

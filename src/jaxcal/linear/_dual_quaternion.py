@@ -30,7 +30,7 @@ def _system_from_dual_quaternions(qA, qB):
 
 
 def _sign_aligned_dual_quaternions(A, B, w) -> Float[Array, "n 16"]:
-    """``(q_A_i, s_i q_B_i)`` per pose, ``s_i`` from :func:`jaxcal._signs.consistent_signs`."""
+    """``(q_A_i, s_i q_B_i)`` per pose, ``s_i`` from :func:`consistent_signs`."""
     _, _, s = consistent_signs(A, B, w)
     qB = dual_quaternion_from_se3(B) * s[:, None]
     return jnp.concatenate([dual_quaternion_from_se3(A), qB], axis=-1)
@@ -45,7 +45,7 @@ def dual_quaternion_system(
     ``L(r_A) r_X - R(r_B) r_Z = 0`` and
     ``L(d_A) r_X + L(r_A) d_X - R(d_B) r_Z - R(r_B) d_Z = 0``,
     with ``L``/``R`` the left/right quaternion multiplication matrices and each ``q_B_i``
-    sign-aligned to its ``q_A_i`` (:mod:`jaxcal._signs`, with the pose weights ``w``).
+    sign-aligned to its ``q_A_i`` (:mod:`jaxcal.linear._signs`, with the pose weights ``w``).
     """
     Q = _sign_aligned_dual_quaternions(A, B, w)
     return _system_from_dual_quaternions(Q[:, :8], Q[:, 8:])
@@ -72,9 +72,8 @@ def dual_quaternion_gram(
     """``G = sum_i w_i T_i^T T_i`` of :func:`dual_quaternion_system`, without forming ``T_i``.
 
     ``G`` is a fixed linear function of the 16 x 16 second moment ``sum_i w_i Q_i Q_i^T`` of
-    the sign-aligned dual quaternions (:func:`_gram_map`). Measured, n = 30, 2000 problems
-    vmapped, one CPU core: 18 us per problem against 90 us for the Gram of the stacked
-    ``T_i`` (XLA:CPU's batched 16 x 240 products are slow).
+    the sign-aligned dual quaternions (:func:`_gram_map`), which is cheaper than forming
+    the stacked ``T_i`` and their product (docs/design-linear.md).
     """
     Q = _sign_aligned_dual_quaternions(A, B, w)
     S = (Q * w[:, None]).T @ Q
@@ -140,16 +139,34 @@ def dual_quaternion(
     weights: Float[Array, "*batch n"] | None = None,
     check: bool = True,
 ) -> LinearSolution:
-    """Li et al.'s dual-quaternion solution of ``A_i X = Z B_i``.
+    """Li, Wang & Wu's dual-quaternion solution of ``A_i X = Z B_i``.
 
-    Takes the 2-D null space of the 8n x 16 homogeneous system ``q_A_i q_X - q_Z q_B_i = 0``
-    (:func:`dual_quaternion_system`): the two smallest eigenvectors of its 16 x 16 Gram
-    matrix, i.e. the last right singular vectors (the Gram matrix is formed without stacking
-    the system, :func:`dual_quaternion_gram`). Then it fixes the two
-    coefficients by the unit-dual-quaternion constraints
-    (:func:`unit_dual_quaternion_in_span`). Translations are normalised by their RMS length
-    first, so the result is unit-equivariant. Pose ``i``'s 8 rows are weighted by
-    ``weights[i]`` (the Gram matrix is ``sum_i w_i T_i^T T_i``). Same call conventions as
-    :func:`kronecker`.
+    In unit dual quaternions the equation is ``q_A_i q_X - q_Z q_B_i = 0``: real part
+    ``L(r_A) r_X - R(r_B) r_Z = 0``, dual part
+    ``L(d_A) r_X + L(r_A) d_X - R(d_B) r_Z - R(r_B) d_Z = 0`` (``L``, ``R``: the left and right
+    quaternion product matrices), 8 rows per pose, linear and homogeneous in the 16 unknowns
+    ``(r_X, d_X, r_Z, d_Z)`` (:func:`dual_quaternion_system`). The solution lies in the 2-D
+    null space of the 8n x 16 system: the two smallest eigenvectors of its Gram matrix
+    ``sum_i w_i T_i^T T_i`` (formed without stacking the rows, :func:`dual_quaternion_gram`),
+    combined so that both transforms are unit dual quaternions
+    (:func:`unit_dual_quaternion_in_span`). Each ``q_B_i`` is first sign-aligned to its
+    ``q_A_i`` (:mod:`jaxcal.linear._signs`). Translations are divided by their RMS length
+    first and multiplied back after, so the result does not depend on the length unit.
+
+    **Arguments:**
+
+    - ``A``, ``B``: the pose pairs ``(..., n, 4, 4)``, ``n >= 3``; leading axes are a batch
+      of independent problems. ``A_i = T_a<-b_i`` and ``B_i = T_c<-d_i`` for the unknowns
+      ``X = T_b<-d`` and ``Z = T_a<-c`` (eye-in-hand: ``A_i = T_base<-flange_i``,
+      ``B_i = T_board<-cam_i``, ``X = T_flange<-cam``, ``Z = T_base<-board``; see
+      :func:`jaxcal.pose_pairs`).
+    - ``weights``: optional relative per-pose weights ``(..., n)`` (default all 1); a pose of
+      weight 0 is left out (and may hold anything, nan included).
+    - ``check``: validate the poses and weights of concrete inputs, raising ``ValueError``
+      that names the bad pose (:func:`jaxcal.check_pose_pairs`). Inside ``jit`` nothing is
+      checked: non-finite input gives non-finite output.
+
+    **Returns:** a :class:`jaxcal.LinearSolution` (unpacks as ``X, Z``), rigid poses
+    ``(..., 4, 4)`` of the input's dtype.
     """
     return solve_batched(_dual_quaternion_single, A, B, check, weights)

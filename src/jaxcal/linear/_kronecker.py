@@ -71,9 +71,9 @@ def _solve_normal_equations(W, S1, N_zz, N_zt, SA, b_z, b_t):
     ridge, :func:`ridged_cholesky`; both finite for degenerate poses); the solution gets two
     steps of iterative refinement against the full ``N``, which remove the ridges' bias
     below round-off for a well-conditioned ``N``. The factorisations (one, repeated with
-    larger ridges where it fails) are the solve's only batched LAPACK kernels (the nearest
-    rotations and the translations after it use none), each depending on the one before
-    (two at once can deadlock XLA:CPU, see _xla_workaround.py).
+    larger ridges where it fails) are the solve's only LAPACK kernels (the nearest rotations
+    and the translations after it use none), each depending on the one before
+    (docs/design-linear.md, "LAPACK kernels").
     """
     W_inv = 1.0 / jnp.where(W > 0, W, 1.0)
     S1T = S1.T
@@ -83,10 +83,9 @@ def _solve_normal_equations(W, S1, N_zz, N_zt, SA, b_z, b_t):
     q = matvec(N_tt_inv, b_t)
     schur = N_zz - matmul(S1T, S1) * W_inv - matmul(N_zt, G)
     # The rounding error of N_zt G is of order eps cond(N_tt) ||N_zt|| ||G||: where N_tt is
-    # near singular (rotations sharing an axis, pure translations) it made the Schur
-    # complement indefinite and the factorisation NaN (8 identical poses, float64: errors of
-    # 2e-5 in entries of order 10). The bound is pessimistic, so it is the ridge of a last
-    # factorisation, only where the plain ridges fail (ridged_cholesky).
+    # near singular (rotations sharing an axis, pure translations) it can make the Schur
+    # complement indefinite and the factorisation NaN. The bound is pessimistic, so it is the
+    # ridge of a last factorisation, only where the plain ridges fail (ridged_cholesky).
     # (A ridge size, not differentiated: the square roots are 0 for zero translations.)
     sizes = jax.lax.stop_gradient((N_tt, N_tt_inv, N_zt, G))
     norms = [jnp.sqrt(jnp.sum(M**2)) for M in sizes]
@@ -135,9 +134,8 @@ def _solve_by_qr(A, B, w, scale):
     (:func:`lstsq_by_qr`; used in float32).
 
     The normal equations square the system's condition number, which for few poses reaches
-    1e4-1e5 (n = 3): in float32 that lost every digit on about 1% of noise-free problems
-    (rotation errors up to 1 rad; 1e-5 rad by QR). Costs about 3.5x the normal equations on
-    CPU (float32, n = 20; 5x in float64), so float64 keeps those.
+    1e4-1e5 (n = 3): too much for float32's 7 digits. QR costs several times the normal
+    equations, so float64 keeps those (docs/design-linear.md).
     """
     u = lstsq_by_qr(*_system_rows(A, B, w, scale))
     return u[:9], u[9:18], u[18:]
@@ -171,36 +169,44 @@ def kronecker(
     weights: Float[Array, "*batch n"] | None = None,
     check: bool = True,
 ) -> LinearSolution:
-    """Li et al.'s Kronecker-product solution of ``A_i X = Z B_i``.
+    """Li, Wang & Wu's Kronecker-product solution of ``A_i X = Z B_i``.
 
-    Solves the joint 12n x 24 least-squares system of the paper's eq. (19) in
-    ``(vec R_X, vec R_Z, t_X, t_Z)`` (as its 24 x 24 normal equations, assembled as sums over
-    poses and solved by block elimination and Cholesky), then replaces each 3 x 3 block by
-    the nearest rotation after fixing its determinant sign. The translations are then
-    re-solved by linear least squares with the projected ``R_Z`` fixed: the joint solution's
-    ``t_X, t_Z`` belong to the unconstrained 3 x 3 blocks, not to the rotations returned (on
-    Tabb's DS1 keeping them leaves ``t_X`` 64 mm from the published solution, re-solving
-    45 mm; on noise-free data both are exact).
+    One joint linear system, the paper's eq. (19), in ``u = (vec R_X, vec R_Z, t_X, t_Z)``
+    (column-major ``vec``): per pose the 9 rotation rows
+    ``(I (x) R_A_i) vec R_X - (R_B_i^T (x) I) vec R_Z = 0`` and the 3 translation rows
+    ``-(t_B_i^T (x) I) vec R_Z + R_A_i t_X - t_Z = -t_A_i``, 12n x 24, solved in the least
+    squares sense (float64: its normal equations, assembled as sums over the poses and
+    solved by block elimination and Cholesky; float32: QR of the rows). Each 3 x 3 block is
+    then replaced by the nearest rotation after fixing its determinant sign
+    (:func:`jaxcal.project_to_so3`), and ``t_X, t_Z`` are re-solved by linear least squares
+    with the projected ``R_Z`` fixed: the joint solution's translations belong to the
+    unconstrained blocks, not to the rotations returned (on noise-free data both are exact).
 
     Unit equivariance: the rotation rows are unitless and the translation rows metric, so
-    the plain system (OpenCV's ``CALIB_ROBOT_WORLD_HAND_EYE_LI``) weighs them differently
-    in metres and in millimetres. Here all translations are first divided by their RMS
-    length (:func:`translation_scale`), and ``t_X, t_Z`` multiplied back, so scaling the
-    input translations by ``s`` leaves the rotations unchanged and scales ``t_X, t_Z`` by
-    ``s``.
+    the plain system (OpenCV's ``CALIB_ROBOT_WORLD_HAND_EYE_LI``) weighs them differently in
+    metres and in millimetres. Here all translations are first divided by their RMS length
+    (:func:`translation_scale`) and ``t_X, t_Z`` multiplied back: scaling the input
+    translations by ``s`` leaves the rotations unchanged and scales ``t_X, t_Z`` by ``s``.
 
-    ``A``, ``B``: ``(..., n, 4, 4)`` with ``n >= 3``; leading axes are a batch. ``weights``
-    (``(..., n)``, default all 1): relative per-pose weights of the rows (a pose of weight 0
-    is left out; the study pads problems to one ``n`` this way). With ``check`` (default)
-    the poses and weights are validated outside ``jit`` (``ValueError``), and so is the
-    size of the ``A`` translations, which alone fix the scale of the rotation blocks
-    (:func:`check_robot_translations`: rotation-only data, ``t_A = 0``, is refused); inside
-    ``jit`` nothing is checked and non-finite input gives non-finite output.
+    Only the translations of ``A`` fix the size of the rotation blocks (the rotation rows are
+    homogeneous), so with ``check`` rotation-only data (``t_A`` all zero, or nearly) is refused
+    with a ``ValueError`` (:func:`check_robot_translations`); the other solvers accept it.
 
-    float64 solves the normal equations (fast; rotation errors on noise-free data of the
-    paper's distribution up to 6e-9 at n = 3 in 5000 problems, 99.9% below 4e-10, 3e-13 at
-    n >= 4: they square condition numbers of up to 6e5), float32 the QR factorisation of the
-    rows (see :func:`_solve_by_qr`).
+    **Arguments:**
+
+    - ``A``, ``B``: the pose pairs ``(..., n, 4, 4)``, ``n >= 3``; leading axes are a batch
+      of independent problems. ``A_i = T_a<-b_i`` and ``B_i = T_c<-d_i`` for the unknowns
+      ``X = T_b<-d`` and ``Z = T_a<-c`` (eye-in-hand: ``A_i = T_base<-flange_i``,
+      ``B_i = T_board<-cam_i``, ``X = T_flange<-cam``, ``Z = T_base<-board``; see
+      :func:`jaxcal.pose_pairs`).
+    - ``weights``: optional relative per-pose weights ``(..., n)`` (default all 1); a pose of
+      weight 0 is left out (and may hold anything, nan included).
+    - ``check``: validate the poses and weights of concrete inputs, raising ``ValueError``
+      that names the bad pose (:func:`jaxcal.check_pose_pairs`). Inside ``jit`` nothing is
+      checked: non-finite input gives non-finite output.
+
+    **Returns:** a :class:`jaxcal.LinearSolution` (unpacks as ``X, Z``), rigid poses
+    ``(..., 4, 4)`` of the input's dtype.
     """
     if check:
         A, B, w = prepare_pose_pairs(A, B, True, weights)
@@ -220,11 +226,16 @@ def check_robot_translations(A, B, weights=None) -> None:
     Its right-hand side is ``-t_A``: the rotation rows are homogeneous, and only the
     translation rows ``-(t_B^T (x) I) vec R_Z + R_A t_X - t_Z = -t_A`` give ``vec R_X,
     vec R_Z`` their size. With every ``t_A = 0`` (rotation-only data) the least-squares
-    solution is 0 and the rotations arbitrary (``X`` entries off by 1.2); with ``t_A`` small
-    against the other translations the ridges shrink the rotation blocks and bias them
-    (noise-free, n = 3-50, RMS ``|t_A|`` at 1e-4 of :func:`translation_scale`: rotation errors
-    up to 8e-7 rad in float64; at 1e-5, 3e-5). The other solvers do not depend on ``t_A``.
-    Does nothing for traced values (inside ``jit``).
+    solution is 0 and the rotations arbitrary; with ``t_A`` small against the other
+    translations (RMS below :data:`MIN_ROBOT_TRANSLATION` of :func:`translation_scale`) the
+    ridges shrink the rotation blocks and bias them. The other solvers do not depend on
+    ``t_A``. A check of concrete values only: it does nothing for traced values (inside
+    ``jit``), and never changes what the solver computes.
+
+    **Arguments:** ``A``, ``B``, the pose pairs ``(..., n, 4, 4)``; ``weights``, optional
+    per-pose weights ``(..., n)`` (poses of weight 0 do not count).
+
+    **Returns:** ``None``; raises ``ValueError`` naming the problem of a batch.
     """
     if is_traced(A, B, weights):
         return

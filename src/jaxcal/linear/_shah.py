@@ -27,9 +27,8 @@ def shah_rotations(
     _, v = eigh_extreme(K.T @ K, 1, True)
     v = v[:, 0]
     u = K @ v
-    # The projections use no LAPACK kernel: the eigh above stays the only one until the
-    # float32 translations' QR, which depends on R_Z (two batched LAPACK kernels at once can
-    # deadlock XLA:CPU, see _xla_workaround.py).
+    # The projections use no LAPACK kernel, so the eigh above stays the only one until the
+    # float32 translations' QR, which depends on R_Z (docs/design-linear.md, "LAPACK kernels").
     R_X, R_Z = project_to_so3(jnp.stack([_unvec(v), _unvec(u)]))
     return R_X, R_Z
 
@@ -49,10 +48,28 @@ def shah(
 ) -> LinearSolution:
     """Shah's Kronecker-product solution of ``A_i X = Z B_i`` (OpenCV's default method).
 
-    Rotations from the top singular pair of the 9 x 9 matrix ``sum_i R_B_i (x) R_A_i``, then
-    ``t_X, t_Z`` by linear least squares with ``R_Z`` fixed (pose ``i`` weighted by
-    ``weights[i]`` in both). Same call conventions as :func:`kronecker`.
+    ``R_A_i R_X = R_Z R_B_i`` gives ``vec R_Z = (R_B_i (x) R_A_i) vec R_X`` (column-major
+    ``vec``), so ``K = sum_i w_i R_B_i (x) R_A_i`` satisfies ``K vec R_X = (sum_i w_i)
+    vec R_Z``: ``vec R_X`` and ``vec R_Z`` are the top right and left singular vectors of the
+    9 x 9 ``K``, each projected onto SO(3) after fixing its sign (:func:`shah_rotations`).
+    Then ``t_X, t_Z`` from ``R_A_i t_X + t_A_i = R_Z t_B_i + t_Z`` by linear least squares
+    with ``R_Z`` fixed.
+
+    **Arguments:**
+
+    - ``A``, ``B``: the pose pairs ``(..., n, 4, 4)``, ``n >= 3``; leading axes are a batch
+      of independent problems. ``A_i = T_a<-b_i`` and ``B_i = T_c<-d_i`` for the unknowns
+      ``X = T_b<-d`` and ``Z = T_a<-c`` (eye-in-hand: ``A_i = T_base<-flange_i``,
+      ``B_i = T_board<-cam_i``, ``X = T_flange<-cam``, ``Z = T_base<-board``; see
+      :func:`jaxcal.pose_pairs`).
+    - ``weights``: optional relative per-pose weights ``(..., n)`` (default all 1); a pose of
+      weight 0 is left out (and may hold anything, nan included).
+    - ``check``: validate the poses and weights of concrete inputs, raising ``ValueError``
+      that names the bad pose (:func:`jaxcal.check_pose_pairs`). Inside ``jit`` nothing is
+      checked: non-finite input gives non-finite output.
+
+    **Returns:** a :class:`jaxcal.LinearSolution` (unpacks as ``X, Z``), rigid poses
+    ``(..., 4, 4)`` of the input's dtype.
     """
-    # Not chunked: its batched eigendecompositions ran slower in chunks (n = 10, 10 000
-    # problems: 9.3 us per problem vmapped, 12.1 in chunks of 512).
+    # Not chunked: its batched eigendecompositions gain nothing from it (docs/design-linear.md).
     return solve_batched(_shah_single, A, B, check, weights, chunked=False)

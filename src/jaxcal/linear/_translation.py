@@ -35,9 +35,8 @@ def pose_product(
 ) -> Float[Array, "4 4 4 4"]:
     """``P[i, j, k, l] = sum_n w_n B_n[i, j] A_n[k, l]``, one contraction of the poses as
     stored. Their bottom rows ``(0, 0, 0, 1)`` make it hold the plain sums as well:
-    ``P[3, 3] = sum w A``, ``P[:, :, 3, 3] = sum w B``. (Under ``vmap`` on CPU, n = 20, the
-    full contraction ran in 0.7 us per problem, that of the ``(3, 4)`` slices the Kronecker
-    blocks need in 1.8-2.0 us: slicing copies.)"""
+    ``P[3, 3] = sum w A``, ``P[:, :, 3, 3] = sum w B``. (The full contraction, not one per
+    block: slicing copies, docs/design-linear.md.)"""
     return jnp.einsum("nij,nkl->ijkl", B * w[:, None, None], A)
 
 
@@ -49,11 +48,10 @@ def translation_moments(
 ) -> TranslationMoments:
     """:class:`TranslationMoments` of the poses, each sum one contraction over the poses,
     or read from their :func:`pose_product` ``P`` where the caller has it (all but
-    ``RAt_tA``, a product of ``A`` with itself). Without ``P`` the direct sums are used:
-    computing ``P`` for the moments alone took twice as long (3.0 against 1.5 us per
-    problem under ``vmap``, n = 20)."""
+    ``RAt_tA``, a product of ``A`` with itself). Without ``P`` the direct sums are used,
+    which are cheaper than computing ``P`` for the moments alone."""
     RA, tA, tB = A[:, :3, :3], A[:, :3, 3], B[:, :3, 3]
-    # Multiplies and sums (see _small_linalg): as einsums these ran 1.5x slower under vmap.
+    # Multiplies and sums rather than einsums (see geometry/_linalg.py).
     wRA = w[:, None, None] * RA
     RAt_tA = jnp.sum(wRA * tA[:, :, None], axis=(0, 1))
     if P is not None:
@@ -110,9 +108,8 @@ def translations_given_rotation(
     ``S = sum_i w_i R_A_i``), formed from sums over the poses that do not involve ``R_Z``
     (:func:`translation_moments`, :func:`translations_from_moments`) and inverted in closed
     form (:func:`translation_pair_inverse`, with a ridge), then two steps of iterative
-    refinement against the exact matrix. In float64 no LAPACK kernel: it used to be a
-    Cholesky, which had to wait for the caller's (two batched LAPACK kernels at once can
-    deadlock XLA:CPU, see _xla_workaround.py). float32 solves the rows by QR instead
+    refinement against the exact matrix; in float64 no LAPACK kernel
+    (docs/design-linear.md, "LAPACK kernels"). float32 solves the rows by QR instead
     (:func:`_translations_by_qr`), a LAPACK kernel that depends on the caller's ``R_Z``, so
     it runs after the caller's. ``moments``: the poses' :func:`translation_moments` if the
     caller has them (float64 only).
@@ -127,9 +124,8 @@ def translations_given_rotation(
 def _translations_by_qr(RA, tA, tB, R_Z, w):
     """float32: the rows ``sqrt(w_i) [R_A_i, -I] (t_X, t_Z) = sqrt(w_i) (R_Z t_B_i - t_A_i)``
     solved by QR (:func:`lstsq_by_qr`). Their normal matrix squares the rows' condition
-    number (up to 8e2 at n = 3, rotations near a common axis), which in float32 left ``t_X``
-    up to 17 mm off on noise-free problems of the paper's distribution (n = 3, 1000
-    problems, given the true ``R_Z``; 0.02 mm by QR)."""
+    number (up to ~1e3 at n = 3 with rotations near a common axis), too much for float32
+    (docs/design-linear.md)."""
     n = RA.shape[0]
     sqrt_w = jnp.sqrt(w)
     eye = jnp.broadcast_to(jnp.eye(3, dtype=RA.dtype), RA.shape)

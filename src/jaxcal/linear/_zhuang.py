@@ -41,16 +41,34 @@ def zhuang(
     weights: Float[Array, "*batch n"] | None = None,
     check: bool = True,
 ) -> LinearSolution:
-    """Zhuang et al.'s linear quaternion solution of ``A_i X = Z B_i``.
+    """Zhuang, Roth & Sudhakar's linear quaternion solution of ``A_i X = Z B_i``.
 
-    Rotations first: with sign-consistent quaternions (see :mod:`jaxcal._signs`),
-    ``q_A_i q_X = q_Z q_B_i`` is linear in ``(q_X, q_Z)``; fixing the scalar part of ``q_Z``
-    to 1 turns it into a 4n x 7 least-squares problem. Then ``t_X, t_Z`` by linear least
-    squares with ``R_Z`` fixed, so rotation errors propagate into the translations.
+    Rotations first: ``R_A_i R_X = R_Z R_B_i`` reads ``q_A_i q_X = q_Z q_B_i`` in quaternions
+    (each ``q_B_i`` sign-aligned to its ``q_A_i``, :mod:`jaxcal.linear._signs`), i.e.
+    ``L(q_A_i) q_X - R(q_B_i) q_Z = 0``, linear in ``(q_X, q_Z)``; fixing the scalar part of
+    ``q_Z`` to 1 makes it a 4n x 7 weighted least-squares problem, solved by its normal
+    equations. Then ``t_X, t_Z`` from the translation rows
+    ``R_A_i t_X + t_A_i = R_Z t_B_i + t_Z`` by linear least squares with ``R_Z`` fixed, so
+    rotation errors propagate into the translations.
 
     Degenerate angles: the normalisation ``w(q_Z) = 1`` excludes rotations ``R_Z`` by 180
     degrees (``w(q_Z) = 0``), and the problem is ill-conditioned near them. The other
-    solvers have no such exclusion. Pose ``i``'s rows are weighted by ``weights[i]``. Same
-    call conventions as :func:`kronecker`.
+    solvers have no such exclusion.
+
+    **Arguments:**
+
+    - ``A``, ``B``: the pose pairs ``(..., n, 4, 4)``, ``n >= 3``; leading axes are a batch
+      of independent problems. ``A_i = T_a<-b_i`` and ``B_i = T_c<-d_i`` for the unknowns
+      ``X = T_b<-d`` and ``Z = T_a<-c`` (eye-in-hand: ``A_i = T_base<-flange_i``,
+      ``B_i = T_board<-cam_i``, ``X = T_flange<-cam``, ``Z = T_base<-board``; see
+      :func:`jaxcal.pose_pairs`).
+    - ``weights``: optional relative per-pose weights ``(..., n)`` (default all 1); a pose of
+      weight 0 is left out (and may hold anything, nan included).
+    - ``check``: validate the poses and weights of concrete inputs, raising ``ValueError``
+      that names the bad pose (:func:`jaxcal.check_pose_pairs`). Inside ``jit`` nothing is
+      checked: non-finite input gives non-finite output.
+
+    **Returns:** a :class:`jaxcal.LinearSolution` (unpacks as ``X, Z``), rigid poses
+    ``(..., 4, 4)`` of the input's dtype.
     """
     return solve_batched(_zhuang_single, A, B, check, weights)
