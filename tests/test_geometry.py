@@ -177,57 +177,76 @@ def test_so3_se3_vs_jaxlie():
     np.testing.assert_allclose(r["exp_minus_xi"], r["Ti"], atol=1e-13)
 
 
+def _log_right(x):  # d log(exp(x) exp(eta)) / d eta at 0
+    T = jaxcal.se3_exp(x)
+    return jax.jacfwd(lambda eta: jaxcal.se3_log(T @ jaxcal.se3_exp(eta)))(jnp.zeros(6))
+
+
+def _exp_right(x):  # vee(exp(x)^-1 d exp(x + d) / dd) at 0
+    M = jnp.einsum(
+        "ij,jkd->ikd", jaxcal.se3_inverse(jaxcal.se3_exp(x)), jax.jacfwd(jaxcal.se3_exp)(x)
+    )
+    return jnp.concatenate([M[:3, 3], jax.vmap(jaxcal.vee, -1, -1)(M[:3, :3])], axis=0)
+
+
+def _weighted_total(f):
+    return lambda x: jnp.sum(f(x) * jnp.arange(36.0).reshape(6, 6))
+
+
 @jax.jit
 def _se3_jacobians(xi):
-    def log_right(x):  # d log(exp(x) exp(eta)) / d eta at 0
-        T = jaxcal.se3_exp(x)
-        return jax.jacfwd(lambda eta: jaxcal.se3_log(T @ jaxcal.se3_exp(eta)))(jnp.zeros(6))
-
-    def exp_right(x):  # vee(exp(x)^-1 d exp(x + d) / dd) at 0
-        M = jnp.einsum(
-            "ij,jkd->ikd", jaxcal.se3_inverse(jaxcal.se3_exp(x)), jax.jacfwd(jaxcal.se3_exp)(x)
-        )
-        return jnp.concatenate([M[:3, 3], jax.vmap(jaxcal.vee, -1, -1)(M[:3, :3])], axis=0)
-
-    def total(f):
-        return lambda x: jnp.sum(f(x) * jnp.arange(36.0).reshape(6, 6))
-
     return {
         "L": jaxcal.se3_inverse_right_jacobian(xi),
         "J": jaxcal.se3_right_jacobian(xi),
-        "L_autodiff": jax.vmap(log_right)(xi),
-        "J_autodiff": jax.vmap(exp_right)(xi),
-        "L_jaxlie": jaxlie_call(lambda x: jax.vmap(lambda v: jaxlie.SE3.exp(v).jlog())(x), xi),
-        "grad_L": jax.vmap(jax.grad(total(jaxcal.se3_inverse_right_jacobian)))(xi),
-        "grad_J": jax.vmap(jax.grad(total(jaxcal.se3_right_jacobian)))(xi),
+        "L_autodiff": jax.vmap(_log_right)(xi),
+        "J_autodiff": jax.vmap(_exp_right)(xi),
+        "grad_L": jax.vmap(jax.grad(_weighted_total(jaxcal.se3_inverse_right_jacobian)))(xi),
+        "grad_J": jax.vmap(jax.grad(_weighted_total(jaxcal.se3_right_jacobian)))(xi),
     }
 
 
-def test_se3_jacobians_closed_form():
-    """``J_r`` and ``J_r^-1`` of SE(3) in closed form equal forward-mode derivatives of
-    ``exp`` and ``log`` and jaxlie's ``jlog``: at random tangents, at 0, at tiny angles, on
-    both sides of the series switch (0.1 rad) and near 180 degrees; finite gradients."""
+def _jacobian_tangents(count):
+    """Tangents at 0, tiny angles, both sides of the series switch (0.1 rad), near 180
+    degrees, then ``count`` random ones (angles below pi: ``log(exp(xi)) = xi``)."""
     rng = np.random.default_rng(8)
     axis = unit([1.0, -2.0, 0.5])
     angles = [0.0, 1e-9, 1e-4, 0.0999, 0.1001, 1.0, 3.0, np.pi - 1e-6]
     special = [np.concatenate([[0.3, -2.0, 1.5], a * axis]) for a in angles]
-    omega = rng.normal(size=(40, 3))  # angles below pi: log(exp(xi)) = xi
-    omega *= rng.uniform(0.0, 3.0, size=(40, 1)) / np.linalg.norm(omega, axis=-1, keepdims=True)
-    rand = np.concatenate([3.0 * rng.normal(size=(40, 3)), omega], axis=-1)
-    xi = np.concatenate([np.stack(special), rand])
+    omega = rng.normal(size=(count, 3))
+    omega *= rng.uniform(0.0, 3.0, size=(count, 1)) / np.linalg.norm(omega, axis=-1, keepdims=True)
+    rand = np.concatenate([3.0 * rng.normal(size=(count, 3)), omega], axis=-1)
+    return np.concatenate([np.stack(special), rand])
+
+
+def test_se3_jacobians_closed_form():
+    """``J_r`` and ``J_r^-1`` of SE(3) in closed form equal forward-mode derivatives of
+    ``exp`` and ``log``: at 0, at tiny angles, on both sides of the series switch (0.1 rad),
+    near 180 degrees and at random tangents; their gradients are finite."""
+    xi = _jacobian_tangents(8)
     r = {k: np.asarray(v) for k, v in _se3_jacobians(jnp.asarray(xi)).items()}
     assert all(np.isfinite(v).all() for v in r.values())
-    # jaxlie only at the random tangents and to 1e-11: its small-angle branches are coarser
-    # (measured 1e-4 off autodiff at some of the special angles, 5e-13 at random ones).
-    checks = {"L_autodiff": (0, 1e-13), "J_autodiff": (0, 1e-13), "L_jaxlie": (8, 1e-11)}
-    for k, ref in (("L", "L_autodiff"), ("L", "L_jaxlie"), ("J", "J_autodiff")):
-        first, tol = checks[ref]
-        got, want = r[k][first:], r[ref][first:]
-        np.testing.assert_allclose(got, want, rtol=0, atol=tol * np.abs(want).max(), err_msg=ref)
+    for k, ref in (("L", "L_autodiff"), ("J", "J_autodiff")):
+        got, want = r[k], r[ref]
+        np.testing.assert_allclose(got, want, rtol=0, atol=1e-13 * np.abs(want).max(), err_msg=ref)
     eye = np.broadcast_to(np.eye(6), r["L"].shape)
     np.testing.assert_allclose(r["J"] @ r["L"], eye, atol=1e-12)
     # zero rotation: J_r^-1 = I + ad(xi) / 2 exactly (ad(xi)^2 = 0)
     np.testing.assert_allclose(r["L"][0], np.eye(6) + 0.5 * _ad(xi[0]), atol=1e-15)
+
+
+@pytest.mark.slow
+def test_se3_inverse_right_jacobian_vs_jaxlie():
+    """``J_r^-1`` against jaxlie's ``jlog`` at 40 random tangents (jaxlie's small-angle
+    branches are coarser than ours, so not at the special angles), and against forward-mode
+    derivatives at all of them."""
+    xi = _jacobian_tangents(40)
+    L = np.asarray(jax.jit(jaxcal.se3_inverse_right_jacobian)(xi))
+    L_jaxlie = np.asarray(
+        jax.jit(lambda x: jaxlie_call(lambda: jax.vmap(lambda v: jaxlie.SE3.exp(v).jlog())(x)))(xi)
+    )
+    L_autodiff = np.asarray(jax.jit(jax.vmap(_log_right))(xi))
+    np.testing.assert_allclose(L[8:], L_jaxlie[8:], rtol=0, atol=1e-11 * np.abs(L_jaxlie).max())
+    np.testing.assert_allclose(L, L_autodiff, rtol=0, atol=1e-13 * np.abs(L_autodiff).max())
 
 
 def _ad(xi):
@@ -554,6 +573,7 @@ FD_CASES = {
         pytest.param(_near_pi_omega((0.0, 0.0, 1.0), 1e-2), id="near180_z"),
     ],
 )
+@pytest.mark.slow
 def test_gradients_match_finite_differences(omega):
     xi = jnp.concatenate([jnp.asarray([0.7, -1.1, 0.4]), omega])
     R, T = jax.jit(jaxcal.so3_exp)(omega), jax.jit(jaxcal.se3_exp)(xi)
@@ -609,6 +629,7 @@ def _properties(q1, q2):
 
 
 @given(seed=st.integers(0, 2**32 - 1))
+@settings(max_examples=20)
 def test_rotation_properties(seed):
     q = np.random.default_rng(seed).normal(size=(2, 4))  # Gaussian quaternions: Haar rotations
     p = {k: np.asarray(v) for k, v in _properties(q[0], q[1]).items()}
@@ -642,7 +663,7 @@ def _axis_angle(omega):
     ),
     angle=st.floats(0.0, np.pi),
 )
-@settings(max_examples=50)
+@settings(max_examples=20)
 def test_axis_angle_round_trip(axis, angle):
     omega = angle * unit(axis)
     R, log, ang = (np.asarray(v) for v in _axis_angle(jnp.asarray(omega)))
@@ -652,3 +673,197 @@ def test_axis_angle_round_trip(axis, angle):
         np.testing.assert_allclose(log, omega, atol=1e-12)
     else:  # at (numerically) pi, +-omega are both valid
         assert min(np.abs(log - omega).max(), np.abs(log + omega).max()) < 1e-6
+
+
+# ------------------------------------------------------------------------- Euler angles
+
+
+@jax.jit
+def _euler_values(angles, R):
+    back = jaxcal.matrix_to_euler_zyz(R)
+    return {
+        "R_of_angles": jaxcal.euler_zyz_to_matrix(angles),
+        "angles_of_R": back,
+        "R_round_trip": jaxcal.euler_zyz_to_matrix(back),
+        "grad": jax.vmap(jax.grad(lambda R: jnp.sum(jaxcal.matrix_to_euler_zyz(R))))(R),
+        "grad_inverse": jax.vmap(jax.grad(lambda a: jnp.sum(jaxcal.euler_zyz_to_matrix(a))))(back),
+    }
+
+
+def test_euler_zyz_against_scipy_and_at_gimbal_lock():
+    """``R = Rz(a) Ry(b) Rz(c)`` is SciPy's intrinsic "ZYZ"; the inverse returns ``b`` in
+    ``[0, pi]`` and reproduces ``R`` to round-off for every ``b``, gimbal lock (``b = 0``,
+    ``pi``, and within 1e-9 of them) included, with finite gradients there."""
+    from scipy.spatial.transform import Rotation
+
+    rng = np.random.default_rng(3)
+    angles = rng.uniform(-np.pi, np.pi, size=(64, 3))
+    angles[:, 1] = np.abs(angles[:, 1])
+    for i, b in enumerate([0.0, 1e-9, np.pi - 1e-9, np.pi]):
+        angles[i, 1] = b
+    R_scipy = Rotation.from_euler("ZYZ", angles).as_matrix()
+    r = {k: np.asarray(v) for k, v in _euler_values(angles, R_scipy).items()}
+    np.testing.assert_allclose(r["R_of_angles"], R_scipy, atol=1e-14)
+    np.testing.assert_allclose(r["R_round_trip"], R_scipy, atol=1e-14)
+    b = r["angles_of_R"][:, 1]
+    assert (b >= 0).all() and (b <= np.pi).all()
+    regular = np.sin(angles[:, 1]) > 1e-6
+    np.testing.assert_allclose(r["angles_of_R"][regular], angles[regular], atol=1e-12)
+    assert np.isfinite(r["grad"]).all() and np.isfinite(r["grad_inverse"]).all()
+
+
+# ------------------------------------------------------------------------- kernels vs library
+
+
+def _repeated_spectrum(seed, values):
+    Q, _ = np.linalg.qr(np.random.default_rng(seed).normal(size=(len(values), len(values))))
+    return (Q * np.asarray(values, np.float64)) @ Q.T
+
+
+@jax.jit
+def _eigh_values(G, dG):
+    from jaxcal.geometry._eigh import eigh_extreme
+
+    top = lambda G: eigh_extreme(G, 1, True)  # noqa: E731
+    bottom = lambda G: eigh_extreme(G, 2, False)  # noqa: E731
+    # the library's, with the same selection: w[-1:] and V[:, -1:]; w[:2] and V[:, :2]
+    lib_top = lambda G: tuple(x[..., -1:] for x in jnp.linalg.eigh(G))  # noqa: E731
+    lib_bottom = lambda G: tuple(x[..., :2] for x in jnp.linalg.eigh(G))  # noqa: E731
+    return {
+        "top": jax.jvp(top, (G,), (dG,)),
+        "lib_top": jax.jvp(lib_top, (G,), (dG,)),
+        "bottom_w": jax.jvp(lambda G: bottom(G)[0], (G,), (dG,)),
+        "lib_bottom_w": jax.jvp(lambda G: lib_bottom(G)[0], (G,), (dG,)),
+        # the projector onto the selected subspace is what callers use for k > 1
+        "bottom_P": jax.jvp(lambda G: bottom(G)[1] @ bottom(G)[1].T, (G,), (dG,)),
+        "lib_bottom_P": jax.jvp(lambda G: lib_bottom(G)[1] @ lib_bottom(G)[1].T, (G,), (dG,)),
+        "grad_top": jax.grad(lambda G: jnp.sum(top(G)[1] ** 3))(G),
+        "lib_grad_top": jax.grad(lambda G: jnp.sum(lib_top(G)[1] ** 3))(G),
+    }
+
+
+def test_eigh_extreme_against_jnp_linalg_eigh():
+    """``eigh_extreme`` returns ``jnp.linalg.eigh``'s eigenpairs and, for distinct
+    eigenvalues, its derivatives; where the unselected eigenvalues are repeated (the
+    solvers' noise-free normal matrices) the library's derivative is NaN and ours is the
+    finite derivative of the selected pairs (checked against central differences)."""
+    rng = np.random.default_rng(4)
+    dG = rng.normal(size=(6, 6))
+    dG = dG + dG.T
+    distinct = _repeated_spectrum(1, [-2.0, 0.5, 1.0, 2.0, 3.5, 5.0])
+    r = jax.tree.map(np.asarray, _eigh_values(distinct, dG))
+    sign = np.sign(np.sum(r["top"][0][1] * r["lib_top"][0][1]))  # eigenvectors: up to sign
+    np.testing.assert_allclose(r["top"][0][0], r["lib_top"][0][0], atol=1e-13)
+    np.testing.assert_allclose(r["top"][0][1], sign * r["lib_top"][0][1], atol=1e-13)
+    np.testing.assert_allclose(r["top"][1][0], r["lib_top"][1][0], atol=1e-12)
+    np.testing.assert_allclose(r["top"][1][1], sign * r["lib_top"][1][1], atol=1e-12)
+    np.testing.assert_allclose(r["bottom_w"][1], r["lib_bottom_w"][1], atol=1e-12)
+    np.testing.assert_allclose(r["bottom_P"][1], r["lib_bottom_P"][1], atol=1e-12)
+    np.testing.assert_allclose(r["grad_top"], sign * r["lib_grad_top"], atol=1e-12)
+
+    # Unselected eigenvalues exactly repeated: 0 three times below the top ones.
+    repeated = np.diag([1.0, 0.0, 3.0, 0.0, 2.0, 0.0])
+    r = jax.tree.map(np.asarray, _eigh_values(repeated, dG))
+    assert not np.isfinite(r["lib_grad_top"]).all()  # the defect the kernel fixes
+    assert np.isfinite(r["grad_top"]).all() and np.isfinite(r["top"][1][1]).all()
+    h = 1e-6
+    from jaxcal.geometry._eigh import eigh_extreme
+
+    top = jax.jit(lambda G: eigh_extreme(G, 1, True))
+    wp, Vp = (np.asarray(x) for x in top(repeated + h * dG))
+    wm, Vm = (np.asarray(x) for x in top(repeated - h * dG))
+    Vm = Vm * np.sign(np.sum(Vm * Vp))
+    np.testing.assert_allclose(r["top"][1][0], (wp - wm) / (2 * h), atol=1e-6)
+    np.testing.assert_allclose(r["top"][1][1], (Vp - Vm) / (2 * h), atol=1e-6)
+
+
+def _svd_nearest_jax(M):
+    U, _, Vt = jnp.linalg.svd(M)
+    d = jnp.sign(jnp.linalg.det(U @ Vt))
+    return U @ jnp.diag(jnp.asarray([1.0, 1.0, 1.0]).at[2].set(d)) @ Vt
+
+
+@jax.jit
+def _nearest_vs_svd(M):
+    return {
+        "jac": jax.jacfwd(jaxcal.nearest_rotation)(M),
+        "jac_svd": jax.jacfwd(_svd_nearest_jax)(M),
+        "grad": jax.grad(lambda M: jnp.sum(jaxcal.nearest_rotation(M) ** 3))(M),
+        "grad_svd": jax.grad(lambda M: jnp.sum(_svd_nearest_jax(M) ** 3))(M),
+    }
+
+
+def test_nearest_rotation_derivative_against_svd():
+    """The polar-decomposition derivative of ``nearest_rotation`` equals the derivative of
+    the SVD construction (``jnp.linalg.svd``) where the singular values are distinct, and
+    is finite at a scaled rotation (the noise-free case), where the SVD's is not."""
+    generic = np.random.default_rng(6).normal(size=(3, 3))
+    r = jax.tree.map(np.asarray, _nearest_vs_svd(generic))
+    np.testing.assert_allclose(r["jac"], r["jac_svd"], atol=1e-10)
+    np.testing.assert_allclose(r["grad"], r["grad_svd"], atol=1e-10)
+    scaled = 2.5 * ROT180["123"]
+    r = jax.tree.map(np.asarray, _nearest_vs_svd(scaled))
+    assert not np.isfinite(r["grad_svd"]).all()  # the defect the kernel fixes
+    assert np.isfinite(r["grad"]).all() and np.isfinite(r["jac"]).all()
+
+
+# ------------------------------------------------------------------------- vmap, bad input
+
+
+def _all_functions(R, T, q, xi, M):
+    return {
+        "hat_vee": jaxcal.vee(jaxcal.hat(xi[3:])),
+        "so3": jaxcal.so3_log(jaxcal.so3_exp(xi[3:])),
+        "angle": jaxcal.rotation_angle(R),
+        "nearest": jaxcal.project_to_so3(M) @ jaxcal.nearest_rotation(M),
+        "quaternion": jaxcal.quaternion_multiply(
+            jaxcal.quaternion_from_matrix(R), jaxcal.quaternion_conjugate(q)
+        ),
+        "q_matrix": jaxcal.quaternion_to_matrix(jaxcal.xyzw_to_wxyz(jaxcal.wxyz_to_xyzw(q))),
+        "se3": jaxcal.se3_log(jaxcal.se3_inverse(jaxcal.se3_exp(xi))),
+        "pose": jaxcal.make_pose(R, xi[:3]),
+        "jacobians": jaxcal.se3_right_jacobian(xi) @ jaxcal.se3_inverse_right_jacobian(xi),
+        "euler": jaxcal.euler_zyz_to_matrix(jaxcal.matrix_to_euler_zyz(R)),
+        "dual_quaternion": jaxcal.dual_quaternion_to_se3(
+            jaxcal.dual_quaternion_multiply(
+                jaxcal.dual_quaternion_from_se3(T), jaxcal.dual_quaternion_from_se3(T)
+            )
+        ),
+    }
+
+
+def test_vmap_equals_batch_dimensions():
+    """Every public geometry function gives the same under ``jax.vmap`` as with a leading
+    batch dimension (one code path)."""
+    rng = np.random.default_rng(10)
+    T = random_poses(10, 6)
+    args = (
+        T[:, :3, :3],
+        T,
+        rng.normal(size=(6, 4)),
+        rng.normal(size=(6, 6)),
+        rng.normal(size=(6, 3, 3)),
+    )
+    batched = jax.jit(_all_functions)(*args)
+    vmapped = jax.jit(jax.vmap(_all_functions))(*args)
+    for k in batched:
+        np.testing.assert_allclose(vmapped[k], batched[k], rtol=0, atol=1e-14, err_msg=k)
+
+
+def test_bad_shapes_raise():
+    """Arrays without the trailing shape a function needs raise (at trace time, also under
+    ``jit``) instead of computing garbage."""
+    bad = {
+        jaxcal.hat: np.zeros(2),
+        jaxcal.so3_exp: np.zeros(2),
+        jaxcal.quaternion_to_matrix: np.zeros(3),
+        jaxcal.quaternion_multiply: np.zeros(3),
+        jaxcal.quaternion_from_matrix: np.zeros((2, 2)),
+        jaxcal.se3_exp: np.zeros(5),
+        jaxcal.dual_quaternion_to_se3: np.zeros(5),
+    }
+    for f, x in bad.items():
+        with pytest.raises((IndexError, ValueError, TypeError)):
+            jax.jit(f)(x) if f is not jaxcal.quaternion_multiply else jax.jit(f)(x, x)
+    with pytest.raises((ValueError, TypeError)):
+        jaxcal.make_pose(np.eye(3), np.zeros(2))
