@@ -3,13 +3,13 @@
 Every problem here has 20 stations, so the batched linear fit of the check compiles once.
 """
 
-import jax
 import numpy as np
 import pytest
 
-import jaxcal
-from jaxcal.calibration._conventions import FRAMES, _inv, convention_check, pose_pairs
+from helpers import random_poses
+from jaxcal import FRAMES, convention_check, pose_pairs
 from jaxcal.cli._demo import demo_scene
+from jaxcal.geometry._host import rigid_inverse as _inv
 
 N = 20
 
@@ -117,9 +117,12 @@ def test_check_units_hint(eye_in_hand, factor):
 
 def test_check_tie_break_without_cheirality():
     """Random (not PnP-like) camera poses: the weaker translation-length prior decides."""
-    with jax.enable_x64(True):
-        p = jaxcal.simulate_problem(jax.random.key(7), N, dtype=np.float64)
-    robot, camera = np.asarray(p.A), _inv(np.asarray(p.B))  # |t_X| = 100 < |t_Z| = 1000
+    P = random_poses(7, N + 2)
+    X, Z, robot = P[0], P[1], P[2:]
+    X[:3, 3] *= 100.0 / np.linalg.norm(X[:3, 3])  # |t_X| = 100 < |t_Z| = 1000
+    Z[:3, 3] *= 1000.0 / np.linalg.norm(Z[:3, 3])
+    robot[:, :3, 3] *= 500.0
+    camera = _inv(_inv(Z)[None] @ robot @ X[None])  # T_cam<-board = inv(B)
     rep = convention_check(robot, camera)
     assert rep.ok, rep.format()
     rep = convention_check(_inv(robot), _inv(camera))

@@ -120,7 +120,7 @@ def test_noise_free_agreement(name, method):
 
 
 def test_noisy_shah_matches_opencv_shah():
-    """Same algorithm, same answer on noisy data (measured: ~1e-14 rad, ~1e-14 relative)."""
+    """Same algorithm, same answer on noisy data (to 1e-6; in practice round-off)."""
     p = noisy_problem()
     X, Z = (np.asarray(T)[:200] for T in JIT["shah"](p.A, p.B))
     X_cv, Z_cv = opencv_batch(p.A, p.B, cv2.CALIB_ROBOT_WORLD_HAND_EYE_SHAH, 200)
@@ -132,6 +132,7 @@ def test_noisy_shah_matches_opencv_shah():
         assert rot < 1e-6 and tr < 1e-6
 
 
+@pytest.mark.slow
 def test_kronecker_at_least_as_accurate_as_opencv_li():
     """Median error vs truth over 2000 noisy trials: jaxcal.kronecker <= OpenCV LI.
 
@@ -139,15 +140,10 @@ def test_kronecker_at_least_as_accurate_as_opencv_li():
     length first (unit equivariance) while OpenCV uses them as given, here in millimetres,
     which weighs the translation rows ~300x more than the rotation rows; and jaxcal
     re-solves the translations with the projected R_Z. Which weighting gives the better
-    rotations depends on the noise. Measured (median, rot deg / trans rel), this noise model
-    (board-frame camera noise, flange-frame robot noise):
-      kronecker X 0.366 / 0.0083, Z 0.353 / 0.0075;  OpenCV LI X 0.382 / 0.0117, Z 0.530 / 0.0147.
-    R_X is close to a tie (kronecker better in 56% of the trials): over only the first 200
-    trials OpenCV LI's median R_X error is 0.6% lower, hence the 2000 trials.
-    With source-frame noise on both A and B (A exp(xi), B exp(xi)) instead, OpenCV LI's
-    millimetre weighting is better on R_Z (0.244 vs 0.308 deg) and R_X (0.352 vs 0.356),
-    while kronecker is still better on both translations (0.0047 vs 0.0059, 0.0063 vs
-    0.0078); with the same data in metres OpenCV LI is worse on all four under either model.
+    rotations depends on the noise model; for this one (board-frame camera noise,
+    flange-frame robot noise) R_X is close to a tie, hence the 2000 trials (OpenCV is called
+    once per trial, so this test is in the slow tier). The figures are in
+    docs/design-linear.md.
     """
     p = noisy_problem()
     X, Z = JIT["kronecker"](p.A, p.B)

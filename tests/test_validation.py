@@ -133,16 +133,31 @@ def test_printed_precision_is_accepted(good):
 
 
 def test_eager_validating_path(good):
-    """The default (eager, check=True) call on valid data solves the problem.
+    """The default (plain, check=True) call on valid data solves the problem, and computes
+    what the jitted call computes (one code path).
 
-    All four solvers share this path (``solve_batched``); eager JAX compiles every primitive
-    separately, so it is run for one solver only (the jitted solvers are tested elsewhere).
+    All four solvers share this path (``solve_batched``); each compiles its own program, so
+    it is run for one solver only here (all four in the slow tier's plain-call test).
     """
     A, B = good
     X, Z = jaxcal.shah(A, B)
     p = random_problem(3, (), 5)
     np.testing.assert_allclose(X, p.X, atol=1e-9)
     np.testing.assert_allclose(Z, p.Z, atol=1e-9)
+    Xj, Zj = JIT["shah"](A, B)
+    np.testing.assert_allclose(X, Xj, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(Z, Zj, rtol=0, atol=1e-12)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name", METHOD_NAMES)
+def test_plain_call_equals_jit(good, name):
+    """Plain (validating) and jitted calls of every solver agree to 1e-12."""
+    A, B = good
+    X, Z = SOLVERS[name](A, B)
+    Xj, Zj = JIT[name](A, B)
+    np.testing.assert_allclose(X, Xj, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(Z, Zj, rtol=0, atol=1e-12)
 
 
 @pytest.mark.parametrize("name", METHOD_NAMES)
@@ -203,7 +218,7 @@ def test_from_opencv_errors():
 
 def _rotation_only(seed, batch=()):
     """Noise-free poses with every translation of ``A`` zero (``B = Z^-1 A X``)."""
-    p = random_problem(seed, batch, 6)
+    p = random_problem(seed, batch, 5)
     A = np.array(p.A)
     A[..., :3, 3] = 0.0
     B = np.linalg.inv(np.asarray(p.Z))[..., None, :, :] @ A @ np.asarray(p.X)[..., None, :, :]
@@ -218,20 +233,20 @@ def test_kronecker_refuses_zero_robot_translations():
     with pytest.raises(ValueError, match="translations of A are .* zero"):
         jaxcal.kronecker(A, B)
     for name in ("dual_quaternion", "shah", "zhuang"):
-        X, Z = SOLVERS[name](A, B)
+        X, Z = JIT[name](A, B)
         np.testing.assert_allclose(X[:3, :3], p.X[:3, :3], atol=1e-10, err_msg=name)
         np.testing.assert_allclose(Z[:3, :3], p.Z[:3, :3], atol=1e-10, err_msg=name)
     # What the check prevents: arbitrary rotations, silently (unchecked, as inside jit).
-    X, _ = jaxcal.kronecker(A, B, check=False)
+    X, _ = JIT["kronecker"](A, B)
     assert np.max(np.abs(np.asarray(X)[:3, :3] - np.asarray(p.X)[:3, :3])) > 0.1
     # Batched: the message names the problem.
     Ab, Bb, pb = _rotation_only(42, (3,))
-    q = random_problem(43, (3,), 6)
+    q = random_problem(43, (3,), 5)
     Ab[0], Bb[0] = np.asarray(q.A[0]), np.asarray(q.B[0])
     with pytest.raises(ValueError, match=r"problem \(1,\)"):
         jaxcal.kronecker(Ab, Bb)
     # A zero-weight pose may hold anything; the weighted poses here have real translations.
     A2, B2 = np.array(q.A[1]), np.array(q.B[1])
     A2[0] = np.nan
-    X2, _ = jaxcal.kronecker(A2, B2, weights=np.array([0.0, 1, 1, 1, 1, 1]))
+    X2, _ = jaxcal.kronecker(A2, B2, weights=np.array([0.0, 1, 1, 1, 1]))
     assert np.isfinite(np.asarray(X2)).all()
