@@ -812,8 +812,8 @@ def test_nearest_rotation_derivative_against_svd():
 
 def _all_functions(R, T, q, xi, M):
     return {
-        "hat_vee": jaxcal.vee(jaxcal.hat(xi[3:])),
-        "so3": jaxcal.so3_log(jaxcal.so3_exp(xi[3:])),
+        "hat_vee": jaxcal.vee(jaxcal.hat(xi[..., 3:])),
+        "so3": jaxcal.so3_log(jaxcal.so3_exp(xi[..., 3:])),
         "angle": jaxcal.rotation_angle(R),
         "nearest": jaxcal.project_to_so3(M) @ jaxcal.nearest_rotation(M),
         "quaternion": jaxcal.quaternion_multiply(
@@ -821,7 +821,7 @@ def _all_functions(R, T, q, xi, M):
         ),
         "q_matrix": jaxcal.quaternion_to_matrix(jaxcal.xyzw_to_wxyz(jaxcal.wxyz_to_xyzw(q))),
         "se3": jaxcal.se3_log(jaxcal.se3_inverse(jaxcal.se3_exp(xi))),
-        "pose": jaxcal.make_pose(R, xi[:3]),
+        "pose": jaxcal.make_pose(R, xi[..., :3]),
         "jacobians": jaxcal.se3_right_jacobian(xi) @ jaxcal.se3_inverse_right_jacobian(xi),
         "euler": jaxcal.euler_zyz_to_matrix(jaxcal.matrix_to_euler_zyz(R)),
         "dual_quaternion": jaxcal.dual_quaternion_to_se3(
@@ -851,19 +851,26 @@ def test_vmap_equals_batch_dimensions():
 
 
 def test_bad_shapes_raise():
-    """Arrays without the trailing shape a function needs raise (at trace time, also under
-    ``jit``) instead of computing garbage."""
+    """Arrays without the trailing shape a function needs raise a ``ValueError`` that names
+    the function and the shape, in plain calls and under ``jit`` (JAX itself would clamp the
+    out-of-bounds indices and compute garbage)."""
     bad = {
-        jaxcal.hat: np.zeros(2),
-        jaxcal.so3_exp: np.zeros(2),
-        jaxcal.quaternion_to_matrix: np.zeros(3),
-        jaxcal.quaternion_multiply: np.zeros(3),
-        jaxcal.quaternion_from_matrix: np.zeros((2, 2)),
-        jaxcal.se3_exp: np.zeros(5),
-        jaxcal.dual_quaternion_to_se3: np.zeros(5),
+        jaxcal.hat: (np.zeros(2),),
+        jaxcal.so3_exp: (np.zeros((4, 2)),),
+        jaxcal.so3_log: (np.zeros((3, 4)),),
+        jaxcal.quaternion_to_matrix: (np.zeros(3),),
+        jaxcal.quaternion_multiply: (np.zeros(4), np.zeros(3)),
+        jaxcal.quaternion_from_matrix: (np.zeros((2, 2)),),
+        jaxcal.se3_exp: (np.zeros(5),),
+        jaxcal.se3_log: (np.zeros((3, 4)),),
+        jaxcal.dual_quaternion_to_se3: (np.zeros(5),),
+        jaxcal.matrix_to_euler_zyz: (np.zeros(3),),
+        jaxcal.make_pose: (np.eye(3), np.zeros(2)),
+        jaxcal.nearest_rotation: (np.zeros((2, 3)),),
     }
-    for f, x in bad.items():
-        with pytest.raises((IndexError, ValueError, TypeError)):
-            jax.jit(f)(x) if f is not jaxcal.quaternion_multiply else jax.jit(f)(x, x)
-    with pytest.raises((ValueError, TypeError)):
-        jaxcal.make_pose(np.eye(3), np.zeros(2))
+    for f, args in bad.items():
+        name = f.__name__
+        with pytest.raises(ValueError, match=rf"{name}: \w+ must have shape \(\.\.\., "):
+            f(*args)
+        with pytest.raises(ValueError, match=rf"{name}: .* got \("):
+            jax.jit(f)(*args)

@@ -126,7 +126,10 @@ def convention_check(
     labels the table; ``robot_units`` / ``camera_units`` (what the user declared) only
     appear in the units hint.
 
-    Returns a :class:`ConventionReport`; ``report.ok`` is ``False`` when the given
+    **Arguments:** as :func:`pose_pairs` (the directions the user claims), and ``method``,
+    one of the linear solvers' names (:data:`jaxcal.LINEAR_METHODS`).
+
+    **Returns:** a :class:`ConventionReport`; ``report.ok`` is ``False`` when the given
     directions are not the ones that close the loop, and ``report.message`` says what to
     pass instead.
     """

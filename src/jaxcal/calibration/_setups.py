@@ -113,6 +113,16 @@ def pose_pairs(
       ``X = T_base<-cam`` and ``Z = T_flange<-board``.
 
     See :data:`FRAMES`. Units are not touched: both lists must use the same length unit.
+
+    **Arguments:**
+
+    - ``robot_poses``, ``camera_poses``: ``(n, 4, 4)`` rigid poses, one pair per station.
+    - ``setup``: one of :data:`SETUPS`.
+    - ``robot_direction``: one of :data:`ROBOT_DIRECTIONS`.
+    - ``camera_direction``: one of :data:`CAMERA_DIRECTIONS`.
+
+    **Returns:** ``(A, B)``, NumPy float64 arrays ``(n, 4, 4)``; a ``ValueError`` names a bad
+    setup, direction or shape.
     """
     _check_setup(setup)
     _check_direction(robot_direction, ROBOT_DIRECTIONS, "robot_direction")

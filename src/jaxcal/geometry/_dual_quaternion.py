@@ -16,6 +16,7 @@ from ._quaternion import (
     quaternion_to_matrix,
 )
 from ._se3 import make_pose
+from ._shapes import trailing
 
 
 def _pure(v):
@@ -31,6 +32,7 @@ def dual_quaternion_from_se3(T: Float[Array, "*batch 4 4"]) -> Float[Array, "*ba
     **Returns:** dual quaternions ``(..., 8)``: ``r`` in ``[..., :4]``, ``d`` in ``[..., 4:]``,
     both scalar first.
     """
+    T = trailing(T, (4, 4), "dual_quaternion_from_se3", "T")
     r = quaternion_from_matrix(T[..., :3, :3])
     d = 0.5 * quaternion_multiply(_pure(T[..., :3, 3]), r)
     return jnp.concatenate([r, d], axis=-1)
@@ -48,6 +50,7 @@ def dual_quaternion_to_se3(q: Float[Array, "*batch 8"]) -> Float[Array, "*batch 
 
     **Returns:** rigid poses ``(..., 4, 4)``.
     """
+    q = trailing(q, (8,), "dual_quaternion_to_se3", "q")
     r, d = q[..., :4], q[..., 4:]
     n2 = jnp.sum(r * r, axis=-1)
     n2 = jnp.where(n2 > 0, n2, 1.0)
@@ -65,6 +68,8 @@ def dual_quaternion_multiply(
 
     **Returns:** ``p q``, ``(..., 8)``.
     """
+    p = trailing(p, (8,), "dual_quaternion_multiply", "p")
+    q = trailing(q, (8,), "dual_quaternion_multiply", "q")
     pr, pd, qr, qd = p[..., :4], p[..., 4:], q[..., :4], q[..., 4:]
     return jnp.concatenate(
         [

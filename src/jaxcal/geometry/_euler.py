@@ -20,6 +20,8 @@ everywhere, the singular configurations included.
 import jax.numpy as jnp
 from jaxtyping import Array, Float
 
+from ._shapes import trailing
+
 
 def euler_zyz_to_matrix(angles: Float[Array, "*batch 3"]) -> Float[Array, "*batch 3 3"]:
     """Rotation matrix ``R = Rz(a) Ry(b) Rz(c)`` of Z-Y-Z Euler angles (intrinsic z-y'-z'').
@@ -28,6 +30,7 @@ def euler_zyz_to_matrix(angles: Float[Array, "*batch 3"]) -> Float[Array, "*batc
 
     **Returns:** rotation matrices ``(..., 3, 3)``.
     """
+    angles = trailing(angles, (3,), "euler_zyz_to_matrix", "angles")
     angles = jnp.asarray(angles)
     a, b, c = angles[..., 0], angles[..., 1], angles[..., 2]
     ca, sa = jnp.cos(a), jnp.sin(a)
@@ -73,6 +76,7 @@ def matrix_to_euler_zyz(R: Float[Array, "*batch 3 3"]) -> Float[Array, "*batch 3
     **Returns:** angles ``(..., 3)``: ``(a, b, c)``, ``b`` in ``[0, pi]``, ``a`` and ``c`` in
     ``[-pi, pi]``.
     """
+    R = trailing(R, (3, 3), "matrix_to_euler_zyz", "R")
     R = jnp.asarray(R)
     eps = jnp.finfo(R.dtype).eps
     r00, r01, r02 = R[..., 0, 0], R[..., 0, 1], R[..., 0, 2]

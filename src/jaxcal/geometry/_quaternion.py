@@ -11,6 +11,8 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Float
 
+from ._shapes import trailing
+
 
 def wxyz_to_xyzw(q: Float[Array, "*batch 4"]) -> Float[Array, "*batch 4"]:
     """Scalar-first ``(w, x, y, z)`` to scalar-last ``(x, y, z, w)`` (ROS, SciPy order).
@@ -19,6 +21,7 @@ def wxyz_to_xyzw(q: Float[Array, "*batch 4"]) -> Float[Array, "*batch 4"]:
 
     **Returns:** the same quaternions ``(..., 4)``, scalar last.
     """
+    q = trailing(q, (4,), "wxyz_to_xyzw", "q")
     return jnp.roll(q, -1, axis=-1)
 
 
@@ -29,6 +32,7 @@ def xyzw_to_wxyz(q: Float[Array, "*batch 4"]) -> Float[Array, "*batch 4"]:
 
     **Returns:** the same quaternions ``(..., 4)``, scalar first.
     """
+    q = trailing(q, (4,), "xyzw_to_wxyz", "q")
     return jnp.roll(q, 1, axis=-1)
 
 
@@ -40,6 +44,7 @@ def quaternion_conjugate(q: Float[Array, "*batch 4"]) -> Float[Array, "*batch 4"
 
     **Returns:** ``q*``, ``(..., 4)``.
     """
+    q = trailing(q, (4,), "quaternion_conjugate", "q")
     return jnp.concatenate([q[..., :1], -q[..., 1:]], axis=-1)
 
 
@@ -80,6 +85,8 @@ def quaternion_multiply(
 
     **Returns:** ``p q``, ``(..., 4)``.
     """
+    p = trailing(p, (4,), "quaternion_multiply", "p")
+    q = trailing(q, (4,), "quaternion_multiply", "q")
     pw, px, py, pz = p[..., 0], p[..., 1], p[..., 2], p[..., 3]
     qw, qx, qy, qz = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
     return jnp.stack(
@@ -104,6 +111,7 @@ def quaternion_to_matrix(q: Float[Array, "*batch 4"]) -> Float[Array, "*batch 3 
 
     **Returns:** rotation matrices ``(..., 3, 3)``; for ``q = q_a<-b``, ``R = R_a<-b``.
     """
+    q = trailing(q, (4,), "quaternion_to_matrix", "q")
     w, x, y, z = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
     n2 = w * w + x * x + y * y + z * z
     s = 2.0 / jnp.where(n2 > 0, n2, 1.0)
@@ -129,6 +137,7 @@ def quaternion_from_matrix(R: Float[Array, "*batch 3 3"]) -> Float[Array, "*batc
 
     **Returns:** unit quaternions ``(..., 4)``, scalar first, ``w >= 0`` (``q_a<-b``).
     """
+    R = trailing(R, (3, 3), "quaternion_from_matrix", "R")
     m00, m01, m02 = R[..., 0, 0], R[..., 0, 1], R[..., 0, 2]
     m10, m11, m12 = R[..., 1, 0], R[..., 1, 1], R[..., 1, 2]
     m20, m21, m22 = R[..., 2, 0], R[..., 2, 1], R[..., 2, 2]

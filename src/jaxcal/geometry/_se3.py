@@ -9,6 +9,7 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Float, PRNGKeyArray
 
+from ._shapes import trailing
 from ._so3 import _theta_from_squared, hat, random_rotation, so3_exp, so3_log
 
 
@@ -23,6 +24,8 @@ def make_pose(
     **Returns:** poses ``(..., 4, 4)``: ``T_a<-b`` for ``R = R_a<-b`` and ``t`` the origin of
     ``b`` in ``a``.
     """
+    R = trailing(R, (3, 3), "make_pose", "R")
+    t = trailing(t, (3,), "make_pose", "t")
     R, t = jnp.asarray(R), jnp.asarray(t)
     top = jnp.concatenate([R, t[..., :, None]], axis=-1)
     bottom = jnp.zeros((*top.shape[:-2], 1, 4), dtype=top.dtype)
@@ -47,6 +50,7 @@ def se3_inverse(T: Float[Array, "*batch 4 4"]) -> Float[Array, "*batch 4 4"]:
 
     **Returns:** ``T_b<-a``, ``(..., 4, 4)``.
     """
+    T = trailing(T, (4, 4), "se3_inverse", "T")
     Rt = jnp.swapaxes(rotation(T), -1, -2)
     return make_pose(Rt, -jnp.einsum("...ij,...j->...i", Rt, translation(T)))
 
@@ -93,6 +97,7 @@ def se3_exp(xi: Float[Array, "*batch 6"]) -> Float[Array, "*batch 4 4"]:
     **Returns:** poses ``(..., 4, 4)``. ``T exp(xi)`` perturbs ``T = T_a<-b`` in frame ``b``,
     ``exp(xi) T`` in frame ``a``.
     """
+    xi = trailing(xi, (6,), "se3_exp", "xi")
     rho, omega = xi[..., :3], xi[..., 3:]
     b, c = _left_jacobian_coefficients(jnp.sum(omega * omega, axis=-1))
     return make_pose(so3_exp(omega), _left_jacobian_times(hat(omega), b, c, rho))
@@ -127,6 +132,7 @@ def se3_log(T: Float[Array, "*batch 4 4"]) -> Float[Array, "*batch 6"]:
 
     **Returns:** tangent vectors ``(..., 6)``, translation part first.
     """
+    T = trailing(T, (4, 4), "se3_log", "T")
     omega = so3_log(rotation(T))
     t = translation(T)
     d = _inverse_left_jacobian_coefficient(jnp.sum(omega * omega, axis=-1))
@@ -198,6 +204,7 @@ def se3_right_jacobian(xi: Float[Array, "*batch 6"]) -> Float[Array, "*batch 6 6
 
     **Returns:** ``J_r(xi)``, ``(..., 6, 6)``.
     """
+    xi = trailing(xi, (6,), "se3_right_jacobian", "xi")
     rho, omega = -xi[..., :3], -xi[..., 3:]
     b, c = _left_jacobian_coefficients(jnp.sum(omega * omega, axis=-1))
     K = hat(omega)
@@ -216,6 +223,7 @@ def se3_inverse_right_jacobian(xi: Float[Array, "*batch 6"]) -> Float[Array, "*b
 
     **Returns:** ``J_r(xi)^-1``, ``(..., 6, 6)``.
     """
+    xi = trailing(xi, (6,), "se3_inverse_right_jacobian", "xi")
     rho, omega = -xi[..., :3], -xi[..., 3:]
     d = _inverse_left_jacobian_coefficient(jnp.sum(omega * omega, axis=-1))
     K = hat(omega)

@@ -15,6 +15,7 @@ from ._quaternion import (
     quaternion_from_matrix,
     quaternion_to_matrix,
 )
+from ._shapes import trailing
 
 # Below this squared angle the trigonometric ratios are replaced by Taylor series whose
 # truncation error is below float64 round-off (theta^6 / 5040 < 2e-16 for theta^2 < 1e-4).
@@ -29,6 +30,7 @@ def hat(omega: Float[Array, "*batch 3"]) -> Float[Array, "*batch 3 3"]:
 
     **Returns:** ``hat(omega)``, ``(..., 3, 3)``.
     """
+    omega = trailing(omega, (3,), "hat", "omega")
     x, y, z = omega[..., 0], omega[..., 1], omega[..., 2]
     o = jnp.zeros_like(x)
     return jnp.stack(
@@ -49,6 +51,7 @@ def vee(K: Float[Array, "*batch 3 3"]) -> Float[Array, "*batch 3"]:
 
     **Returns:** ``(K21 - K12, K02 - K20, K10 - K01) / 2``, ``(..., 3)``.
     """
+    K = trailing(K, (3, 3), "vee", "K")
     return 0.5 * jnp.stack(
         [K[..., 2, 1] - K[..., 1, 2], K[..., 0, 2] - K[..., 2, 0], K[..., 1, 0] - K[..., 0, 1]],
         axis=-1,
@@ -107,6 +110,7 @@ def so3_exp(omega: Float[Array, "*batch 3"]) -> Float[Array, "*batch 3 3"]:
     **Returns:** rotation matrices ``(..., 3, 3)``. In a frame ``a``, ``exp(hat(omega))``
     rotates by ``|omega|`` about the axis ``omega`` (right-handed).
     """
+    omega = trailing(omega, (3,), "so3_exp", "omega")
     return quaternion_to_matrix(quaternion_exp(omega))
 
 
@@ -122,6 +126,7 @@ def so3_log(R: Float[Array, "*batch 3 3"]) -> Float[Array, "*batch 3"]:
 
     **Returns:** rotation vectors ``(..., 3)`` (radians).
     """
+    R = trailing(R, (3, 3), "so3_log", "R")
     return quaternion_log(quaternion_from_matrix(R))
 
 
@@ -135,6 +140,7 @@ def rotation_angle(R: Float[Array, "*batch 3 3"]) -> Float[Array, "*batch"]:
 
     **Returns:** angles ``(...,)`` in radians.
     """
+    R = trailing(R, (3, 3), "rotation_angle", "R")
     q = quaternion_from_matrix(R)
     return 2.0 * jnp.arctan2(safe_norm(q[..., 1:]), jnp.abs(q[..., 0]))
 
@@ -268,6 +274,7 @@ def nearest_rotation(M: Float[Array, "*batch 3 3"]) -> Float[Array, "*batch 3 3"
 
     **Returns:** rotation matrices ``(..., 3, 3)``.
     """
+    M = trailing(M, (3, 3), "nearest_rotation", "M")
     return quaternion_to_matrix(_horn_top_quaternion(M))
 
 
@@ -305,6 +312,7 @@ def project_to_so3(M: Float[Array, "*batch 3 3"]) -> Float[Array, "*batch 3 3"]:
 
     **Returns:** rotation matrices ``(..., 3, 3)``.
     """
+    M = trailing(M, (3, 3), "project_to_so3", "M")
     sign = jnp.where(det3(M) < 0, -1.0, 1.0).astype(M.dtype)
     return nearest_rotation(M * sign[..., None, None])
 
