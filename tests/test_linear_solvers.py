@@ -281,13 +281,14 @@ def test_noisy_solutions_match_numpy_references(name, reference):
 @pytest.mark.parametrize("name", METHOD_NAMES)
 def test_one_code_path(name):
     """A leading batch dimension, ``jax.vmap`` and single calls under ``jax.jit`` compute the
-    same (to 1e-12) on the whole catalogue; the solution unpacks as ``X, Z``."""
+    same (to 1e-12) on the whole catalogue (single calls: on problems with a unique
+    solution); the solution unpacks as ``X, Z``."""
     prob, slices = catalogue()
     X, Z = catalogue_solution(name)
     vmapped = jax.jit(jax.vmap(UNCHECKED[name]))(prob.A, prob.B)
     np.testing.assert_allclose(np.asarray(vmapped.X), X, rtol=0, atol=1e-12)
     np.testing.assert_allclose(np.asarray(vmapped.Z), Z, rtol=0, atol=1e-12)
-    for i in (0, slices["nasty"].start, slices["noisy"].start, len(X) - 1):
+    for i in (0, slices["nasty"].start, slices["noisy"].start, slices["noisy_mm"].stop - 1):
         single = JIT[name](prob.A[i], prob.B[i])
         Xi, Zi = single
         assert Xi is single.X and Zi is single.Z
@@ -565,29 +566,31 @@ def test_translation_pair_inverse():
     """The closed-form inverse of ``[[W I, -M], [-M^T, W I]] + delta I`` (the translations'
     normal matrix) against numpy: well posed and nearly singular with the ridge
     ``16 eps W``, singular (a single rotation) with ``RIDGE W``."""
+    from scipy.spatial.transform import Rotation
+
     from jaxcal.geometry._linalg import RIDGE, translation_pair_inverse
 
-    R = jaxcal.random_rotation(jax.random.key(5), (6,))
-    w = jnp.linspace(0.5, 2.0, 6)
-    W = jnp.sum(w)
+    R = random_poses(5, 6)[:, :3, :3]
+    w = np.linspace(0.5, 2.0, 6)
+    W = np.sum(w)
     eps16 = 16.0 * np.finfo(np.float64).eps
     # Nearly singular: rotations about axes 1e-4 apart, lambda_min(N) = 1e-8 W.
-    angles = jnp.linspace(0.3, 2.5, 6)[:, None]
-    tilt = 1e-4 * jax.random.normal(jax.random.key(6), (6, 3))
-    R_near = jaxcal.so3_exp(angles * (jnp.asarray([[0.0, 0.0, 1.0]]) + tilt))
+    angles = np.linspace(0.3, 2.5, 6)[:, None]
+    tilt = 1e-4 * np.random.default_rng(6).normal(size=(6, 3))
+    R_near = Rotation.from_rotvec(angles * (np.array([[0.0, 0.0, 1.0]]) + tilt)).as_matrix()
     # Singular N: the ridged matrix has condition ~1 / RIDGE, so both inverses are exact only
     # to ~1e10 eps. Nearly singular: condition 1e8, numpy's inverse exact to ~2e-8 (with the
     # singular case's ridge they would differ by 1e-2). Well posed: round-off.
     cases = (
-        (jnp.sum(w[:, None, None] * R, axis=0), eps16, 1e-12),
-        (jnp.sum(w[:, None, None] * R_near, axis=0), eps16, 1e-8),
+        (np.sum(w[:, None, None] * R, axis=0), eps16, 1e-12),
+        (np.sum(w[:, None, None] * R_near, axis=0), eps16, 1e-8),
         (W * R[0], RIDGE, 1e-4),
     )
     for M, ridge, tol in cases:
         N = np.block([[W * np.eye(3), -np.asarray(M)], [-np.asarray(M).T, W * np.eye(3)]])
         print(f"lambda_min(N) / W = {np.linalg.eigvalsh(N)[0] / float(W):.1e}")
         expected = np.linalg.inv(N + ridge * float(W) * np.eye(6))
-        got = np.asarray(translation_pair_inverse(W, M))
+        got = np.asarray(jax.jit(translation_pair_inverse)(W, M))
         assert np.all(np.isfinite(got))
         err = np.abs(got - expected).max() / np.abs(expected).max()
         print(f"ridge {ridge:.1e}: {err:.1e} of the largest entry from numpy")
