@@ -206,7 +206,7 @@ def format_report(
     L.append(f"Method:   {how}")
     L += _noise_lines(cal, u, weighting)
     excluded = sorted(int(i) for i in excluded)
-    if excluded:
+    if excluded and n is not None:
         L.append(f"Poses:    {n - len(excluded)} fitted + {len(excluded)} excluded    Units: {u}")
     else:
         L.append(f"Poses:    {n}    Units: {u}")
@@ -326,11 +326,12 @@ def _weak_coordinates(cal, factor: float = WEAK_FACTOR) -> list[str]:
             "Z_rotation_std_deg",
         )
     ]
-    if any(p is None or p.shape != (3,) for p in parts):
+    arrays = [p for p in parts if p is not None and p.shape == (3,)]
+    if len(arrays) != len(parts):
         return []
     out = []
     for kind in (0, 1):  # translations, rotations
-        std = np.concatenate([parts[kind], parts[kind + 2]])
+        std = np.concatenate([arrays[kind], arrays[kind + 2]])
         names = [TANGENT_NAMES[i] for i in (range(0, 3) if kind == 0 else range(3, 6))]
         names += [TANGENT_NAMES[i] for i in (range(6, 9) if kind == 0 else range(9, 12))]
         med = float(np.median(std))
