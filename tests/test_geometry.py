@@ -832,20 +832,36 @@ def _all_functions(R, T, q, xi, M):
     }
 
 
-def test_vmap_equals_batch_dimensions():
-    """Every public geometry function gives the same under ``jax.vmap`` as with a leading
-    batch dimension (one code path)."""
+def _vmap_cases():
     rng = np.random.default_rng(10)
     T = random_poses(10, 6)
-    args = (
+    return (
         T[:, :3, :3],
         T,
         rng.normal(size=(6, 4)),
         rng.normal(size=(6, 6)),
         rng.normal(size=(6, 3, 3)),
     )
-    batched = jax.jit(_all_functions)(*args)
-    vmapped = jax.jit(jax.vmap(_all_functions))(*args)
+
+
+def _kernels(R, T, q, xi, M):
+    """The functions with loops, selects or custom derivatives."""
+    return {
+        "nearest": jaxcal.nearest_rotation(M),
+        "quaternion": jaxcal.quaternion_from_matrix(R),
+        "se3_log": jaxcal.se3_log(T),
+    }
+
+
+@pytest.mark.parametrize(
+    "functions", [_kernels, pytest.param(_all_functions, marks=pytest.mark.slow)]
+)
+def test_vmap_equals_batch_dimensions(functions):
+    """The public geometry functions give the same under ``jax.vmap`` as with a leading
+    batch dimension (one code path): the kernels in the default tier, all in the slow one."""
+    args = _vmap_cases()
+    batched = jax.jit(functions)(*args)
+    vmapped = jax.jit(jax.vmap(functions))(*args)
     for k in batched:
         np.testing.assert_allclose(vmapped[k], batched[k], rtol=0, atol=1e-14, err_msg=k)
 
