@@ -31,6 +31,7 @@ _EXPORTS = {
     "convention_check": ".calibration",
     "format_report": ".calibration",
     "pose_pairs": ".calibration",
+    "status_names": ".calibration",
     "default_cache_dir": ".cli._compile_cache",
     "enable_compilation_cache": ".cli._compile_cache",
     "RIGID_TOLERANCE": ".geometry",
@@ -139,6 +140,7 @@ if TYPE_CHECKING:  # the same names, for type checkers and editors
     from .calibration import convention_check as convention_check
     from .calibration import format_report as format_report
     from .calibration import pose_pairs as pose_pairs
+    from .calibration import status_names as status_names
     from .cli._compile_cache import default_cache_dir as default_cache_dir
     from .cli._compile_cache import enable_compilation_cache as enable_compilation_cache
     from .geometry import RIGID_TOLERANCE as RIGID_TOLERANCE
