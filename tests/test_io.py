@@ -434,7 +434,8 @@ def test_status_names_of_every_status_and_of_a_batch(tmp_path):
     import optimistix as optx
 
     from jaxcal import RESULTS
-    from jaxcal.io._results import STATUS_NAMES, status_names
+    from jaxcal.calibration._status import STATUS_NAMES
+    from jaxcal.io._results import status_names
 
     assert len(STATUS_NAMES) == len(set(STATUS_NAMES)) == len(RESULTS)
     for name in STATUS_NAMES:

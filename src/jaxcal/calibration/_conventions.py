@@ -45,9 +45,6 @@ __all__ = [
     "pose_pairs",
 ]
 
-#: Former name of :func:`jaxcal.geometry._host.rigid_inverse`, kept for the callers that
-#: still import it from here.
-_inv = rigid_inverse
 
 #: Scale factors tried on the camera translations for the units hint.
 _UNIT_FACTORS = (1.0, 1000.0, 0.001)

@@ -82,7 +82,7 @@ def find_datasets_dir() -> Path | None:
     env = os.environ.get(DATASETS_ENV)
     if env:
         candidates.append(Path(env))
-    repo_root = Path(__file__).resolve().parents[2]
+    repo_root = Path(__file__).resolve().parents[3]
     candidates.append(repo_root.parent / "shared" / "datasets")
     cwd = Path.cwd()
     candidates += [cwd.parent / "shared" / "datasets", cwd / "shared" / "datasets"]

@@ -20,6 +20,7 @@ import numpy as np
 import optimistix as optx
 
 from ..calibration._status import RESULTS
+from ..calibration._status import status_names as _status_names
 from ._common import resolve_format
 from ._errors import PoseFileError
 from ._rotations import matrices_to_quaternions
@@ -39,43 +40,16 @@ __all__ = [
 #: Status enumerations written by name: jaxcal's and those it extends.
 STATUS_ENUMERATIONS = (RESULTS, optx.RESULTS, lx.RESULTS)
 
-#: Every name of :class:`jaxcal.RESULTS` (optimistix's and lineax's, then jaxcal's own); a
-#: test checks that they are all of them.
-STATUS_NAMES = (
-    "successful",
-    "max_steps_reached",
-    "singular",
-    "breakdown",
-    "stagnation",
-    "conlim",
-    "nonfinite_input",
-    "nonlinear_max_steps_reached",
-    "nonlinear_divergence",
-    "nonfinite",
-    "degenerate",
-    "nonfinite_poses",
-    "not_rigid_poses",
-)
-
-
 def status_names(status):
-    """The name of a solver status, or the nested list of names of a batch of them.
+    """The name of a solver status, or the nested list of names of a batch of them, as
+    plain Python data (:func:`jaxcal.status_names`, converted for JSON/YAML).
 
     **Arguments:** ``status``: an item of :class:`jaxcal.RESULTS` (or of optimistix's or
-    lineax's ``RESULTS``, which it extends), scalar or batched (e.g. from ``jax.vmap``);
-    concrete, not traced.
+    lineax's ``RESULTS``, which it extends), scalar or batched; concrete, not traced.
 
     **Returns:** ``"successful"``, ``"degenerate"``, ...; a list (of lists) for a batch.
     """
-    status = RESULTS.promote(status) if not isinstance(status, RESULTS) else status
-    names = None
-    for name in STATUS_NAMES:
-        hit = np.asarray(status == getattr(RESULTS, name))
-        if names is None:
-            names = np.full(hit.shape, "unknown", dtype=object)
-        names[hit & (names == "unknown")] = name
-    assert names is not None
-    return names.item() if names.ndim == 0 else names.tolist()
+    return np.asarray(_status_names(status)).tolist()
 
 
 def to_builtin(v, where: str = "value"):
