@@ -1,9 +1,11 @@
-"""Monte Carlo studies (jaxcal.studies._montecarlo) and the Figure 1 plot (jaxcal.studies._plot).
+"""Monte Carlo studies (jaxcal.run_study) and the Figure 1 plot (jaxcal.plot_figure1).
 
-Compile time dominates here (the refinement's program takes ~20 s to compile on a small
-CPU), so the tests share one small study and reuse its shapes: every refined run at
-``n = 4`` pads to the same 16 problems (3 conditions x 4 or 5 trials, padded to a multiple
-of the lax.map group of 8), so it reuses one executable.
+Compiles dominate, so the default tier shares one small padded study (two methods, n = 3
+and 5 as the first poses of 5, 8 trials in chunks of 4: one program per method) and reuses
+its shapes, and compiles the simulation with XLA's fast-compile options (an opt-in of the
+caller, ``method_compiler_options``). XLA's default options, the other methods, the
+unpadded refinement, the refinement under ``vmap``, a second chunking of the refinement and
+the two-device runs are in the slow tier.
 """
 
 import json
@@ -11,7 +13,6 @@ import os
 import subprocess
 import sys
 import textwrap
-import time
 
 import jax
 
@@ -24,14 +25,35 @@ import numpy as np  # noqa: E402
 import pytest  # noqa: E402
 
 import jaxcal  # noqa: E402
-from jaxcal.studies import _montecarlo as mc  # noqa: E402
-from jaxcal.studies._montecarlo import STUDY_METHODS, STUDY_METRICS, StudyResult, run_study  # noqa: E402
+from jaxcal.studies import (  # noqa: E402
+    STUDY_METHODS,
+    STUDY_METRICS,
+    StudyResult,
+    plot_figure1,
+    pose_errors,
+    run_study,
+    study_problems,
+)
 
 KEY = 20240611
-N_POSES = (4, 12)
+N_POSES = (3, 5)
 TRIALS = 8
 CHUNK = 4
-BASE = dict(n_poses=N_POSES, trials=TRIALS, chunk_size=CHUNK, progress=False)
+METHODS = ("kronecker", "refined_paper")
+#: XLA options that compile the simulation fast (the tests' choice, not the library's).
+FAST = {"xla_backend_optimization_level": 0, "xla_cpu_use_fusion_emitters": False}
+BASE = dict(
+    n_poses=N_POSES,
+    trials=TRIALS,
+    chunk_size=CHUNK,
+    progress=False,
+    method_compiler_options={"simulate": FAST},
+)
+PADDED = dict(BASE, pad_poses=True)
+#: XLA's defaults everywhere (slow tier).
+DEFAULT = dict(n_poses=N_POSES, trials=TRIALS, chunk_size=CHUNK, progress=False)
+COMPUTED = ("sigma_1", "sigma_2", "rotation_X_deg", "rotation_Z_deg", "translation_X",
+            "translation_Z")  # fmt: skip
 
 
 def _key():
@@ -39,42 +61,16 @@ def _key():
 
 
 @pytest.fixture(scope="module")
-def sharded_run(request, tmp_path_factory):
-    """The multi-device subprocess, started before the rest of the module compiles.
-
-    XLA compiles one program on one core, so the subprocess's compiles overlap with those
-    of this process. ``None`` when the sharded test is not selected (or is switched off).
-    """
-    selected = any("sharded" in item.name for item in request.session.items)
-    if not selected or os.environ.get("JAXCAL_SKIP_MULTIDEVICE"):
-        yield None
-        return
-    out = tmp_path_factory.mktemp("sharded")
-    noopt = bool(jax.config.values.get("jax_disable_most_optimizations", False))
-    script = _SHARDED_SCRIPT.format(noopt=noopt, trials=TRIALS, chunk=CHUNK, key=KEY)
-    env = dict(os.environ)
-    env["XLA_FLAGS"] = (
-        env.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count=2"
-    ).strip()
-    env["JAX_PLATFORMS"] = "cpu"
-    proc = subprocess.Popen(
-        [sys.executable, "-c", script, str(out)],
-        env=env,
-        stdout=subprocess.PIPE,
-        stderr=subprocess.PIPE,
-        text=True,
-    )
-    started = time.monotonic()
-    yield proc, out, started
-    if proc.poll() is None:
-        proc.kill()
-        proc.communicate()
+def study():
+    """Kronecker and the paper-weighted refinement, 3 conditions, n = 3 and 5 (padded),
+    8 trials."""
+    return run_study(_key(), methods=METHODS, **PADDED)
 
 
 @pytest.fixture(scope="module")
-def study(sharded_run):
-    """All methods, 3 conditions, n = 4 and 12, 8 trials in 2 chunks of 4."""
-    return run_study(_key(), **BASE)
+def full_study():
+    """Every method, unpadded, XLA's default options everywhere (slow tier)."""
+    return run_study(_key(), **DEFAULT)
 
 
 def _same(a: StudyResult, b: StudyResult, atol=0.0, rtol=0.0, methods=None, n=None):
@@ -89,64 +85,61 @@ def _same(a: StudyResult, b: StudyResult, atol=0.0, rtol=0.0, methods=None, n=No
                     )
 
 
-def test_shapes_and_fields(study):
-    assert study.conditions == ("A", "B", "AB")
-    assert study.n_poses == N_POSES
-    assert study.methods == STUDY_METHODS
-    assert study.shape == (3, len(N_POSES), len(STUDY_METHODS), TRIALS)
-    assert study.complete and study.trials == study.trials_requested == TRIALS
+def _check_fields(result, methods):
+    assert result.conditions == ("A", "B", "AB")
+    assert result.n_poses == N_POSES
+    assert result.methods == methods
+    assert result.shape == (3, len(N_POSES), len(methods), TRIALS)
+    assert result.complete and result.trials == result.trials_requested == TRIALS
     for metric in STUDY_METRICS:
-        values = study[metric]
-        assert values.shape == study.shape and values.dtype == np.float64
+        values = result[metric]
+        assert values.shape == result.shape and values.dtype == np.float64
         assert np.all(np.isfinite(values)) and np.all(values >= 0)
-    np.testing.assert_array_equal(study.sigma_sum, study.sigma_1 + study.sigma_2)
+    np.testing.assert_array_equal(result.sigma_sum, result.sigma_1 + result.sigma_2)
     # Frobenius norm of the 4x4 difference >= the translation error (same unit, mm).
-    assert np.all(study.sigma_1 >= study.translation_X * (1 - 1e-12))
-    assert study.info["map_mode"] == {
-        **{m: "vmap" for m in STUDY_METHODS},
-        # the refinements: lax.map on CPU (faster)
-        **{m: "map" for m in ("refined", "refined_paper") if jax.default_backend() == "cpu"},
-    }
+    assert np.all(result.sigma_1 >= result.translation_X * (1 - 1e-12))
+
+
+def test_shapes_and_fields(study):
+    _check_fields(study, METHODS)
+    # "auto": the refinements one problem at a time, the linear solvers vmapped, everywhere
+    assert study.info["map_mode"] == {"kronecker": "vmap", "refined_paper": "map"}
     assert study.info["shard_mode"] == "single"
+    assert study.info["compiler_options"] == {"simulate": FAST}
+    assert study.info["compile_threads"] == 1 and study.info["pad_poses"] == 5
     timings = study.info["timings"]
-    assert set(timings) == {"compile", "compile_wall", "run", "simulate", "copied_executables"}
+    assert set(timings) == {"compile", "compile_wall", "run", "simulate"}
     assert 0 < timings["compile_wall"] < study.seconds
-    assert study.info["timings"]["copied_executables"] == 0  # one device: nothing to copy
     rows = study.to_table()
     assert len(rows) == len(STUDY_METRICS) * np.prod(study.shape[:3])
     row = rows[0]
     assert {"condition", "n", "method", "metric", "median", "q25", "q75", "finite"} <= set(row)
     assert row["q25"] <= row["median"] <= row["q75"] and row["finite"] == TRIALS
     text = study.summary("rotation_X_deg")
-    assert "noise on AB" in text and "refined" in text
+    assert "noise on AB" in text and "refined_paper" in text
     with pytest.raises(KeyError):
         study["nope"]
 
 
 def test_deterministic_for_a_fixed_key(study):
-    again = run_study(_key(), methods=("zhuang", "refined"), **BASE)
-    _same(study, again, methods=("zhuang", "refined"))
-    other = run_study(
-        jax.random.key(KEY + 1),
-        n_poses=(4,),
-        trials=TRIALS,
-        chunk_size=CHUNK,
-        methods=("zhuang",),
-        progress=False,
-    )
+    again = run_study(_key(), methods=("kronecker",), **PADDED)
+    _same(study, again, methods=("kronecker",))
+    other = run_study(jax.random.key(KEY + 1), methods=("kronecker",), **PADDED)
     assert not np.allclose(
-        other.get("sigma_1", "AB", 4, "zhuang"), study.get("sigma_1", "AB", 4, "zhuang")
+        other.get("sigma_1", "AB", 3, "kronecker"), study.get("sigma_1", "AB", 3, "kronecker")
     )
 
 
 def test_all_methods_solve_the_same_problems(study):
     """The errors recorded are those of each solver on the problems of study_problems."""
-    A, B, X, Z = mc.study_problems(_key(), 4, trials=CHUNK, conditions=study.conditions)
-    assert A.shape == (3, CHUNK, 4, 4, 4) and X.shape == (3, CHUNK, 4, 4)
+    A, B, X, Z = study_problems(
+        _key(), 5, trials=CHUNK, conditions=study.conditions, compiler_options=FAST
+    )
+    assert A.shape == (3, CHUNK, 5, 4, 4) and X.shape == (3, CHUNK, 4, 4)
     # Trial i is simulate_problem(fold_in(key, i), n): "AB" noisy on both sides, "A" with
     # the exact B, "B" with the exact A (jit vs eager: equal up to round-off).
     i = CHUNK - 1
-    p = jaxcal.simulate_problem(jax.random.fold_in(_key(), i), 4, condition="AB")
+    p = jaxcal.simulate_problem(jax.random.fold_in(_key(), i), 5, condition="AB")
     close = dict(rtol=1e-13, atol=1e-12)
     np.testing.assert_allclose(A[2, i], p.A, **close)
     np.testing.assert_allclose(B[2, i], p.B, **close)
@@ -158,97 +151,121 @@ def test_all_methods_solve_the_same_problems(study):
     np.testing.assert_array_equal(X[0], X[2])
     np.testing.assert_array_equal(A[0], A[2])
     np.testing.assert_array_equal(B[1], B[2])
-    Xe, Ze = jaxcal.kronecker(A, B, check=False)
-    errors = np.asarray(mc.pose_errors(Xe, Ze, X, Z))
+    # One problem solved on its own: the error the study recorded for it (n = 5 of 5).
+    Xe, Ze = jaxcal.kronecker(A[0, i], B[0, i], check=False)
+    errors = np.asarray(pose_errors(Xe, Ze, X[0, i], Z[0, i]))
     m = study.methods.index("kronecker")
-    for col, metric in enumerate(mc._COMPUTED):
-        np.testing.assert_allclose(
-            errors[..., col], study[metric][:, 0, m, :CHUNK], rtol=1e-9, atol=1e-9
-        )
+    for col, metric in enumerate(COMPUTED):
+        np.testing.assert_allclose(errors[col], study[metric][0, 1, m, i], rtol=1e-9, atol=1e-9)
 
 
 def test_padded_study_equals_the_unpadded_one(study):
     """``pad_poses``: every n solved as the first n poses of max(n_poses), the rest weighted
     0, one program per method: the same problems and the same errors."""
-    padded = run_study(_key(), pad_poses=True, **BASE)
+    unpadded = run_study(_key(), methods=("kronecker",), **BASE)
+    assert unpadded.info["pad_poses"] is None
+    _same(study, unpadded, atol=1e-9, rtol=1e-9, methods=("kronecker",))
+
+
+@pytest.mark.slow
+def test_padded_refined_study_equals_the_unpadded_one(full_study):
+    padded = run_study(_key(), pad_poses=True, **DEFAULT)
     assert padded.info["pad_poses"] == max(N_POSES)
-    linear = [m for m in STUDY_METHODS if m not in mc.STUDY_REFINED_METHODS]
-    _same(study, padded, atol=1e-9, rtol=1e-9, methods=linear)
-    _same(study, padded, atol=1e-7, rtol=1e-6, methods=list(mc.STUDY_REFINED_METHODS))
+    linear = [m for m in STUDY_METHODS if not m.startswith("refined")]
+    _same(full_study, padded, atol=1e-9, rtol=1e-9, methods=linear)
+    _same(full_study, padded, atol=1e-7, rtol=1e-6, methods=("refined", "refined_paper"))
 
 
-def test_errors_vanish_without_noise():
-    exact = run_study(_key(), n_poses=(4,), trials=CHUNK, noise=jaxcal.NO_NOISE, progress=False)
+def _check_exact(exact, n):
     for method in exact.methods:
         for metric in ("sigma_1", "sigma_2", "rotation_X_deg", "rotation_Z_deg"):
-            worst = exact[metric][:, :, exact.methods.index(method)].max()
+            worst = exact[metric][:, exact.n_poses.index(n), exact.methods.index(method)].max()
             assert worst < 1e-6, (method, metric, worst)
 
 
+def test_errors_vanish_without_noise(study):
+    exact = run_study(_key(), methods=METHODS, noise=jaxcal.NO_NOISE, **dict(PADDED, trials=CHUNK))
+    _check_exact(exact, 5)
+
+
 def test_errors_decrease_with_n(study):
-    """Pooled over conditions and trials, every method is more accurate with 12 poses."""
+    """Pooled over conditions and trials, every method is more accurate with more poses."""
     for metric in ("sigma_sum", "rotation_X_deg", "rotation_Z_deg"):
         values = study[metric]  # (C, N, M, T)
-        pooled = np.median(
-            np.moveaxis(values, 1, 0).reshape(len(N_POSES), len(STUDY_METHODS), -1), -1
-        )
+        pooled = np.median(np.moveaxis(values, 1, 0).reshape(len(N_POSES), len(METHODS), -1), -1)
         assert np.all(pooled[1] < pooled[0]), (metric, pooled)
 
 
-def test_chunking_does_not_change_results(study):
-    """10 trials in 2 chunks of 5 vs 3 chunks of 4 (and the 8-trial study is their prefix).
+def _check_chunking(study, methods, tol, kw):
+    """8 trials in one chunk against two chunks of 4; the first 4 of a 4-trial study are
+    the same (a study with fewer trials is a prefix of one with more).
 
     Equal to round-off, not bit for bit: XLA rounds the batched Kronecker solve's reductions
-    differently per batch shape (measured 3.7e-12 relative at n = 4 once its translations'
-    6 x 6 system was inverted in closed form), and the refinement starts from it.
+    differently per batch shape, and the refinement starts from it.
     """
-    methods = ("kronecker", "refined")
-    kw = dict(n_poses=(4,), trials=10, methods=methods, progress=False)
-    fives = run_study(_key(), chunk_size=5, **kw)
-    fours = run_study(_key(), chunk_size=4, **kw)
-    assert fives.info["chunk_size"] == 5 and fours.info["chunk_size"] == 4
-    tol = {"kronecker": 1e-10, "refined": 1e-9}
+    whole = run_study(_key(), methods=methods, **dict(kw, chunk_size=TRIALS))
+    assert whole.info["chunk_size"] == TRIALS and study.info["chunk_size"] == CHUNK
     for method in methods:
-        _same(fives, fours, atol=tol[method], rtol=tol[method], methods=(method,))
+        _same(whole, study, atol=tol[method], rtol=tol[method], methods=(method,))
+    prefix = run_study(_key(), methods=methods, **dict(kw, trials=CHUNK))
     for metric in STUDY_METRICS:
         for method in methods:
-            np.testing.assert_allclose(
-                fives.get(metric, "AB", 4, method)[:TRIALS],
-                study.get(metric, "AB", 4, method),
-                atol=tol[method],
-                rtol=tol[method],
+            np.testing.assert_array_equal(
+                prefix.get(metric, "AB", 3, method), study.get(metric, "AB", 3, method)[:CHUNK]
             )
 
 
-def test_map_and_vmap_agree(study):
-    methods = ("kronecker", "refined")
-    vmapped = run_study(
-        _key(),
-        n_poses=(4,),
-        trials=TRIALS,
-        chunk_size=CHUNK,
-        methods=methods,
-        map_mode="vmap",
-        progress=False,
-    )
-    assert vmapped.info["map_mode"] == {"kronecker": "vmap", "refined": "vmap"}
-    mapped = run_study(
-        _key(),
-        n_poses=(4,),
-        trials=TRIALS,
-        chunk_size=CHUNK,
-        methods=("kronecker",),
-        map_mode="map",
-        progress=False,
-    )
+def test_chunking_does_not_change_results(study):
+    _check_chunking(study, ("kronecker",), {"kronecker": 1e-10}, PADDED)
+
+
+@pytest.mark.slow
+def test_chunking_does_not_change_refined_results(full_study):
+    _check_chunking(full_study, ("refined",), {"refined": 1e-9}, DEFAULT)
+
+
+def test_map_and_vmap_agree_linear(study):
+    mapped = run_study(_key(), methods=("kronecker",), map_mode="map", **PADDED)
+    assert mapped.info["map_mode"] == {"kronecker": "map"}
     # The same program batched differently: XLA fuses (and rounds) the reductions of the
-    # Kronecker solve differently for a batch and for one problem (measured 4.2e-12 mm, 2e-12
-    # relative, at n = 4).
-    _same(mapped, study, atol=1e-10, rtol=1e-10, methods=("kronecker",), n=(4,))
-    _same(vmapped, study, atol=1e-10, rtol=1e-10, methods=("kronecker",), n=(4,))
+    # Kronecker solve differently for a batch and for one problem.
+    _same(mapped, study, atol=1e-10, rtol=1e-10, methods=("kronecker",))
+
+
+@pytest.mark.slow
+def test_map_and_vmap_agree_refined(full_study):
+    methods = ("refined", "refined_paper")
+    vmapped = run_study(_key(), methods=methods, map_mode="vmap", **DEFAULT)
+    assert vmapped.info["map_mode"] == {"refined": "vmap", "refined_paper": "vmap"}
+    grouped = run_study(_key(), methods=("refined",), map_batch_size=4, **DEFAULT)
     # The LM under vmap stops where the batch's slowest problem allows: equal to the
     # solver's tolerance (sigma in mm, rotations in degrees).
-    _same(vmapped, study, atol=1e-5, rtol=1e-6, methods=("refined",), n=(4,))
+    _same(vmapped, full_study, atol=1e-5, rtol=1e-6, methods=methods)
+    _same(grouped, full_study, atol=1e-5, rtol=1e-6, methods=("refined",))
+
+
+def test_compile_options_are_opt_ins(study):
+    """Caller-chosen XLA options and compile threads: the same study to round-off; the
+    per-program options are added to (and win over) the study-wide ones."""
+    opted = run_study(
+        _key(),
+        methods=("kronecker",),
+        compiler_options={
+            "xla_cpu_use_fusion_emitters": False,
+            "xla_backend_optimization_level": 2,
+        },
+        compile_threads=2,
+        **PADDED,
+    )
+    options = opted.info["compiler_options"]
+    assert opted.info["compile_threads"] == 2
+    assert options["kronecker"] == {
+        "xla_cpu_use_fusion_emitters": False,
+        "xla_backend_optimization_level": 2,
+    }
+    assert options["simulate"] == FAST
+    assert set(opted.info["timings"]["compile"]) == {"n=3/kronecker"}  # padded: one program
+    _same(opted, study, atol=1e-9, rtol=1e-9, methods=("kronecker",))
 
 
 def test_interrupt_keeps_finished_chunks(study):
@@ -258,46 +275,34 @@ def test_interrupt_keeps_finished_chunks(study):
         calls.append(partial.trials)
         raise KeyboardInterrupt
 
-    kw = dict(
-        n_poses=(4,),
-        trials=TRIALS,
-        chunk_size=CHUNK,
-        methods=("kronecker", "refined"),
-        progress=False,
-    )
     with pytest.warns(RuntimeWarning, match="interrupted"):
-        partial = run_study(_key(), callback=stop_after_first_chunk, **kw)
+        partial = run_study(_key(), methods=METHODS, callback=stop_after_first_chunk, **PADDED)
     assert calls == [CHUNK]
     assert not partial.complete and partial.trials == CHUNK and partial.trials_requested == TRIALS
     for metric in STUDY_METRICS:
-        for method in ("kronecker", "refined"):
+        for method in METHODS:
             np.testing.assert_array_equal(
-                partial.get(metric, "B", 4, method), study.get(metric, "B", 4, method)[:CHUNK]
+                partial.get(metric, "B", 3, method), study.get(metric, "B", 3, method)[:CHUNK]
             )
     assert "INTERRUPTED" in partial.summary()
 
 
-def test_interrupt_during_a_chunk(monkeypatch):
+def test_interrupt_during_a_chunk(study, monkeypatch):
     """Ctrl-C in the middle of the second chunk: the first chunk is kept, the rest dropped."""
-    real_run = mc._Executor.run
+    from jaxcal.studies import _executor
+
+    real_run = _executor.Executor.run
     count = {"calls": 0}
 
     def run(self, *args, **kwargs):
         count["calls"] += 1
-        if count["calls"] == 3:  # chunk 2, first method
+        if count["calls"] == 1 + len(N_POSES) * len(METHODS):  # chunk 2, first run
             raise KeyboardInterrupt
         return real_run(self, *args, **kwargs)
 
-    monkeypatch.setattr(mc._Executor, "run", run)
+    monkeypatch.setattr(_executor.Executor, "run", run)
     with pytest.warns(RuntimeWarning, match="4 of 8"):
-        partial = run_study(
-            _key(),
-            n_poses=(4,),
-            trials=TRIALS,
-            chunk_size=CHUNK,
-            methods=("kronecker", "shah"),
-            progress=False,
-        )
+        partial = run_study(_key(), methods=METHODS, **PADDED)
     assert partial.trials == CHUNK and not partial.complete
     assert np.all(np.isfinite(partial.sigma_1))
 
@@ -319,15 +324,7 @@ def test_checkpoint_save_and_load(study, tmp_path):
         study.save(tmp_path / "study.txt")
     # checkpoint= writes after every chunk
     ckpt = tmp_path / "ckpt.npz"
-    run_study(
-        _key(),
-        n_poses=(4,),
-        trials=TRIALS,
-        chunk_size=CHUNK,
-        methods=("kronecker",),
-        progress=False,
-        checkpoint=ckpt,
-    )
+    run_study(_key(), methods=("kronecker",), checkpoint=ckpt, **PADDED)
     assert StudyResult.load(ckpt).trials == TRIALS
 
 
@@ -338,12 +335,17 @@ def test_argument_validation():
         run_study(_key(), conditions=("C",), progress=False)
     with pytest.raises(ValueError, match=">= 3"):
         run_study(_key(), n_poses=(2,), progress=False)
+    one = dict(n_poses=(3,), trials=1, methods=("kronecker",), progress=False)
     with pytest.raises(ValueError, match="map_mode"):
-        run_study(
-            _key(), n_poses=(4,), trials=1, methods=("kronecker",), map_mode="pmap", progress=False
-        )
+        run_study(_key(), map_mode="pmap", **one)
+    with pytest.raises(ValueError, match="shard_mode"):
+        run_study(_key(), shard_mode="auto", **one)
+    with pytest.raises(ValueError, match="compile_threads"):
+        run_study(_key(), compile_threads=0, **one)
+    with pytest.raises(ValueError, match="unknown program 'lm'"):
+        run_study(_key(), method_compiler_options={"lm": {}}, **one)
     with pytest.raises(TypeError, match="simulation keyword"):
-        run_study(_key(), n_poses=(4,), trials=1, progress=False, rotation_sprad=10.0)
+        run_study(_key(), rotation_sprad=10.0, **one)
 
 
 def test_plot_figure1(study):
@@ -351,7 +353,7 @@ def test_plot_figure1(study):
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig = jaxcal_plot().plot_figure1(study)
+    fig = plot_figure1(study)
     assert isinstance(fig, matplotlib.figure.Figure)
     assert len(fig.axes) == 3
     ax = fig.axes[0]
@@ -359,25 +361,19 @@ def test_plot_figure1(study):
     np.testing.assert_allclose(ax.get_lines()[0].get_xdata(), N_POSES)
     plt.close(fig)
     fig2, axes = plt.subplots(1, 2)
-    out = jaxcal_plot().plot_figure1(
+    out = plot_figure1(
         study,
         "rotation_Z_deg",
         conditions=("A", "B"),
         ax=axes,
-        methods=("kronecker", "refined"),
+        methods=("kronecker", "refined_paper"),
         bands=None,
         logy=False,
     )
     assert out is fig2 and axes[1].get_yscale() == "linear"
     plt.close(fig2)
     with pytest.raises(ValueError, match="one Axes per condition"):
-        jaxcal_plot().plot_figure1(study, ax=axes)
-
-
-def jaxcal_plot():
-    from jaxcal.studies import _plot
-
-    return _plot
+        plot_figure1(study, ax=axes)
 
 
 def test_plot_without_matplotlib(study, monkeypatch):
@@ -392,12 +388,34 @@ def test_plot_without_matplotlib(study, monkeypatch):
 
     monkeypatch.setattr(builtins, "__import__", fake_import)
     with pytest.raises(ImportError, match=r"pip install jaxcal\[plot\]"):
-        jaxcal_plot().plot_figure1(study)
+        plot_figure1(study)
 
 
-# ----------------------------------------------------------------------------- devices
+# ----------------------------------------------------------------------------- slow tier
 
-#: Seconds the multi-device subprocess may take from its start (then it is killed).
+
+@pytest.mark.slow
+def test_every_method(full_study):
+    _check_fields(full_study, STUDY_METHODS)
+    assert full_study.info["map_mode"] == {
+        **{m: "vmap" for m in STUDY_METHODS},
+        **{m: "map" for m in ("refined", "refined_paper")},
+    }
+    for metric in ("sigma_sum", "rotation_X_deg", "rotation_Z_deg"):
+        values = full_study[metric]
+        pooled = np.median(
+            np.moveaxis(values, 1, 0).reshape(len(N_POSES), len(STUDY_METHODS), -1), -1
+        )
+        assert np.all(pooled[1] < pooled[0]), (metric, pooled)
+
+
+@pytest.mark.slow
+def test_every_method_exact_without_noise():
+    kw = dict(DEFAULT, n_poses=(4,), trials=CHUNK)
+    _check_exact(run_study(_key(), noise=jaxcal.NO_NOISE, **kw), 4)
+
+
+#: Seconds the multi-device subprocess may take (then it is killed: a hang fails the test).
 SHARDED_TIMEOUT = 420
 
 _SHARDED_SCRIPT = textwrap.dedent(
@@ -407,67 +425,57 @@ _SHARDED_SCRIPT = textwrap.dedent(
     jax.config.update("jax_enable_x64", True)
     jax.config.update("jax_numpy_rank_promotion", "raise")
     jax.config.update("jax_numpy_dtype_promotion", "strict")
-    jax.config.update("jax_disable_most_optimizations", {noopt})
-    from jaxcal.studies._montecarlo import run_study
+    import numpy as np
+    from jaxcal import run_study
     assert len(jax.devices()) == 2, jax.devices()
-    kw = dict(n_poses=(4,), trials={trials}, chunk_size={chunk}, progress=False)
-    dispatch = run_study(jax.random.key({key}), methods=("kronecker", "refined"), **kw)
-    spmd = run_study(jax.random.key({key}), methods=("kronecker",), shard_mode="spmd", **kw)
-    # Large vmapped batches of LAPACK-using solvers on both devices (3000 problems per n):
-    # launched on the two devices at once they deadlocked XLA:CPU; dispatch now runs
-    # vmapped programs one device after the other.
+    kw = dict(n_poses=(3,), trials={trials}, chunk_size={chunk}, progress=False,
+              methods=("kronecker", "refined"))
+    key = jax.random.key({key})
+    single = run_study(key, devices=jax.devices()[:1], **kw)
+    dispatch = run_study(key, **kw)
+    spmd = run_study(key, shard_mode="spmd", **dict(kw, methods=("kronecker",)))
+    # Large vmapped batches of LAPACK-using solvers on both devices at once.
     big = run_study(jax.random.key(1), methods=("kronecker", "dual_quaternion"),
                     n_poses=(3, 30), trials=1000, pad_poses=True, progress=False)
-    import numpy as np
     assert np.all(np.isfinite(big.sigma_sum)), "non-finite errors in the large study"
-    # Where loading the program on the other device fails, it is compiled there.
-    import jaxcal.studies._montecarlo as mc
-    mc.copy_to_device = lambda compiled, device: None
-    fallback = run_study(jax.random.key({key}), methods=("kronecker",), **kw)
-    dispatch.save(sys.argv[1] + "/dispatch.npz")
-    spmd.save(sys.argv[1] + "/spmd.npz")
-    fallback.save(sys.argv[1] + "/fallback.npz")
-    modes = [dispatch.info["shard_mode"], dispatch.info["devices"], spmd.info["shard_mode"],
-             dispatch.info["timings"]["copied_executables"],
-             fallback.info["timings"]["copied_executables"]]
-    print(json.dumps(modes))
+    for name, r in [("single", single), ("dispatch", dispatch), ("spmd", spmd)]:
+        r.save(sys.argv[1] + f"/{{name}}.npz")
+    print(json.dumps([single.info["shard_mode"], dispatch.info["shard_mode"],
+                      dispatch.info["devices"], spmd.info["shard_mode"]]))
     """
 )
 
 
-def test_sharded_two_cpu_devices_subprocess(study, sharded_run):
-    """MULTI-DEVICE (subprocess, 2 fake CPU devices, hard timeout: a hang fails the test).
+@pytest.mark.slow
+def test_sharded_two_cpu_devices_subprocess(tmp_path):
+    """MULTI-DEVICE (subprocess, 2 CPU devices, hard timeout: a hang fails the test).
 
-    Per-device dispatch (the CPU default) must reproduce the single-device study exactly,
-    the refinement included, also where the program cannot be loaded on the second device
-    and is compiled there instead, and must finish a large vmapped study (3000 problems per n)
-    of two LAPACK-using solvers; SPMD sharding over a Mesh is checked on a linear solver
-    (small batches: large vmapped ones hung under SPMD on 2 fake CPU devices).
-    Skipped with ``JAXCAL_SKIP_MULTIDEVICE=1``.
+    Per-device dispatch (one program compiled per device) reproduces the one-device study:
+    the lax.map-ped refinement bit for bit, the vmapped Kronecker solve to round-off; it
+    finishes a large vmapped study (3000 problems per n) of two LAPACK-using solvers on both
+    devices at once; SPMD sharding over a Mesh agrees with one device on a linear solver.
     """
-    if sharded_run is None:
-        pytest.skip("JAXCAL_SKIP_MULTIDEVICE is set")
-    proc, out, started = sharded_run
-    timeout = SHARDED_TIMEOUT - (time.monotonic() - started)
+    script = _SHARDED_SCRIPT.format(trials=TRIALS, chunk=CHUNK, key=KEY)
+    env = dict(os.environ, JAX_PLATFORMS="cpu")
+    env["XLA_FLAGS"] = (
+        env.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count=2"
+    ).strip()
     try:
-        stdout, stderr = proc.communicate(timeout=max(timeout, 1.0))
+        proc = subprocess.run(
+            [sys.executable, "-c", script, str(tmp_path)],
+            env=env,
+            capture_output=True,
+            text=True,
+            timeout=SHARDED_TIMEOUT,
+        )
     except subprocess.TimeoutExpired:
-        proc.kill()
-        proc.communicate()
         pytest.fail(f"sharded study did not finish in {SHARDED_TIMEOUT} s (hang?)")
-    assert proc.returncode == 0, stderr[-4000:]
-    modes = json.loads(stdout.strip().splitlines()[-1])
-    assert modes[0] == "dispatch" and len(modes[1]) == 2 and modes[2] == "spmd"
-    # Each method's program compiled once, loaded on the second device (jaxcal.studies._executables):
-    # the results below are then the copies' on device 1.
-    assert modes[3] == 2
-    assert modes[4] == 0  # copy_to_device made to fail: compiled on each device instead
-    dispatch = StudyResult.load(out / "dispatch.npz")
-    spmd = StudyResult.load(out / "spmd.npz")
-    fallback = StudyResult.load(out / "fallback.npz")
-    _same(fallback, dispatch, atol=0, rtol=0, methods=("kronecker",), n=(4,))
-    # Round-off of a differently batched program (see test_map_and_vmap_agree), and the LM
-    # started from it.
-    _same(dispatch, study, atol=1e-10, rtol=1e-10, methods=("kronecker",), n=(4,))
-    _same(dispatch, study, atol=1e-9, rtol=1e-9, methods=("refined",), n=(4,))
-    _same(spmd, study, atol=1e-10, rtol=1e-10, methods=("kronecker",), n=(4,))
+    assert proc.returncode == 0, proc.stderr[-4000:]
+    modes = json.loads(proc.stdout.strip().splitlines()[-1])
+    assert modes[0] == "single" and modes[1] == "dispatch" and len(modes[2]) == 2
+    assert modes[3] == "spmd"
+    single, dispatch, spmd = (StudyResult.load(tmp_path / f"{m}.npz") for m in
+                              ("single", "dispatch", "spmd"))  # fmt: skip
+    _same(dispatch, single, methods=("refined",))  # bit for bit
+    _same(dispatch, single, atol=1e-10, rtol=1e-10, methods=("kronecker",))
+    _same(spmd, single, atol=1e-10, rtol=1e-10, methods=("kronecker",))

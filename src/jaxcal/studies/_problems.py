@@ -88,6 +88,7 @@ def study_problems(
     conditions: Sequence[str] = NOISE_CONDITIONS,
     noise: NoiseModel = PAPER_NOISE,
     start: int = 0,
+    compiler_options: Mapping | None = None,
     **sim_kwargs,
 ):
     """The problems :func:`jaxcal.run_study` solves for ``n`` poses.
@@ -103,6 +104,8 @@ def study_problems(
     - `trials`: how many trials, from ``start``.
     - `conditions`: noise on ``"A"``, ``"B"`` or ``"AB"``.
     - `noise`: the amplitudes (:data:`jaxcal.PAPER_NOISE` by default).
+    - `compiler_options`: XLA options for the simulation's program (``None``: XLA's
+      defaults; :func:`jaxcal.run_study` uses its ``"simulate"`` options).
     - `sim_kwargs`: more keywords of :func:`jaxcal.simulate_problem` (:data:`SIM_KEYWORDS`).
 
     **Returns:**
@@ -112,7 +115,12 @@ def study_problems(
     """
     keys = trial_keys(key, start, start + trials)
     out = simulate_chunk(
-        keys, noise, n=int(n), conditions=tuple(conditions), options=sim_options(sim_kwargs)
+        keys,
+        noise,
+        n=int(n),
+        conditions=tuple(conditions),
+        options=sim_options(sim_kwargs),
+        compiler_options=freeze_options(compiler_options),
     )
     C = len(conditions)
     return tuple(x.reshape(C, trials, *x.shape[1:]) for x in out)
