@@ -13,16 +13,26 @@ Sections (``--sections``, comma-separated; default all):
 * ``precision``: float32 vs float64 on the same simulated problems (paper's noise), per
   method: the ratio of the median errors.
 
-Everything runs in float64 (x64 enabled) on the default device unless stated. Sizes:
-``--quick`` shrinks every section to a few minutes on a small CPU. Examples::
+Everything runs in float64 (x64 enabled) on the default devices unless stated. Sizes:
+``--quick`` shrinks every section to a few minutes on a small CPU. Compile settings are this
+script's choice, passed to :func:`jaxcal.run_study` as opt-ins: ``--options default``
+(XLA's defaults) or ``--options tuned`` (:data:`TUNED`: per-program XLA:CPU options), and
+``--compile-threads`` (default 2). The printed tables are also written to
+``benchmarks/results/montecarlo.md`` (``--out``). Examples::
 
     python benchmarks/bench_montecarlo.py --quick
     python benchmarks/bench_montecarlo.py --sections figure1 --trials 1000
+    python benchmarks/bench_montecarlo.py --sections figure1 --trials 1000 --options tuned
     python benchmarks/bench_montecarlo.py --sections modes --n-poses 5,30 --trials 300
 """
 
 import argparse
+import contextlib
+import datetime
+import io
+import sys
 import time
+from pathlib import Path
 
 import jax
 
@@ -31,9 +41,8 @@ jax.config.update("jax_enable_x64", True)
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
-from jaxcal.studies._montecarlo import (  # noqa: E402
+from jaxcal.studies import (  # noqa: E402
     STUDY_METHODS,
-    STUDY_REFINED_METHODS,
     run_study,
     study_function,
     study_problems,
@@ -42,6 +51,21 @@ from jaxcal.studies._montecarlo import (  # noqa: E402
 FULL_N = tuple(range(3, 31))
 FULL_TRIALS = 1000
 CONDITIONS = ("A", "B", "AB")
+REFINED = ("refined", "refined_paper")
+RESULTS = Path(__file__).resolve().parent / "results" / "montecarlo.md"
+
+#: XLA:CPU options per program for ``--options tuned``: the older fusion code generator for
+#: every program, optimisation level 1 for the cheap-to-run linear solvers, level 0 for the
+#: simulation (its compile dominates its run).
+_OLD_FUSION = {"xla_cpu_use_fusion_emitters": False}
+TUNED = {
+    **{m: {**_OLD_FUSION, "xla_backend_optimization_level": 1}
+       for m in ("dual_quaternion", "kronecker", "zhuang")},
+    **{m: dict(_OLD_FUSION) for m in ("shah", "refined", "refined_paper")},
+    "simulate": {**_OLD_FUSION, "xla_backend_optimization_level": 0},
+}  # fmt: skip
+#: The settings of this run (set by :func:`main`): keywords for ``run_study``.
+SETTINGS: dict = {"method_compiler_options": None, "compile_threads": 2}
 
 
 def _table(headers, rows, fmts=None):
@@ -56,9 +80,10 @@ def _table(headers, rows, fmts=None):
     print()
 
 
-def _timed_compile(fn, args):
+def _timed_compile(fn, args, method):
+    options = (SETTINGS["method_compiler_options"] or {}).get(method)
     t0 = time.perf_counter()
-    exe = jax.jit(fn).lower(*args).compile()
+    exe = jax.jit(fn).lower(*args).compile(options)
     return exe, time.perf_counter() - t0
 
 
@@ -94,6 +119,7 @@ def bench_figure1(n_poses, trials, methods, pad=True):
         methods=methods,
         progress=False,
         pad_poses=pad,
+        **SETTINGS,
     )
     timings = result.info["timings"]
     compile_s = timings["compile_wall"]  # tracing + waiting (compiles overlap the rest)
@@ -103,7 +129,6 @@ def bench_figure1(n_poses, trials, methods, pad=True):
         f"wall {result.seconds:.1f} s = compile {compile_s:.1f} s + solve {run_s:.1f} s "
         f"+ simulate (compile + run) {sim_s:.1f} s + overhead "
         f"{result.seconds - compile_s - run_s - sim_s:.1f} s"
-        + f" ({timings.get('copied_executables', 0)} executables copied to another device)"
     )
     problems = len(CONDITIONS) * trials
     rows = []
@@ -162,7 +187,7 @@ def bench_figure1(n_poses, trials, methods, pad=True):
 def bench_modes(n_poses, trials, groups=(1, 8, 32)):
     print(f"== vmap vs lax.map for the refinements ({len(CONDITIONS)} x {trials} problems per n)")
     rows = []
-    for method in STUDY_REFINED_METHODS:
+    for method in REFINED:
         for n in n_poses:
             args = _problems(n, trials)
             L = args[0].shape[0]
@@ -171,7 +196,7 @@ def bench_modes(n_poses, trials, groups=(1, 8, 32)):
                 if mode == "map" and L % b:
                     continue
                 fn = study_function(method, mode, b or 1)
-                exe, compile_s = _timed_compile(fn, args)
+                exe, compile_s = _timed_compile(fn, args, method)
                 run_s = _time_run(exe, args, repeat=1)
                 base = run_s if base is None else base
                 label = "vmap" if mode == "vmap" else f"map, groups of {b}"
@@ -201,13 +226,13 @@ def bench_scaling(batches, ns, refined_batches, n_fixed=10, L_fixed=384):
         cases = [(n_fixed, L) for L in batches] + [(n, L_fixed) for n in ns if n != n_fixed]
         for n, L in cases:
             args = _problems(n, L // len(CONDITIONS))
-            exe, compile_s = _timed_compile(study_function(method, "vmap"), args)
+            exe, compile_s = _timed_compile(study_function(method, "vmap"), args, method)
             run_s = _time_run(exe, args, repeat=5)
             rows.append((method, "vmap", n, L, compile_s, 1e3 * run_s, 1e6 * run_s / L / n,
                          _memory(exe)))  # fmt: skip
     for L in refined_batches:
         args = _problems(n_fixed, L // len(CONDITIONS))
-        exe, compile_s = _timed_compile(study_function("refined", "map", 8), args)
+        exe, compile_s = _timed_compile(study_function("refined", "map", 8), args, "refined")
         run_s = _time_run(exe, args, repeat=1)
         rows.append(("refined", "map/8", n_fixed, L, compile_s, 1e3 * run_s,
                      1e6 * run_s / L / n_fixed, _memory(exe)))  # fmt: skip
@@ -223,7 +248,7 @@ def bench_scaling(batches, ns, refined_batches, n_fixed=10, L_fixed=384):
 
 def bench_precision(n_poses, trials, methods):
     print(f"== float32 vs float64 on the same problems ({trials} trials x 3 conditions per n)")
-    kw = dict(n_poses=n_poses, trials=trials, progress=False)
+    kw = dict(n_poses=n_poses, trials=trials, progress=False, **SETTINGS)
     f64 = run_study(jax.random.key(7), methods=methods, **kw)
     rows = []
     for m, method in enumerate(methods):
@@ -264,11 +289,52 @@ def main(argv=None):
         action="store_true",
         help="figure1: one program per (n, method) instead of padding every n to the largest",
     )
+    p.add_argument(
+        "--options",
+        choices=("default", "tuned"),
+        default="default",
+        help="XLA compile options: XLA's defaults, or TUNED (per-program XLA:CPU options)",
+    )
+    p.add_argument("--compile-threads", type=int, default=2, help="run_study(compile_threads=)")
+    p.add_argument("--out", type=Path, default=RESULTS, help="markdown file for the tables")
     args = p.parse_args(argv)
+    SETTINGS["method_compiler_options"] = TUNED if args.options == "tuned" else None
+    SETTINGS["compile_threads"] = args.compile_threads
+    buffer = io.StringIO()
+    with contextlib.redirect_stdout(_Tee(sys.stdout, buffer)):
+        _run(args)
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    command = "python benchmarks/bench_montecarlo.py " + " ".join(argv or sys.argv[1:])
+    stamp = datetime.datetime.now(datetime.UTC).strftime("%Y-%m-%d %H:%M UTC")
+    args.out.write_text(
+        f"# Monte Carlo study benchmark\n\n`{command.strip()}` ({stamp})\n\n"
+        f"```\n{buffer.getvalue().rstrip()}\n```\n"
+    )
+    print(f"tables written to {args.out}")
+
+
+class _Tee(io.TextIOBase):
+    """Writes to several streams (the terminal and the report)."""
+
+    def __init__(self, *streams):
+        self.streams = streams
+
+    def write(self, text):
+        for stream in self.streams:
+            stream.write(text)
+        return len(text)
+
+    def flush(self):
+        for stream in self.streams:
+            stream.flush()
+
+
+def _run(args):
     methods = tuple(args.methods.split(","))
     n_arg = tuple(int(v) for v in args.n_poses.split(",")) if args.n_poses else None
     sections = args.sections.split(",")
     print(f"jax {jax.__version__}, devices {jax.devices()}, float64")
+    print(f"compile options: {args.options}, compile threads: {args.compile_threads}")
     print()
     if "figure1" in sections:
         n = n_arg or ((5, 10, 30) if args.quick else FULL_N)

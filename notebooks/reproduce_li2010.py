@@ -31,14 +31,22 @@
 # errors, noise scales estimated, noise frame chosen by leave-one-out errors) and with
 # `weighting="paper"` (*refined_paper*: the paper's own `E` minimised).
 #
+# **How to run.** The notebook is a plain Python file in jupytext's percent format:
+#
+# ```
+# pip install -e '.[test]'            # jaxcal with matplotlib, jupytext and nbclient
+# python notebooks/reproduce_li2010.py                     # as a script, or
+# jupytext --to notebook --execute notebooks/reproduce_li2010.py   # as an .ipynb
+# ```
+#
+# (`tests/test_notebook.py` runs it small in the slow test tier: `pytest -m slow`.)
+#
 # Budget: `TRIALS` trials per (condition, `n`) come from `$JAXCAL_NOTEBOOK_TRIALS`
 # (default 200), the numbers of poses from `$JAXCAL_NOTEBOOK_N_POSES` (comma-separated)
 # and the real data sets of Table 1 from `$JAXCAL_NOTEBOOK_DATASETS` (comma-separated, of
-# `tabb_ds1`, `ali2019_kuka`), so CI can run the notebook small. The default size takes a
-# while on a small CPU: on the 2-core development machine the default refinement costs
-# ~3-5 ms per problem (every `n` padded to the largest, see below; the paper-weighted one
-# ~0.1-1 ms), and XLA compiles each method once (~6 s for the default refinement, 1-5 s
-# for the others).
+# `tabb_ds1`, `ali2019_kuka`), so CI can run the notebook small. Most of a small run is
+# XLA compiling each method's program once; the default refinement is the most expensive
+# method to compile and to run.
 #
 # Every method solves the very same simulated problems (common random numbers), so the
 # comparisons below are paired.
@@ -69,10 +77,14 @@ print(f"TRIALS = {TRIALS}, N_POSES = {N_POSES}, devices = {jax.devices()}")
 #
 # `pad_poses=True`: every trial is simulated once with the largest `n`, and the problem
 # with `n` poses is its first `n` poses, the others given pose weight 0 (`weights=`), so
-# there is one compiled program per method, vmapped (or `lax.map`ped, for the default
-# refinement on CPU) over all trials of all three conditions. (With JAX's partitionable
-# random numbers the first `n` poses are exactly the poses drawn for `n`: the same problems
-# as without padding.)
+# there is one compiled program per method, vmapped (or `lax.map`ped, for the two
+# refinements) over all trials of all three conditions. (With JAX's partitionable random
+# numbers the first `n` poses are exactly the poses drawn for `n`: the same problems as
+# without padding.)
+#
+# Compile settings are the caller's choice, never the library's: here two worker threads
+# compile the methods' programs while the next ones are traced (`compile_threads=2`), and
+# XLA's default compile options are kept (`compiler_options=None`).
 
 # %%
 result = run_study(
@@ -82,6 +94,7 @@ result = run_study(
     methods=METHODS,
     trials=TRIALS,
     pad_poses=True,
+    compile_threads=2,
 )
 timings = result.info["timings"]
 print(
@@ -173,8 +186,7 @@ for better, worse in CLAIMS:
 #
 # The cell after this one states the outcome for the run you are looking at, computed from
 # the tables above. What we saw in our own run (same key, every method at 1000 trials for
-# n = 3, 5, 10, 15, 20, 25, 30, on 2 CPU devices in 39 s; jaxcal at commit 5b95b96;
-# numbers are medians). An earlier run of this notebook (commit 60a34d6, before the
+# n = 3, 5, 10, 15, 20, 25, 30; jaxcal at commit 5b95b96; numbers are medians). An earlier run of this notebook (commit 60a34d6, before the
 # Kronecker translations were re-solved given the projected `R_Z`) had the first claim the
 # other way round: dual quaternion lower in all 21 cells, 3.19 against Kronecker's 3.70 at
 # n = 30, noise on A.

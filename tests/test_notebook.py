@@ -2,7 +2,8 @@
 
 The notebook reads its budget from the environment; here 10 trials, one number of poses
 and one real data set. Most of the time is XLA compiling the refinement (once for the
-study, twice for the data set: two weightings). Skip with ``JAXCAL_SKIP_NOTEBOOK=1``.
+study, twice for the data set: two weightings), so it is in the slow tier
+(``pytest -m slow tests/test_notebook.py``). Skip with ``JAXCAL_SKIP_NOTEBOOK=1``.
 """
 
 import os
@@ -69,6 +70,7 @@ def _text(nb) -> str:
     return "\n".join(out)
 
 
+@pytest.mark.slow
 def test_notebook_executes(tmp_path):
     if os.environ.get("JAXCAL_SKIP_NOTEBOOK"):
         pytest.skip("JAXCAL_SKIP_NOTEBOOK is set")

@@ -116,7 +116,8 @@ def run_study(
     ``Z`` and :func:`jaxcal.studies.pose_errors` compares them with the truth. Trial ``i``
     uses the key ``fold_in(key, i)`` for every condition, ``n`` and method (common random
     numbers: the methods solve the very same problems, and a study with fewer trials is a
-    prefix of one with more, whatever the chunking).
+    prefix of one with more, whatever the chunking). ``notebooks/reproduce_li2010.py``
+    reproduces the paper's Figure 1 with it (:func:`jaxcal.plot_figure1`).
 
     **Arguments:**
 
