@@ -30,6 +30,12 @@ FIELDS = ("A", "B", "A_true", "B_true", "X", "Z")
 N = 8
 TRIALS = 4
 M = 20000  # sample size of the statistical tests
+#: XLA options that compile fast (the tests' choice: the simulator's programs are large).
+FAST = {"xla_backend_optimization_level": 0, "xla_cpu_use_fusion_emitters": False}
+
+
+def _jit(fn, **kwargs):
+    return jax.jit(fn, compiler_options=FAST, **kwargs)
 
 
 def _rz(t):
@@ -249,7 +255,7 @@ def test_determinism():
 def test_simulate_batch_shapes_and_trials():
     key = jax.random.key(13)
     # jit: one compilation instead of eager vmap's many per-primitive ones.
-    batch = jax.jit(simulate_batch, static_argnums=(1, 2))(
+    batch = _jit(simulate_batch, static_argnums=(1, 2))(
         key, TRIALS, N, noise=NoiseModel(kind="gaussian_tangent")
     )
     assert isinstance(batch, SimulatedProblem)
@@ -257,7 +263,7 @@ def test_simulate_batch_shapes_and_trials():
         assert getattr(batch, name).shape == (TRIALS, N, 4, 4)
     assert batch.X.shape == (TRIALS, 4, 4) and batch.Z.shape == (TRIALS, 4, 4)
     assert not np.allclose(np.asarray(batch.X[0]), np.asarray(batch.X[1]))
-    single = simulate_problem(
+    single = _jit(simulate_problem, static_argnums=(1,))(
         jax.random.split(key, TRIALS)[2], N, noise=NoiseModel(kind="gaussian_tangent")
     )
     for name in FIELDS:
@@ -266,7 +272,7 @@ def test_simulate_batch_shapes_and_trials():
         )
     # perturb_poses broadcasts over leading batch dims; zero amplitude is (almost) identity.
     T = batch.A_true  # (TRIALS, N, 4, 4)
-    perturb = jax.jit(perturb_poses)
+    perturb = _jit(perturb_poses)
     for kind in ("uniform_euler", "gaussian_tangent"):
         off = NoiseModel(kind=kind, rotation=0.0, translation=0.0)
         np.testing.assert_allclose(
@@ -294,7 +300,7 @@ def test_geometry_of_ground_truth():
 
 
 def test_jit_float32_and_vmap_over_noise_level():
-    f = jax.jit(simulate_problem, static_argnames=("n", "condition", "dtype"))
+    f = _jit(simulate_problem, static_argnames=("n", "condition", "dtype"))
     p32 = f(jax.random.key(15), n=N, condition="B", dtype=jnp.float32)
     for name in FIELDS:
         assert getattr(p32, name).dtype == jnp.float32
@@ -304,8 +310,8 @@ def test_jit_float32_and_vmap_over_noise_level():
     # Noise amplitudes are pytree leaves: sweep noise levels (and keys) with vmap.
     levels = jnp.array([0.0, 0.5, 1.0, 2.0])
     keys = jax.random.split(jax.random.key(16), TRIALS)
-    swept = jax.vmap(
-        lambda k, r: simulate_problem(k, N, noise=NoiseModel(rotation=r, translation=r))
+    swept = _jit(
+        jax.vmap(lambda k, r: simulate_problem(k, N, noise=NoiseModel(rotation=r, translation=r)))
     )(keys, levels)
     dev = jnp.max(jnp.abs(swept.A - swept.A_true), axis=(1, 2, 3))
     assert float(dev[0]) < 1e-12
