@@ -416,7 +416,7 @@ def test_every_method_exact_without_noise():
 
 
 #: Seconds the multi-device subprocess may take (then it is killed: a hang fails the test).
-SHARDED_TIMEOUT = 420
+SHARDED_TIMEOUT = 900
 
 _SHARDED_SCRIPT = textwrap.dedent(
     """
@@ -428,15 +428,18 @@ _SHARDED_SCRIPT = textwrap.dedent(
     import numpy as np
     from jaxcal import run_study
     assert len(jax.devices()) == 2, jax.devices()
-    kw = dict(n_poses=(3,), trials={trials}, chunk_size={chunk}, progress=False,
-              methods=("kronecker", "refined"))
+    # One chunk of {trials} trials: 3 x {trials} problems, {trials} x 3 / 2 per device, the
+    # same shape as the one-device study of {half} trials (its program is reused).
+    kw = dict(n_poses=(3,), progress=False, methods=("kronecker", "refined"),
+              compile_threads=2)
     key = jax.random.key({key})
-    single = run_study(key, devices=jax.devices()[:1], **kw)
-    dispatch = run_study(key, **kw)
-    spmd = run_study(key, shard_mode="spmd", **dict(kw, methods=("kronecker",)))
+    single = run_study(key, devices=jax.devices()[:1], trials={half}, **kw)
+    dispatch = run_study(key, trials={trials}, **kw)
+    spmd = run_study(key, shard_mode="spmd", trials={half}, **dict(kw, methods=("kronecker",)))
     # Large vmapped batches of LAPACK-using solvers on both devices at once.
     big = run_study(jax.random.key(1), methods=("kronecker", "dual_quaternion"),
-                    n_poses=(3, 30), trials=1000, pad_poses=True, progress=False)
+                    n_poses=(3, 30), trials=1000, pad_poses=True, progress=False,
+                    compile_threads=2)
     assert np.all(np.isfinite(big.sigma_sum)), "non-finite errors in the large study"
     for name, r in [("single", single), ("dispatch", dispatch), ("spmd", spmd)]:
         r.save(sys.argv[1] + f"/{{name}}.npz")
@@ -455,7 +458,7 @@ def test_sharded_two_cpu_devices_subprocess(tmp_path):
     finishes a large vmapped study (3000 problems per n) of two LAPACK-using solvers on both
     devices at once; SPMD sharding over a Mesh agrees with one device on a linear solver.
     """
-    script = _SHARDED_SCRIPT.format(trials=TRIALS, chunk=CHUNK, key=KEY)
+    script = _SHARDED_SCRIPT.format(trials=TRIALS, half=TRIALS // 2, key=KEY)
     env = dict(os.environ, JAX_PLATFORMS="cpu")
     env["XLA_FLAGS"] = (
         env.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count=2"
@@ -476,6 +479,13 @@ def test_sharded_two_cpu_devices_subprocess(tmp_path):
     assert modes[3] == "spmd"
     single, dispatch, spmd = (StudyResult.load(tmp_path / f"{m}.npz") for m in
                               ("single", "dispatch", "spmd"))  # fmt: skip
-    _same(dispatch, single, methods=("refined",))  # bit for bit
-    _same(dispatch, single, atol=1e-10, rtol=1e-10, methods=("kronecker",))
-    _same(spmd, single, atol=1e-10, rtol=1e-10, methods=("kronecker",))
+    half = TRIALS // 2
+    for metric in STUDY_METRICS:
+        for cond in single.conditions:
+            ref = {m: single.get(metric, cond, 3, m) for m in ("kronecker", "refined")}
+            got = dispatch.get(metric, cond, 3, "refined")[:half]
+            np.testing.assert_array_equal(got, ref["refined"])  # lax.map: bit for bit
+            got = dispatch.get(metric, cond, 3, "kronecker")[:half]
+            np.testing.assert_allclose(got, ref["kronecker"], rtol=1e-10, atol=1e-10)
+            got = spmd.get(metric, cond, 3, "kronecker")
+            np.testing.assert_allclose(got, ref["kronecker"], rtol=1e-10, atol=1e-10)

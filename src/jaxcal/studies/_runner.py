@@ -143,7 +143,7 @@ def run_study(
     - `checkpoint`: a path the result so far is saved to after every chunk
       (:meth:`StudyResult.save`).
     - `solve_dtype`: solve the simulated problems in this precision (e.g. ``jnp.float32``);
-      the errors are measured in the simulation's.
+      the errors are computed in the simulation's dtype.
     - `pad_poses`: simulate every trial once with ``max(n_poses)`` poses and solve the
       problem with ``n`` poses as its first ``n`` poses, the others of weight 0: one program
       per method instead of one per ``(n, method)``; the same problems as without padding.
