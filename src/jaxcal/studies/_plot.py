@@ -63,14 +63,26 @@ def plot_figure1(
 ):
     """Median error against the number of poses, one panel per noise condition.
 
-    ``result``: a :class:`jaxcal.StudyResult`. ``statistic``: one of its metrics
-    (``"sigma_sum"``, the paper's ``sigma_1 + sigma_2``, by default; ``"sigma_1"``,
-    ``"sigma_2"``, ``"rotation_X_deg"``, ...). One line per method (the median over the
-    trials) with a shaded band between the ``bands`` percentiles (``None``: no band); x is
-    the number of poses, y is log-scaled unless ``logy=False``.
+    Li, Wang & Wu (2010), Figure 1: for each method the median over the trials of an error
+    of the estimated ``X`` (hand-eye) or ``Z`` (robot-world) of ``A_i X = Z B_i``, against
+    the number of poses ``n``, with a shaded band between two percentiles.
 
-    ``ax``: a sequence of one Axes per condition to draw into; or ``fig``: a Figure to add
-    the panels to; neither: a new ``pyplot`` figure. Returns the Figure.
+    **Arguments:**
+
+    - `result`: a :class:`jaxcal.StudyResult`.
+    - `statistic`: one of its metrics (default ``"sigma_sum"``, the paper's
+      ``sigma_1 + sigma_2``; or ``"sigma_1"``, ``"sigma_2"``, ``"rotation_X_deg"``, ...).
+    - `methods`, `conditions`: subsets to draw (default: all of the result's).
+    - `bands`: the percentiles of the band (``None``: no band).
+    - `ax`: a sequence of one Axes per condition to draw into; or `fig`: a Figure to add
+      the panels to; neither: a new ``pyplot`` figure.
+    - `logy`: log-scaled y axis; `sharey`: the panels share it (new panels only).
+
+    **Returns:**
+
+    The matplotlib Figure. ``ImportError`` naming ``jaxcal[plot]`` without matplotlib,
+    ``ValueError`` for a method or condition not in the result, ``KeyError`` for an unknown
+    statistic.
     """
     conditions = tuple(result.conditions if conditions is None else conditions)
     methods = tuple(result.methods if methods is None else methods)

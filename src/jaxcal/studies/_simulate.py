@@ -40,7 +40,7 @@ class NoiseModel(eqx.Module):
 
     * ``kind`` (static): ``"uniform_euler"`` (the paper's) or ``"gaussian_tangent"``.
     * ``rotation``: degrees. For ``uniform_euler`` the half-width ``a``: ``U(-a, a)`` is added
-      to each of the three Z-Y-Z Euler angles (:mod:`jaxcal._euler` convention,
+      to each of the three Z-Y-Z Euler angles (:func:`jaxcal.euler_zyz_to_matrix` convention,
       ``R = Rz(a) Ry(b) Rz(c)``). For ``gaussian_tangent`` the standard deviation of each
       component of the rotation vector ``omega``.
     * ``translation``: length units (mm by default). For ``uniform_euler`` the half-width
@@ -106,7 +106,16 @@ def perturb_poses(
       ``xi = (rho, omega)`` with ``rho ~ N(0, s^2 I3)``, ``omega ~ N(0, deg2rad(r)^2 I3)``;
       so ``se3_log(T^-1 T_noisy) = xi`` has covariance ``diag(s^2 I3, deg2rad(r)^2 I3)``.
 
-    Works for any leading batch shape, under ``jit``/``vmap``/``grad``; draws in ``T``'s dtype.
+    **Arguments:**
+
+    - `key`: a JAX PRNG key.
+    - `T`: poses ``T_a<-b`` (``x_a = R x_b + t``), ``(..., 4, 4)``.
+    - `noise`: the noise model (default :data:`PAPER_NOISE`).
+
+    **Returns:**
+
+    The perturbed poses, same shape and dtype as ``T`` (draws in ``T``'s dtype). Works for
+    any leading batch shape, under ``jit``/``vmap``/``grad``.
     """
     T = jnp.asarray(T)
     if not jnp.issubdtype(T.dtype, jnp.floating):
@@ -172,8 +181,18 @@ def simulate_problem(
     every noise level and condition, and the same ``A`` noise for conditions ``"A"`` and
     ``"AB"`` (common random numbers across Monte Carlo conditions).
 
-    ``dtype``: floating dtype of all outputs (default: JAX's default float). Jittable with
-    ``n``, ``dtype``, ``condition`` static (and ``rotation_spread`` when it is ``None``).
+    **Arguments:**
+
+    - `key`: a JAX PRNG key; `n`: the number of pose pairs.
+    - `noise`, `condition`: the noise model and the noisy side(s), see above.
+    - `rotation_spread` (degrees), `translation_scale`, `hand_eye_translation`,
+      `robot_world_translation` (length units): the geometry, see above.
+    - `dtype`: floating dtype of all outputs (default: JAX's default float).
+
+    **Returns:**
+
+    A :class:`SimulatedProblem` with ``A_true X = Z B_true``. Jittable with ``n``,
+    ``dtype``, ``condition`` static (and ``rotation_spread`` when it is ``None``).
     """
     dtype = jnp.zeros(()).dtype if dtype is None else jnp.dtype(dtype)
     condition = noise.condition if condition is None else condition
@@ -223,9 +242,16 @@ def simulate_problem(
 def simulate_batch(key: PRNGKeyArray, trials: int, n: int, **kwargs) -> SimulatedProblem:
     """``trials`` independent problems: :func:`simulate_problem` vmapped over split keys.
 
-    ``kwargs`` are those of :func:`simulate_problem`. Fields have shapes ``(trials, n, 4, 4)``
-    (``A``, ``B``, ``A_true``, ``B_true``) and ``(trials, 4, 4)`` (``X``, ``Z``); trial ``i``
-    equals ``simulate_problem(jax.random.split(key, trials)[i], n, **kwargs)``.
+    **Arguments:**
+
+    - `key`: a JAX PRNG key; `trials`: how many problems; `n`: pose pairs per problem.
+    - `kwargs`: those of :func:`simulate_problem`.
+
+    **Returns:**
+
+    A :class:`SimulatedProblem` with fields of shapes ``(trials, n, 4, 4)`` (``A``, ``B``,
+    ``A_true``, ``B_true``) and ``(trials, 4, 4)`` (``X``, ``Z``); trial ``i`` equals
+    ``simulate_problem(jax.random.split(key, trials)[i], n, **kwargs)``.
     """
     keys = jax.random.split(key, int(trials))
     return jax.vmap(lambda k: simulate_problem(k, n, **kwargs))(keys)
