@@ -4,8 +4,7 @@ Quaternions are scalar first, ``(w, x, y, z)``, everywhere. Poses are 4 x 4 homo
 matrices ``T_a<-b`` with ``x_a = R x_b + t``; arrays of poses are ``(..., n, 4, 4)``.
 """
 
-from . import _xla_workaround  # noqa: F401  (first: sets XLA_FLAGS before JAX starts)
-from . import io as io  # noqa: E402
+from . import io as io
 from .calibration import CAMERA_DIRECTIONS as CAMERA_DIRECTIONS
 from .calibration import FRAMES as FRAMES
 from .calibration import RESULTS as RESULTS

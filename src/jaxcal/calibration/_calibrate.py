@@ -15,9 +15,9 @@ from ..geometry._validate import (
     is_traced,
     pose_pairs_status,
 )
-from ..linear._jit_options import compile_options, filter_jit_with, fused_loops, fused_loops_as
 from ..linear._solution import prepare_pose_pairs, translation_scale
-from ..refinement._refine import NOISE_FRAMES, Loss, Weighting, refine
+from ..refinement._noise import NOISE_FRAMES, Loss, Weighting
+from ..refinement._refine import pad_poses, pose_bucket, refine
 from ..refinement._residuals import pose_residuals
 from ._status import RESULTS
 
@@ -149,18 +149,32 @@ def calibrate(
     check: bool = True,
     warn: bool = True,
 ) -> Calibration:
-    """Solve ``A_i X = Z B_i``: linear ``method``, then (by default) LM refinement.
+    """Solve ``A_i X = Z B_i``: a linear ``method``, then (by default) LM refinement.
 
-    ``method``: ``"kronecker"``, ``"dual_quaternion"``, ``"zhuang"`` or ``"shah"``.
-    ``refine_solution``: run :func:`jaxcal.refine` (with ``weighting``, ``loss`` and the other
-    keywords, see there); without it the covariance is that of the linearised problem at the
-    linear solution. ``weights`` (``(..., n)``): relative per-pose weights for both the
-    linear solver and the refinement; a pose of weight 0 is left out of the fit but still
-    gets its residuals (a held-out pose). Outside ``jit`` the poses are validated
-    (``ValueError`` naming the pose)
-    and a degenerate configuration triggers a warning naming the unobservable coordinates;
-    inside ``jit`` read ``status``. The solve itself is one jitted program, compiled once per
-    shape, dtype, method and options (inlined into a caller's ``jit``).
+    **Arguments:**
+
+    - `A`, `B`: ``(..., n, 4, 4)`` poses ``A_i``, ``B_i`` of ``A_i X = Z B_i`` (frames: see
+      the README); leading axes are a batch.
+    - `method`: ``"kronecker"``, ``"dual_quaternion"``, ``"zhuang"`` or ``"shah"``.
+    - `refine_solution`: run :func:`jaxcal.refine` (with `weighting`, `loss` and the other
+      keywords, see there); without it the covariance is that of the problem linearised at
+      the linear solution.
+    - `weights`: ``(..., n)`` relative pose weights for the linear solver and the
+      refinement; a pose of weight 0 is left out of the fit but still gets its residuals.
+    - `check`: validate the poses outside ``jit`` (``ValueError`` naming the pose).
+    - `warn`: warn (:class:`DegenerateCalibrationWarning`, naming the unobservable
+      coordinates) when the poses do not determine ``X`` and ``Z``; inside ``jit`` read
+      ``status``.
+
+    **Returns:**
+
+    A :class:`Calibration`, batch axes leading every field.
+
+    The pose axis is padded to :func:`jaxcal.refinement.pose_bucket` ``(n)`` poses (8, 16,
+    32, 64, 128, 256, then multiples of 256) with identity poses of weight 0, which change
+    no result; per-pose outputs are cut back to ``n``. The solve is one jitted program per
+    bucket, dtype, method and options (inlined into a caller's ``jit``); a leading batch
+    runs the program a caller's ``vmap`` runs.
     """
     from ..linear import LINEAR_METHODS
 
@@ -177,12 +191,11 @@ def calibrate(
         max_steps=int(max_steps) if refine_solution else 0,
         noise_frame=noise_frame,
     )
-    # One jitted program per method and options (refine's keyword checks raise while it
-    # is traced, with their messages).
-    top_level = compile_options(A, B, pose_weights)
-    calibrate_jitted = filter_jit_with(_calibrate_jitted, top_level)
-    fused = fused_loops(A, B, pose_weights, options=top_level)
-    cal = calibrate_jitted(A, B, pose_weights, method, weights is not None, fused, **options)
+    n = A.shape[-3]
+    A, B, pose_weights = pad_poses(A, B, pose_weights, pose_bucket(n))
+    cal = _calibrate_jitted(A, B, pose_weights, method, **options)
+    per_pose = lambda c: (c.rotation_residuals_deg, c.translation_residuals, c.weights)  # noqa: E731
+    cal = eqx.tree_at(per_pose, cal, tuple(x[..., :n] for x in per_pose(cal)))
     if warn and not is_traced(A, B, cal.X) and bool(jnp.any(cal.status == RESULTS.degenerate)):
         names = (
             cal.unobservable_names()
@@ -198,18 +211,15 @@ def calibrate(
     return cal
 
 
-def _calibrate_jitted(
-    A, B, pose_weights, method: str, weighted: bool, fused: bool, **options
-) -> Calibration:
-    """:func:`calibrate` after validation (one jitted program per method and options;
-    ``fused``: the LM loops' form, decided where ``calibrate`` was called, see
-    :func:`jaxcal._jit_options.fused_loops`)."""
+@eqx.filter_jit
+def _calibrate_jitted(A, B, pose_weights, method: str, **options) -> Calibration:
+    """:func:`calibrate` after validation and padding (one jitted program per shape, dtype,
+    method and options)."""
     from ..linear import LINEAR_METHODS
 
-    As, Bs = drop_unused_poses(A, B, pose_weights) if weighted else (A, B)
+    As, Bs = drop_unused_poses(A, B, pose_weights)
     X0, Z0 = LINEAR_METHODS[method](As, Bs, weights=pose_weights, check=False)
-    with fused_loops_as(fused):
-        ref = refine(As, Bs, X0, Z0, weights=pose_weights, check=False, **options)
+    ref = refine(As, Bs, X0, Z0, weights=pose_weights, check=False, **options)
     res = pose_residuals(A, B, ref.X, ref.Z)
     s = jnp.vectorize(translation_scale, signature="(n,4,4),(n,4,4),(n)->()")(As, Bs, pose_weights)
     rel, mask, degenerate = _unobservable(ref.information, s)

@@ -1,15 +1,7 @@
-"""Large batches of problems on CPU, solved a chunk of a few hundred at a time.
-
-A solver ``vmap``-ed over ten thousand problems runs each of its small operations over
-arrays of ten thousand matrices, which spill out of the CPU's caches. On a 2-core CPU
-(jax 0.10.2, float64, 10 000 problems, best of 7 interleaved, two runs) the Kronecker
-solver took 9.3-10.0 / 10.3-11.2 / 14.5-17.0 us per problem at n = 10 / 20 / 50
-``vmap``-ed over the whole batch, and 5.1-7.1 / 7.4-7.6 / 13.5-15.8 us as a ``lax.map``
-over chunks of 512 problems, each chunk ``vmap``-ed (chunks of 256: 6.5-7.9 / 8.5 /
-13.1-15.2 us, of 1024: 7.6-8.2 / 8.1-9.0 / 14.5-16.5 us). The chunks run one after the
-other (no two batched LAPACK kernels at once: see :mod:`jaxcal._xla_workaround`), so the
-batch is padded to equal chunks with copies of its last problem instead of leaving a
-remainder (which ``lax.map(batch_size=...)`` solves beside the loop).
+"""Large batches of problems solved a chunk at a time: a ``lax.map`` over equal chunks, each
+chunk ``vmap``-ed. Every problem gets the same computation as under a plain ``vmap``; the
+chunks bound the size of the arrays each small operation runs over (see
+``docs/design-refinement.md``).
 """
 
 import math
@@ -35,7 +27,8 @@ def map_in_chunks(fn: Callable, batch: tuple[int, ...], *args, chunk: int):
     """``fn`` applied to ``args`` flattened over their common leading ``batch`` axes, as a
     ``lax.map`` over equal chunks of at most ``chunk`` problems (``fn`` takes and returns
     arrays with a leading chunk axis); outputs reshaped back to ``batch``. One chunk: ``fn``
-    on the whole batch, on any backend."""
+    on the whole batch. The batch is padded to equal chunks with copies of its last problem
+    (no remainder solved beside the loop)."""
     size = math.prod(batch)
     count = -(-size // chunk)
     if count <= 1:
@@ -67,9 +60,9 @@ def map_each(fn: Callable, batch: tuple[int, ...], *args):
 def vectorize_pose_problems(single: Callable, A, B, w, chunked: bool = True):
     """``single((n,4,4), (n,4,4), (n,)) -> ((4,4), (4,4))`` over the batch axes of ``A``,
     ``B`` (``(*batch, n, 4, 4)``) and ``w`` (``(*batch, n)``): ``jnp.vectorize``, with
-    ``chunked`` in chunks of :func:`chunk_size` problems on CPU."""
+    ``chunked`` in chunks of :func:`chunk_size` problems (the same per-problem result)."""
     vec = jnp.vectorize(single, signature="(n,4,4),(n,4,4),(n)->(4,4),(4,4)")
     batch = A.shape[:-3]
-    if not chunked or jax.default_backend() != "cpu" or not batch:
+    if not chunked or not batch:
         return vec(A, B, w)
     return map_in_chunks(vec, batch, A, B, w, chunk=chunk_size(A.shape[-3]))

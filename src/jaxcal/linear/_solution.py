@@ -8,7 +8,6 @@ from jaxtyping import Array, Float
 
 from ..geometry._validate import as_pose_array, as_pose_weights, check_pose_pairs, drop_unused_poses
 from ._batching import vectorize_pose_problems
-from ._jit_options import compile_options, filter_jit_with
 
 
 class LinearSolution(eqx.Module):
@@ -46,13 +45,13 @@ def solve_batched(
     (the last argument: per-pose weights, see :func:`jaxcal._validate.as_pose_weights`).
 
     Validation (``check``) runs outside, the solve as one jitted program (cached per solver,
-    shape and dtype; inside a caller's ``jit`` it is inlined). ``chunked``: large batches on
-    CPU in chunks (:func:`jaxcal._chunks.vectorize_pose_problems`)."""
+    shape and dtype; inside a caller's ``jit`` it is inlined). ``chunked``: large batches in
+    chunks (:func:`jaxcal.linear._batching.vectorize_pose_problems`)."""
     A, B, w = prepare_pose_pairs(A, B, check, weights)
-    solve = filter_jit_with(_solve_jitted, compile_options(A, B, w))
-    return solve(single, A, B, w, weights is not None, chunked)
+    return _solve_jitted(single, A, B, w, weights is not None, chunked)
 
 
+@eqx.filter_jit
 def _solve_jitted(single: Callable, A, B, w, weighted: bool, chunked: bool) -> LinearSolution:
     if weighted:
         A, B = drop_unused_poses(A, B, w)

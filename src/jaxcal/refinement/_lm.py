@@ -1,46 +1,24 @@
-"""optimistix's Levenberg--Marquardt with a trust region that lets round-off pass.
+"""Levenberg--Marquardt for the refinement: a trust region that lets round-off pass, a
+Cholesky solver with a ridge ladder below float64, the LM on normal equations in closed
+form, a traced step limit and a residual with a dense Jacobian.
 
-The classical trust region accepts a step when the actual reduction of the loss is at least
-a fraction of the reduction its Gauss--Newton model predicts. At the optimum both are at the
-level of the loss's round-off, their ratio is noise, and steps are rejected one after the
-other (each shrinking the step size by 4) until the step is so small that an accepted one
-meets the step-size termination: measured on the paper's setting (n = 20), E converged to
-1e-14 relative within 4 steps, then 26 more steps were rejected. Under ``vmap`` every
-problem runs until the slowest stops, so a few such problems set the cost of the batch.
-
-:class:`RoundoffTrustRegion` additionally accepts a step (keeping the step size) when the
-model predicts a reduction below :data:`ROUNDOFF` (in units of the dtype's epsilon) of the
-loss and either the loss did not grow by more than that or the step is below the solver's
-own termination tolerance on ``y`` (``|dy| < atol + rtol |y|``, RMS): the iterate is then
-stationary to working precision, and the accepted step meets optimistix's Cauchy
-termination at once (or one step later). The second case is for whitened residuals: their
-loss is evaluated to about ``eps / sigma`` relative (``sigma`` the noise scale in the
-problem's normalised units), not ``eps``. Measured (``weighting="given"``, n = 10, noise
-1 mm / 0.3 deg): restarted at its own optimum, the LM rejected up to 21 steps in a row, each
-raising the loss by ~1e-12 (~100 eps of it) and shrinking the step by 4, until the step was
-1e-19; with the step-size case every restart stops after 2 steps, and from the linear start
-the slowest of 200 problems took 10 steps instead of 28.
-
-:class:`NormalEquationsLevenbergMarquardt` is the same Levenberg--Marquardt on residuals whose
-Gauss--Newton normal equations have a closed form (the refinement's whitened ``log(E_i)``):
-optimistix's LM linearises the residual at every step and lineax forms ``J^T J`` from it:
-one LM step of one problem at n = 30 took 43.3 us that way, 20.1 us in closed form.
+See ``docs/design-refinement.md`` for why each exists.
 """
 
 from collections.abc import Callable
 from functools import partial
 
 import equinox as eqx
-import equinox.internal as eqxi
 import jax
 import jax.flatten_util as jfu
 import jax.numpy as jnp
 import lineax as lx
 import optimistix as optx
 from jax.custom_derivatives import SymbolicZero
-from jax.scipy.linalg import cho_factor
+from jax.scipy.linalg import cho_factor, cho_solve
+from jaxtyping import Array
 
-from ..geometry._linalg import cholesky_solve, matvec, ridged_cholesky, upper_cholesky
+from ..geometry._linalg import ridged_cholesky
 
 #: Loss changes below this many epsilons of the loss count as round-off.
 ROUNDOFF = 64.0
@@ -55,128 +33,168 @@ def _dtype(y):
     return jnp.result_type(*jax.tree_util.tree_leaves(y))
 
 
-class RoundoffTrustRegion(optx.ClassicalTrustRegion):
-    """:class:`optimistix.ClassicalTrustRegion` that accepts steps that are round-off.
+class _TrustRegionState(eqx.Module):
+    step_size: Array
 
-    Its step size also keeps the dtype of ``y``: optimistix's starts as ``jnp.array(1.0)``
-    and is multiplied by array constants, float64 when x64 is enabled, which made the damped
-    system of a float32 problem mixed-precision (lineax refused it). ``rtol``, ``atol``: the
-    solver's termination tolerances on ``y`` (steps below them count as round-off when the
-    model predicts no reduction; 0 turns that case off).
+
+class RoundoffTrustRegion(optx.AbstractSearch):
+    """The classical trust region (optimistix's :class:`optimistix.ClassicalTrustRegion`
+    rule) that also accepts steps that are round-off.
+
+    A step ``d`` from ``y`` with predicted reduction ``p = g . d + d^T H d / 2`` (or
+    ``(|J d + r|^2 - |r|^2) / 2`` for residuals) and actual change ``f(y + d) - f(y)`` is
+    accepted when the change is at most ``low_cutoff p`` (and always on the first step);
+    the step size is multiplied by ``high_constant`` on a good step (change below
+    ``high_cutoff p``, ``p < 0``), kept on an accepted one, multiplied by ``low_constant``
+    on a rejected one. A rejected step whose predicted reduction is round-off
+    (``p >= -tol``, ``tol`` = :data:`ROUNDOFF` epsilons of the loss) is accepted after all,
+    keeping the step size, when the loss grew by at most ``tol`` or the step is below the
+    solver's tolerance on ``y`` (``rms(d / (atol + rtol |y + d|)) < 1``). The step size
+    keeps the dtype of ``y``.
+
+    **Arguments:**
+
+    - `rtol`, `atol`: the solver's termination tolerances on ``y`` (0 and 0 turn the
+      step-size case off).
+    - `high_cutoff`, `low_cutoff`, `high_constant`, `low_constant`: the classical rule's
+      constants (optimistix's defaults).
     """
 
     rtol: float = 0.0
     atol: float = 0.0
+    high_cutoff: float = 0.99
+    low_cutoff: float = 0.01
+    high_constant: float = 3.5
+    low_constant: float = 0.25
 
     def init(self, y, f_info_struct):
-        state = super().init(y, f_info_struct)
-        return eqx.tree_at(lambda s: s.step_size, state, state.step_size.astype(_dtype(y)))
+        del f_info_struct
+        return _TrustRegionState(step_size=jnp.array(1.0, _dtype(y)))
+
+    def predict_reduction(self, y_diff, f_info):
+        """The Gauss--Newton model's change of the loss for the step ``y_diff``."""
+        if isinstance(f_info, optx.FunctionInfo.EvalGradHessian):
+            grad = jfu.ravel_pytree(f_info.grad)[0]
+            hd = jfu.ravel_pytree(f_info.hessian.mv(y_diff))[0]
+            d = jfu.ravel_pytree(y_diff)[0]
+            return jnp.sum(d * (grad + 0.5 * hd))
+        if isinstance(f_info, optx.FunctionInfo.ResidualJac):
+            r = jfu.ravel_pytree(f_info.residual)[0]
+            jd = jfu.ravel_pytree(f_info.jac.mv(y_diff))[0]
+            return 0.5 * (jnp.sum((jd + r) ** 2) - jnp.sum(r**2))
+        raise ValueError("RoundoffTrustRegion needs a Hessian or a Jacobian of residuals")
 
     def step(self, first_step, y, y_eval, f_info, f_eval_info, state):
-        step_size, accept, result, new_state = super().step(
-            first_step, y, y_eval, f_info, f_eval_info, state
-        )
-        step_size = step_size.astype(_dtype(y))
-        f_min = f_info.as_min()
-        tol = roundoff_tolerance(f_min)
         y_diff = jax.tree_util.tree_map(lambda a, b: a - b, y_eval, y)
         predicted = self.predict_reduction(y_diff, f_info)
-        noise = f_eval_info.as_min() - f_min <= tol
+        f_min = f_info.as_min()
+        change = f_eval_info.as_min() - f_min
+        accept = change <= self.low_cutoff * predicted
+        good = (change < self.high_cutoff * predicted) & (predicted < 0) & ~first_step
+        accept = accept | first_step
+        mul = jnp.where(good, self.high_constant, 1)
+        mul = jnp.where(accept, mul, self.low_constant)
+        step_size = (mul * state.step_size).astype(_dtype(y))
+        tol = roundoff_tolerance(f_min)
+        noise = change <= tol
         if self.atol > 0 or self.rtol > 0:  # optimistix's Cauchy test on y
             scale = jax.tree_util.tree_map(lambda a: self.atol + self.rtol * jnp.abs(a), y_eval)
             relative = jax.tree_util.tree_map(lambda d, c: d / c, y_diff, scale)
             noise = noise | (optx.rms_norm(relative) < 1)
         stalled = noise & (predicted >= -tol) & ~accept
         step_size = jnp.where(stalled, state.step_size, step_size)
-        new_state = eqx.tree_at(lambda s: s.step_size, new_state, step_size)
-        return step_size, accept | stalled, result, new_state
+        return step_size, accept | stalled, optx.RESULTS.successful, _TrustRegionState(step_size)
 
 
-class LadderCholesky(lx.Cholesky):
-    """:class:`lineax.Cholesky` that, outside float64, factors with the smallest ridge of
-    :func:`jaxcal._small_linalg.ridged_cholesky`'s ladder that succeeds.
+class LadderCholesky(lx.AbstractLinearSolver):
+    """Cholesky solve of a positive semi-definite ``N x = b`` that, outside float64, factors
+    with the smallest ridge of :func:`jaxcal.geometry._linalg.ridged_cholesky`'s ladder that
+    succeeds (float64: LAPACK's plain factorisation, as :class:`lineax.Cholesky`).
 
-    The damped normal matrix ``J^T J + lambda I`` of a degenerate problem (rotations about
-    one axis) is singular up to ``lambda``, and once the trust region has grown ``lambda``
-    falls below float32's round-off of ``J^T J``: the factorisation was NaN and the status
-    read as a failed linear solve (on some CPUs; float32's rounding depends on the
-    vectorisation). float64 keeps the plain factorisation, which leaves every well-posed
-    step as it was: its LM meets the same NaN on that problem and stops with finite values,
-    and ``calibrate`` reports the problem as degenerate (a flag reliable in float64 only).
+    Its state is the upper-triangular factor ``R`` (``R^T R = N``, or ``N`` plus the ridge).
     """
 
     def init(self, operator, options):
+        del options
         if not lx.is_positive_semidefinite(operator):
             raise ValueError("LadderCholesky needs a positive semi-definite operator")
-        return self.factor(operator.as_matrix())
+        N = operator.as_matrix()
+        if N.shape[0] != N.shape[1]:
+            raise ValueError("LadderCholesky needs a square operator")
+        return self.factor(N)
 
     def factor(self, N):
         """The state of :meth:`init` for the matrix ``N``."""
         factor, lower = cho_factor(N) if N.dtype == jnp.float64 else ridged_cholesky(N)
         assert lower is False
-        return factor, eqxi.Static(False)
-
-
-class FusedCholesky(LadderCholesky):
-    """:class:`LadderCholesky` whose float64 factorisation and solves are array operations
-    (:func:`jaxcal._small_linalg.upper_cholesky`, :func:`~jaxcal._small_linalg.cholesky_solve`)
-    instead of LAPACK custom calls (see :class:`FusedNormalCholesky`)."""
-
-    def factor(self, N):
-        if N.dtype == jnp.float64:
-            return upper_cholesky(N), eqxi.Static(False)
-        return super().factor(N)
+        return factor
 
     def compute(self, state, vector, options):
-        factor, _ = state
-        if factor.dtype != jnp.float64:
-            return super().compute(state, vector, options)
+        del options
         flat, unflatten = jfu.ravel_pytree(vector)
-        return unflatten(cholesky_solve(factor, flat)), lx.RESULTS.successful, {}
+        return unflatten(cho_solve((state, False), flat)), lx.RESULTS.successful, {}
+
+    def transpose(self, state, options):
+        return state, options  # N is symmetric
+
+    def conj(self, state, options):
+        return state.conj(), options
+
+    def assume_full_rank(self):
+        return True
 
 
-class FusedNormalCholesky(lx.Normal):
-    """``lineax.Normal(FusedCholesky())`` whose normal matrix ``M^T M`` (``M`` the damped
-    ``[J; sqrt(lambda) I]``) is a multiply and a sum instead of a ``dot``.
+def _quiet(**kwargs):
+    del kwargs
 
-    XLA:CPU compiles a while loop as one kernel (no per-operation dispatch) when it holds
-    no custom call and no matrix product large enough for Eigen (measured with jax 0.10.2:
-    ``(6, 6) x (6, 6)`` and batched ``(n, 6, 6) x (n, 6, 6)`` products qualify, ``(8, 8) x
-    (8, 8)`` and ``(6n, 6) x (6, 6)`` do not) and its buffers are below the byte threshold
-    :mod:`jaxcal._xla_workaround` sets. The LM's loop of one problem then qualifies, with
-    :func:`dense_jacobian`'s ``fused`` form of ``J dy``. Under ``vmap`` these forms are
-    slower than LAPACK and dots: vmapped programs keep :class:`LadderCholesky`.
+
+class RoundoffLevenbergMarquardt(optx.AbstractGaussNewton):
+    """optimistix's Levenberg--Marquardt (damped Newton descent on the Gauss--Newton normal
+    equations, solved by :class:`LadderCholesky`) with :class:`RoundoffTrustRegion` as its
+    search, RMS norm.
+
+    **Arguments:**
+
+    - `rtol`, `atol`: termination tolerances (optimistix's Cauchy test).
     """
 
-    inner_solver: lx.AbstractLinearSolver = FusedCholesky()
+    rtol: float
+    atol: float
+    norm: Callable
+    descent: optx.AbstractDescent
+    search: optx.AbstractSearch
+    verbose: Callable
 
-    def init(self, operator, options):
-        if operator.out_size() < operator.in_size():
-            raise ValueError("FusedNormalCholesky needs a tall operator (least squares)")
-        lin_op = lx.materialise(operator)
-        M = lin_op.as_matrix()
-        inner_state = self.inner_solver.factor(jnp.sum(M[:, :, None] * M[:, None, :], axis=0))
-        return inner_state, eqxi.Static(True), lx.conj(lin_op.transpose()), options
+    def __init__(self, rtol: float, atol: float):
+        self.rtol = rtol
+        self.atol = atol
+        self.norm = optx.rms_norm
+        self.descent = optx.DampedNewtonDescent(lx.Normal(LadderCholesky()))
+        self.search = RoundoffTrustRegion(rtol=rtol, atol=atol)
+        self.verbose = _quiet
 
 
 def levenberg_marquardt(
-    rtol: float, atol: float, fused: bool = False, gauss_newton: Callable | None = None
+    rtol: float, atol: float, gauss_newton: Callable | None = None
 ) -> optx.AbstractLeastSquaresSolver:
-    """``optimistix.LevenbergMarquardt`` (RMS norm, Cholesky of the normal equations:
-    :class:`LadderCholesky`, or with ``fused`` :class:`FusedNormalCholesky`) with
-    :class:`RoundoffTrustRegion` as its search; with ``gauss_newton`` the same on normal
-    equations in closed form (:class:`NormalEquationsLevenbergMarquardt`; ``fused``: its
-    factorisation in array operations, :class:`FusedCholesky`)."""
-    search = RoundoffTrustRegion(rtol=rtol, atol=atol)
+    """The refinement's Levenberg--Marquardt: :class:`RoundoffLevenbergMarquardt`, or with
+    ``gauss_newton`` the same on normal equations in closed form
+    (:class:`NormalEquationsLevenbergMarquardt`).
+
+    **Arguments:**
+
+    - `rtol`, `atol`: termination tolerances.
+    - `gauss_newton`: ``(y, args) -> (r, J^T J, J^T r)``, or ``None``.
+
+    **Returns:**
+
+    An ``optimistix`` least-squares solver.
+    """
     if gauss_newton is not None:
-        cholesky = FusedCholesky() if fused else LadderCholesky()
-        descent = optx.DampedNewtonDescent(cholesky)
+        search = RoundoffTrustRegion(rtol=rtol, atol=atol)
+        descent = optx.DampedNewtonDescent(LadderCholesky())
         return NormalEquationsLevenbergMarquardt(rtol, atol, gauss_newton, search, descent)
-    linear_solver = FusedNormalCholesky() if fused else lx.Normal(LadderCholesky())
-    solver = optx.LevenbergMarquardt(
-        rtol=rtol, atol=atol, norm=optx.rms_norm, linear_solver=linear_solver
-    )
-    return eqx.tree_at(lambda s: s.search, solver, search)
+    return RoundoffLevenbergMarquardt(rtol, atol)
 
 
 class _NormalEquationsState(eqx.Module):
@@ -203,14 +221,9 @@ class NormalEquationsLevenbergMarquardt(optx.AbstractLeastSquaresSolver):
     ``optimistix.LevenbergMarquardt`` step for step; what changes is how ``J^T J`` is formed
     (and, below float64, a stationary point to working precision also stops it, see
     :meth:`step`).
-    ``optimistix.LevenbergMarquardt`` linearises ``fn`` at every step and lineax
-    materialises ``J`` by pushing the basis vectors through it before forming its Gram
-    matrix; for the refinement's whitened log residuals, whose normal equations are sums of
-    6 x 6 products over poses (``jaxcal._refine._log_gauss_newton``), one step at n = 30
-    took 43.3 us that way and takes 20.1 us this way (one problem at a time, 500 problems).
     The steps never evaluate ``fn`` (``optimistix.least_squares``'s implicit-function
     gradients would differentiate it; the refinement gives its own,
-    ``jaxcal._refine._at_optimum``).
+    ``jaxcal.refinement._solve.at_optimum``).
     The descent is queried at every step with the last accepted point's information (for
     ``optimistix.DampedNewtonDescent``, which only stores it, the same as querying it on
     acceptance).
@@ -256,15 +269,9 @@ class NormalEquationsLevenbergMarquardt(optx.AbstractLeastSquaresSolver):
         y_converged = self.norm(jnp.abs(y_diff) / y_scale) < 1
         converged = y_converged & (self.norm(jnp.abs(r_diff) / r_scale) < 1)
         if y.dtype != jnp.float64:
-            # Below float64 the test on r cannot pass near the optimum: whitened residuals
-            # carry a round-off of ~eps / sigma (sigma the noise scale in normalised units),
-            # above rtol = 1e-4 for sigma < 1e-3 (float32, n = 20: 21 of 64 problems ran
-            # to max_steps, 184 LM steps median against 24 in float64). There a step below
-            # the tolerance on y whose predicted reduction is round-off (as in
-            # RoundoffTrustRegion) ends the solve: the point is stationary to working
-            # precision. float64 keeps optimistix's test (its r test sits far above
-            # round-off).
-            # The Gauss-Newton model's reduction, as the trust region predicts it.
+            # Below float64 the test on r cannot pass near the optimum (whitened residuals
+            # carry a round-off of ~eps / sigma): a step below the tolerance on y whose
+            # predicted reduction is round-off ends the solve (docs/design-refinement.md).
             prev = state.f_info
             predicted = prev.grad @ y_diff + 0.5 * y_diff @ prev.hessian.mv(y_diff)
             tol = roundoff_tolerance(prev.f)
@@ -347,7 +354,7 @@ def _is_zero(t) -> bool:
     return isinstance(t, SymbolicZero)
 
 
-def dense_jacobian(fn, jacobian=None, fused: bool = False):
+def dense_jacobian(fn, jacobian=None):
     """``fn(y, args)`` whose JVP in ``y`` is a product with its Jacobian, formed once.
 
     optimistix linearises the residual at every step and lineax's ``Normal(Cholesky())``
@@ -359,9 +366,6 @@ def dense_jacobian(fn, jacobian=None, fused: bool = False):
     higher derivatives differentiate ``jacfwd(fn)``, so they stay exact. ``jacobian(y, args)
     -> (fn(y, args), J)`` replaces ``jacfwd`` by a cheaper exact form (higher derivatives
     then differentiate it, so it must be ``fn``'s Jacobian for every ``y`` and ``args``).
-    ``fused``: ``J dy`` as a multiply and a sum (lineax materialises the linearisation by
-    pushing basis vectors through it, which makes ``J dy`` a product XLA:CPU gives to Eigen;
-    see :class:`FusedNormalCholesky`).
     """
 
     @jax.custom_jvp
@@ -383,7 +387,7 @@ def dense_jacobian(fn, jacobian=None, fused: bool = False):
                 J, out = jax.jacfwd(with_primal, has_aux=True)(y, args)
             else:
                 out, J = jacobian(y, args)
-            tangent = matvec(J, dy) if fused else J @ dy
+            tangent = J @ dy
         leaves = jax.tree_util.tree_leaves(dargs, is_leaf=_is_zero)
         if not all(_is_zero(t) for t in leaves):
             dargs = jax.tree_util.tree_map(

@@ -1,0 +1,77 @@
+"""Statistics of a fit linearised at its optimum: information, covariance, objective and
+first-order leave-one-out residuals."""
+
+from functools import partial
+
+import jax
+import jax.numpy as jnp
+from jaxtyping import Array
+
+from ..geometry._linalg import cholesky_solve, relative_ridge, upper_cholesky
+from ._loop import log_residuals_and_jacobian_at_start, residuals
+from ._paper import paper_jacobian
+
+
+def linearised_statistics(
+    A, B, X, Z, W, w, model_is_exact: bool, leave_one_out: bool | Array = False, n_eff=None
+):
+    """``(H, Cov, objective, loo)`` of the whitened, weighted problem linearised at ``(X, Z)``.
+
+    ``H = sum_i J_i^T J_i`` over the per-pose residual Jacobians with respect to the
+    right-multiplied tangent ``(dx, dz)``. ``Cov = H^-1 M H^-1`` with
+    ``M = sum_i J_i^T S J_i`` (the sandwich form), where ``S`` is the pooled covariance of the
+    residuals at the optimum, or the identity when the residual model is given
+    (``model_is_exact``), in which case ``Cov = H^-1``. ``H^-1`` has a ridge of ``1e-12`` of
+    its largest diagonal entry (16 eps in float32): unobservable directions get a huge
+    variance. ``n_eff``: the number of poses the fit uses (default all; ``S``'s degrees of
+    freedom). ``loo`` (``leave_one_out``, else ``None``): the first-order leave-one-out residuals
+    ``(I - J_i H^-1 J_i^T)^-1 r_i``, divided by the square root of the pose weight (0 for a
+    pose of weight 0); ``leave_one_out`` may be a traced flag (``lax.cond``: zeros where it is
+    false).
+    """
+    dtype = A.dtype
+    args = (A, B, X, Z, W, jnp.sqrt(w))
+    y0 = jnp.zeros(12, dtype)
+    if W.ndim == 1:  # the paper's entries: closed form (jacfwd costs 20x the residual)
+        resid = residuals(y0, args)  # (n, k)
+        J = paper_jacobian(A, B, X, Z) * W[None, :, None] * jnp.sqrt(w)[:, None, None]
+    else:
+        resid, J = log_residuals_and_jacobian_at_start(args)  # (n, k), (n, k, 12)
+    # Sums over poses as one flat matmul.
+    k = resid.shape[-1]
+    J_flat = J.reshape(-1, 12)
+    H = J_flat.T @ J_flat
+    if model_is_exact:
+        M = H
+    else:
+        n_used = resid.shape[0] if n_eff is None else n_eff
+        S = resid.T @ resid / jnp.maximum(n_used - 12.0 / k, 1.0)
+        M = J_flat.T @ (S @ J).reshape(-1, 12)
+    # Inverse by Cholesky with a ridge of 1e-12 of the largest diagonal entry (at least 16
+    # eps: relative_ridge), in array operations: no LAPACK kernel that could run beside
+    # another batched one (docs/design-refinement.md).
+    Hs = 0.5 * (H + H.T)
+    relative = relative_ridge(dtype, base=1e-12)
+    ridge = relative * jnp.max(jnp.diagonal(Hs)) + jnp.finfo(dtype).tiny
+    eye = jnp.eye(12, dtype=dtype)
+    R_H = upper_cholesky(Hs + ridge * eye)
+    H_inv = jax.vmap(partial(cholesky_solve, R_H))(eye)  # rows = columns: H_inv is symmetric
+    cov = H_inv @ M @ H_inv
+
+    def held_out():
+        # (I - J_i H^-1 J_i^T) is positive semi-definite (leverages in [0, 1]): Cholesky
+        # in array operations, pivots floored at eps (a pose of leverage 1 gets a huge,
+        # finite error).
+        lev = J @ H_inv @ jnp.swapaxes(J, -1, -2)
+        eps = jnp.finfo(dtype).eps
+        R = jax.vmap(partial(upper_cholesky, floor=eps))(jnp.eye(k, dtype=dtype)[None] - lev)
+        loo = jax.vmap(cholesky_solve)(R, resid)
+        sw = jnp.sqrt(w)[:, None]
+        return jnp.where(sw > 0, loo / jnp.where(sw > 0, sw, 1.0), 0.0)
+
+    loo = None
+    if leave_one_out is True:
+        loo = held_out()
+    elif leave_one_out is not False:
+        loo = jax.lax.cond(leave_one_out, held_out, lambda: jnp.zeros_like(resid))
+    return H, 0.5 * (cov + cov.T), jnp.sum(resid**2), loo
