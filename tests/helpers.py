@@ -231,3 +231,22 @@ def nasty_cases(seed: int = 0) -> dict[str, tuple[Problem, bool]]:
 
 def stack_problems(problems) -> Problem:
     return Problem(*(np.stack(v) for v in zip(*problems, strict=True)))
+
+
+#: The shared catalogue: few shapes (each new pose bucket, batch size and option set
+#: compiles ``calibrate`` for seconds), float64, fixed seeds, noise 0.003 rad and 0.003 of
+#: the translation scale on the ``B_i`` (right).
+CATALOGUE_N = 5
+CATALOGUE_BATCH = 3
+
+
+def catalogue_problem(n: int = CATALOGUE_N, seed: int = 0) -> Problem:
+    """One noisy float64 problem of ``n`` poses (unit-scale translations)."""
+    p = random_problem(1000 + seed, n=n)
+    return p._replace(B=perturb(2000 + seed, p.B, 0.003, 0.003))
+
+
+def catalogue_batch(k: int = CATALOGUE_BATCH, n: int = CATALOGUE_N, seed: int = 0) -> Problem:
+    """``k`` noisy float64 problems of ``n`` poses, stacked (``catalogue_problem`` seeds
+    ``seed .. seed + k - 1``)."""
+    return stack_problems([catalogue_problem(n, seed + i) for i in range(k)])

@@ -19,11 +19,11 @@ from hypothesis import strategies as st
 import jaxcal
 from jaxcal.geometry._se3 import se3_exp_minus_identity
 from jaxcal.linear._solution import translation_scale
-from jaxcal.refinement import _lm, _refine
+from jaxcal.refinement import _lm, _loop, _paper, _solve, _statistics
 
 # The whitened log residuals with their closed-form linearisation, as optimistix's own LM
 # needs them (the library's LM works on _log_gauss_newton instead).
-_DENSE_LOG_RESIDUALS = _lm.dense_jacobian(_refine._residuals, _refine._log_residuals_and_jacobian)
+_DENSE_LOG_RESIDUALS = _lm.dense_jacobian(_loop.residuals, _loop.log_residuals_and_jacobian)
 
 
 def _problem(seed, n=7, noise=1e-2):
@@ -70,17 +70,17 @@ def test_paper_system_reproduces_E(seed, robust):
     Z = jaxcal.random_pose(kz, (), 1000.0)
     w = jax.random.uniform(kw, (A.shape[0],)) if robust else jnp.ones(A.shape[0])
     entry_w = jnp.where(jnp.arange(12) % 4 == 3, 3.0, 1.0)
-    R = _refine.paper_system(A, B, entry_w, jnp.sqrt(w))
+    R = _paper.paper_system(A, B, entry_w, jnp.sqrt(w))
     v = jnp.concatenate([X[:3].reshape(12), Z[:3].reshape(12), jnp.ones(1)])
     D = (A @ X - Z @ B)[:, :3, :] * entry_w.reshape(1, 3, 4)
     expected = jnp.sum(w * jnp.sum(D**2, axis=(-2, -1)))
     # The documented ridge of the float64 Cholesky form: 1e-13 tr(M^T M) |v|^2.
-    M = _refine._paper_matrix(A, B, entry_w, jnp.sqrt(w))
+    M = _paper.paper_matrix(A, B, entry_w, jnp.sqrt(w))
     expected += 1e-13 * jnp.sum(M**2) * jnp.sum(v**2)
     np.testing.assert_allclose(jnp.sum((R @ v) ** 2), expected, rtol=1e-11)
     np.testing.assert_array_equal(jnp.tril(R, -1), 0.0)
     # The Gram matrix summed pose by pose is M^T M.
-    G = _refine.paper_gram(A, B, entry_w, jnp.sqrt(w))
+    G = _paper.paper_gram(A, B, entry_w, jnp.sqrt(w))
     np.testing.assert_allclose(G, M.T @ M, rtol=0, atol=1e-13 * float(jnp.max(jnp.abs(G))))
 
 
@@ -90,9 +90,9 @@ def test_paper_system_float32_uses_qr():
     A, B, X, Z, p = _problem(3)
     A32, B32 = A.astype(jnp.float32), B.astype(jnp.float32)
     entry_w = jnp.ones(12, jnp.float32)
-    R = _refine.paper_system(A32, B32, entry_w, jnp.ones(A.shape[0], jnp.float32))
+    R = _paper.paper_system(A32, B32, entry_w, jnp.ones(A.shape[0], jnp.float32))
     assert R.dtype == jnp.float32
-    M = _refine._paper_matrix(A, B, jnp.ones(12), jnp.ones(A.shape[0]))
+    M = _paper.paper_matrix(A, B, jnp.ones(12), jnp.ones(A.shape[0]))
     G = M.T @ M
     R64 = R.astype(jnp.float64)
     np.testing.assert_allclose(R64.T @ R64, G, atol=1e-5 * float(jnp.max(G)))
@@ -106,8 +106,8 @@ def test_paper_jacobian_matches_autodiff(seed):
     flip = jaxcal.make_pose(jnp.diag(jnp.array([1.0, -1.0, -1.0])), jnp.zeros(3))
     for XX, ZZ in ((X, Z), (X @ flip, flip @ Z)):
         args = (A, B, XX, ZZ, jnp.ones(12), jnp.ones(A.shape[0]))
-        J_auto = jax.jacfwd(lambda y, a=args: _refine._residuals(y, a))(jnp.zeros(12))
-        J = _refine.paper_jacobian(A, B, XX, ZZ)
+        J_auto = jax.jacfwd(lambda y, a=args: _loop.residuals(y, a))(jnp.zeros(12))
+        J = _paper.paper_jacobian(A, B, XX, ZZ)
         np.testing.assert_allclose(J, J_auto, rtol=0, atol=1e-12 * float(jnp.max(jnp.abs(J))))
 
 
@@ -166,13 +166,13 @@ def test_log_jacobian_matches_autodiff(seed):
     and away from the centre (``y`` of 1e-2 and of ~2 rad); at ``y = 0`` so does the form the
     statistics use (``_log_residuals_and_jacobian_at_start``)."""
     for y, args in _log_residual_cases(seed, smallest_weight=0.5):
-        J_auto = jax.jacfwd(lambda y, a=args: _refine._residuals(y, a))(y)
-        r, J = _refine._log_residuals_and_jacobian(y, args)
-        np.testing.assert_array_equal(r, _refine._residuals(y, args))
+        J_auto = jax.jacfwd(lambda y, a=args: _loop.residuals(y, a))(y)
+        r, J = _loop.log_residuals_and_jacobian(y, args)
+        np.testing.assert_array_equal(r, _loop.residuals(y, args))
         scale = float(jnp.max(jnp.abs(J_auto)))
         np.testing.assert_allclose(J, J_auto, rtol=0, atol=1e-13 * scale)
         if not jnp.any(y):
-            r0, J0 = _refine._log_residuals_and_jacobian_at_start(args)
+            r0, J0 = _loop.log_residuals_and_jacobian_at_start(args)
             np.testing.assert_allclose(r0, r, rtol=0, atol=1e-15 * float(jnp.max(jnp.abs(r))))
             np.testing.assert_allclose(J0, J_auto, rtol=0, atol=1e-13 * scale)
 
@@ -187,7 +187,7 @@ def test_leave_one_out_under_a_traced_flag():
     w = jnp.linspace(0.0, 1.0, n)  # one pose of weight 0
 
     def stats(flag):
-        return _refine.linearised_statistics(A, B, X, Z, W, w, True, leave_one_out=flag)
+        return _statistics.linearised_statistics(A, B, X, Z, W, w, True, leave_one_out=flag)
 
     static = jax.jit(lambda: stats(True))()
     assert float(jnp.max(jnp.abs(static[3]))) > 0
@@ -210,11 +210,11 @@ def test_log_residual_lm_on_rounded_rotations():
     Ar, Br = jnp.round(A, 6), jnp.round(B, 6)
     Rr = np.asarray(Ar[:, :3, :3])
     assert np.abs(np.swapaxes(Rr, -1, -2) @ Rr - np.eye(3)).max() > 1e-7
-    An, Bn = _refine.orthonormal_rotations(Ar), _refine.orthonormal_rotations(Br)
+    An, Bn = _loop.orthonormal_rotations(Ar), _loop.orthonormal_rotations(Br)
     U, _, Vt = np.linalg.svd(Rr)
     np.testing.assert_allclose(An[:, :3, :3], U @ Vt, rtol=0, atol=1e-14)
     np.testing.assert_array_equal(An[:, :3, 3], Ar[:, :3, 3])
-    np.testing.assert_allclose(_refine.orthonormal_rotations(A), A, rtol=0, atol=1e-15)
+    np.testing.assert_allclose(_loop.orthonormal_rotations(A), A, rtol=0, atol=1e-15)
     n = A.shape[0]
     W = jax.random.normal(jax.random.key(2), (n, 6, 6)) + 3.0 * jnp.eye(6)[None]
     ones = jnp.ones(n)
@@ -222,8 +222,8 @@ def test_log_residual_lm_on_rounded_rotations():
     @jax.jit
     def jacobians(X, Z):
         args = (An, Bn, X, Z, W, ones)
-        J = jax.jacfwd(lambda y: _refine._residuals(y, args))(jnp.zeros(12))
-        return J, *_refine._log_residuals_and_jacobian(jnp.zeros(12), args)
+        J = jax.jacfwd(lambda y: _loop.residuals(y, args))(jnp.zeros(12))
+        return J, *_loop.log_residuals_and_jacobian(jnp.zeros(12), args)
 
     def gradient(X, Z):  # of the whitened sum of squares, by jacfwd (not the closed form)
         J, r, J_closed = jacobians(X, Z)
@@ -231,7 +231,7 @@ def test_log_residual_lm_on_rounded_rotations():
         return jnp.einsum("nik,ni->k", J, r)
 
     g0 = gradient(X, Z)
-    Xr, Zr, _, result = jax.jit(partial(_refine._solve_round, max_steps=100))(An, Bn, X, Z, W, ones)
+    Xr, Zr, _, result = jax.jit(partial(_solve.solve_round, max_steps=100))(An, Bn, X, Z, W, ones)
     assert result == optx.RESULTS.successful
     # The LM stops on its step and loss tolerances (1e-8), not on the gradient: measured
     # 4.9e-10 and 1.2e-8 of the start's gradient from two Kronecker starts 1e-13 apart (25
@@ -253,13 +253,13 @@ def test_dense_jacobian_matches_autodiff(residual):
     A, B, X, Z, _ = _problem(4)
     n = A.shape[0]
     if residual == "paper":
-        R = _refine.paper_system(A, B, jnp.ones(12), jnp.ones(n))
+        R = _paper.paper_system(A, B, jnp.ones(12), jnp.ones(n))
         v = jnp.concatenate([X[:3].reshape(12), Z[:3].reshape(12), jnp.ones(1)])
-        fn, args = _refine._paper_residuals, (R, R @ v, X, Z)
-        dense = _refine._dense_paper_residuals
+        fn, args = _paper.paper_residuals, (R, R @ v, X, Z)
+        dense = _paper.dense_paper_residuals
     else:
         W = jnp.broadcast_to(jnp.eye(6), (n, 6, 6)) * 3.0
-        fn, args = _refine._residuals, (A, B, X, Z, W, jnp.linspace(0.5, 1.0, n))
+        fn, args = _loop.residuals, (A, B, X, Z, W, jnp.linspace(0.5, 1.0, n))
         # the LM's own (closed-form Jacobian), and jacfwd's
         dense = _DENSE_LOG_RESIDUALS if residual == "log" else _lm.dense_jacobian(fn)
     keys = iter(jax.random.split(jax.random.key(5), 20))
@@ -300,6 +300,7 @@ print(bool(np.all(np.isfinite(E))))
 """
 
 
+@pytest.mark.slow
 def test_vmapped_paper_calibrate_does_not_hang():
     """SUBPROCESS with a hard timeout: a batched LAPACK Cholesky of the paper system, beside
     the initialiser's, deadlocked XLA:CPU on its first or second run of a vmapped
@@ -327,8 +328,8 @@ def test_traced_step_limit_equals_a_static_one(limit):
     n = A.shape[0]
     W = jnp.broadcast_to(jnp.eye(6), (n, 6, 6)) * 30.0
     ones = jnp.ones(n)
-    static = jax.jit(partial(_refine._solve_round, max_steps=limit))(A, B, X, Z, W, ones)
-    traced = jax.jit(partial(_refine._solve_round, max_steps=100))(
+    static = jax.jit(partial(_solve.solve_round, max_steps=limit))(A, B, X, Z, W, ones)
+    traced = jax.jit(partial(_solve.solve_round, max_steps=100))(
         A, B, X, Z, W, ones, limit=jnp.asarray(limit)
     )
     for a, b in zip(static[:2], traced[:2], strict=True):
@@ -346,9 +347,9 @@ def test_log_gauss_newton_equals_the_jacobians_normal_equations(seed):
     formed Jacobian, at the linear solution, at loop errors near 180 degrees and away from
     the centre, with per-pose weights (some 0)."""
     for y, args in _log_residual_cases(seed, smallest_weight=0.0):
-        r, J = _refine._log_residuals_and_jacobian(y, args)
+        r, J = _loop.log_residuals_and_jacobian(y, args)
         J = J.reshape(-1, 12)
-        r2, N, g = jax.jit(_refine._log_gauss_newton)(y, args)
+        r2, N, g = jax.jit(_loop.log_gauss_newton)(y, args)
         np.testing.assert_allclose(r2, r, rtol=0, atol=1e-15 * float(jnp.max(jnp.abs(r))))
         N_ref, g_ref = J.T @ J, J.T @ r.reshape(-1)
         np.testing.assert_allclose(N, N_ref, rtol=0, atol=1e-13 * float(jnp.max(N_ref)))
@@ -360,10 +361,11 @@ def test_log_gauss_newton_equals_the_jacobians_normal_equations(seed):
 def test_normal_equations_lm_follows_optimistix_lm(dtype):
     """``NormalEquationsLevenbergMarquardt`` (closed-form normal equations) takes the steps
     of ``optimistix.LevenbergMarquardt`` on the whitened log residuals: the same number of
-    steps, status and end point to round-off, from the linear start and from a poor one,
-    fused and not. float32: the end points to its tolerance, and at most as many steps
-    (below float64 it also stops at a point stationary to working precision, where
-    optimistix's test on the residual change can sit below the residuals' round-off)."""
+    steps, status and end point to round-off, from the linear start and from a poor one
+    (the LM with :class:`RoundoffTrustRegion`, the library's). float32: the end points to
+    its tolerance, and at most as many steps (below float64 it also stops at a point
+    stationary to working precision, where optimistix's test on the residual change can sit
+    below the residuals' round-off)."""
     A, B, X, Z, _ = _problem(3, n=10)
     # translations in units of their size, as refine() normalises them
     s = float(translation_scale(A, B, jnp.ones(A.shape[0])))
@@ -372,12 +374,12 @@ def test_normal_equations_lm_follows_optimistix_lm(dtype):
     W = (jnp.broadcast_to(jnp.eye(6), (n, 6, 6)) * 30.0).astype(dtype)
     sqrt_w = jnp.linspace(0.5, 1.0, n).astype(dtype)
     poor = X @ jaxcal.se3_exp(jnp.asarray([0.1, -0.2, 0.1, 0.3, 0.2, -0.1], dtype))
-    rtol, atol = _refine._tolerances(dtype)
+    rtol, atol = _solve.tolerances(dtype)
 
-    @partial(jax.jit, static_argnums=(1, 2))
-    def solve(args, fused, closed_form):
-        gauss_newton = _refine._log_gauss_newton if closed_form else None
-        solver = _lm.levenberg_marquardt(rtol, atol, fused, gauss_newton)
+    @partial(jax.jit, static_argnums=(1,))
+    def solve(args, closed_form):
+        gauss_newton = _loop.log_gauss_newton if closed_form else None
+        solver = _lm.levenberg_marquardt(rtol, atol, gauss_newton)
         y0 = jnp.zeros(12, dtype)
         sol = optx.least_squares(
             _DENSE_LOG_RESIDUALS, solver, y0, args=args, max_steps=100, throw=False
@@ -386,15 +388,14 @@ def test_normal_equations_lm_follows_optimistix_lm(dtype):
 
     for X0 in (X, poor):
         args = (A, B, X0, Z, W, sqrt_w)
-        for fused in (False, True):
-            y_a, steps_a, result_a = solve(args, fused, False)
-            y_b, steps_b, result_b = solve(args, fused, True)
-            assert result_a == result_b == optx.RESULTS.successful
-            if dtype == jnp.float64:
-                assert int(steps_a) == int(steps_b)
-            else:
-                print(f"\nfloat32 steps: optimistix {int(steps_a)}, closed form {int(steps_b)}")
-                assert int(steps_b) <= int(steps_a)
-            tol = 1e-12 if dtype == jnp.float64 else 2e-5
-            scale = 1 + float(jnp.max(jnp.abs(y_a)))
-            np.testing.assert_allclose(y_b, y_a, rtol=0, atol=tol * scale)
+        y_a, steps_a, result_a = solve(args, False)
+        y_b, steps_b, result_b = solve(args, True)
+        assert result_a == result_b == optx.RESULTS.successful
+        if dtype == jnp.float64:
+            assert int(steps_a) == int(steps_b)
+        else:
+            print(f"\nfloat32 steps: optimistix {int(steps_a)}, closed form {int(steps_b)}")
+            assert int(steps_b) <= int(steps_a)
+        tol = 1e-12 if dtype == jnp.float64 else 2e-5
+        scale = 1 + float(jnp.max(jnp.abs(y_a)))
+        np.testing.assert_allclose(y_b, y_a, rtol=0, atol=tol * scale)

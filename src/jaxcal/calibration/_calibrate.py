@@ -1,9 +1,9 @@
 """One call: linear initialisation, LM refinement, residuals, uncertainty and a status."""
 
 import warnings
+from functools import partial
 
 import equinox as eqx
-import jax
 import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Bool, Float, Int
@@ -17,7 +17,7 @@ from ..geometry._validate import (
 )
 from ..linear._solution import prepare_pose_pairs, translation_scale
 from ..refinement._noise import NOISE_FRAMES, Loss, Weighting
-from ..refinement._refine import pad_poses, pose_bucket, refine
+from ..refinement._refine import over_batch, pad_poses, pose_bucket, refine
 from ..refinement._residuals import pose_residuals
 from ._status import RESULTS
 
@@ -193,7 +193,8 @@ def calibrate(
     )
     n = A.shape[-3]
     A, B, pose_weights = pad_poses(A, B, pose_weights, pose_bucket(n))
-    cal = _calibrate_jitted(A, B, pose_weights, method, **options)
+    solve = partial(_calibrate_jitted, method=method, **options)
+    cal = over_batch(solve, A.ndim - 3)(A, B, pose_weights)
     per_pose = lambda c: (c.rotation_residuals_deg, c.translation_residuals, c.weights)  # noqa: E731
     cal = eqx.tree_at(per_pose, cal, tuple(x[..., :n] for x in per_pose(cal)))
     if warn and not is_traced(A, B, cal.X) and bool(jnp.any(cal.status == RESULTS.degenerate)):
@@ -213,22 +214,19 @@ def calibrate(
 
 @eqx.filter_jit
 def _calibrate_jitted(A, B, pose_weights, method: str, **options) -> Calibration:
-    """:func:`calibrate` after validation and padding (one jitted program per shape, dtype,
-    method and options)."""
+    """:func:`calibrate` of one problem after validation and padding (one jitted program
+    per pose bucket, dtype, method and options)."""
     from ..linear import LINEAR_METHODS
 
     As, Bs = drop_unused_poses(A, B, pose_weights)
     X0, Z0 = LINEAR_METHODS[method](As, Bs, weights=pose_weights, check=False)
     ref = refine(As, Bs, X0, Z0, weights=pose_weights, check=False, **options)
     res = pose_residuals(A, B, ref.X, ref.Z)
-    s = jnp.vectorize(translation_scale, signature="(n,4,4),(n,4,4),(n)->()")(As, Bs, pose_weights)
+    s = translation_scale(As, Bs, pose_weights)
     rel, mask, degenerate = _unobservable(ref.information, s)
     rX, tX, rZ, tZ = _std_from_cov(ref.covariance, ref.X, ref.Z)
     pstatus = pose_pairs_status(A, B, weights=pose_weights)
-    combine = _combine_status
-    for _ in range(degenerate.ndim):
-        combine = jax.vmap(combine)
-    status = combine(ref.result, degenerate, pstatus)
+    status = _combine_status(ref.result, degenerate, pstatus)
     cal = Calibration(
         X=ref.X,
         Z=ref.Z,

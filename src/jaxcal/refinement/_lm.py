@@ -46,11 +46,11 @@ class RoundoffTrustRegion(optx.AbstractSearch):
     accepted when the change is at most ``low_cutoff p`` (and always on the first step);
     the step size is multiplied by ``high_constant`` on a good step (change below
     ``high_cutoff p``, ``p < 0``), kept on an accepted one, multiplied by ``low_constant``
-    on a rejected one. A rejected step whose predicted reduction is round-off
-    (``p >= -tol``, ``tol`` = :data:`ROUNDOFF` epsilons of the loss) is accepted after all,
-    keeping the step size, when the loss grew by at most ``tol`` or the step is below the
-    solver's tolerance on ``y`` (``rms(d / (atol + rtol |y + d|)) < 1``). The step size
-    keeps the dtype of ``y``.
+    on a rejected one. A step whose predicted reduction is round-off (``p >= -tol``,
+    ``tol`` = :data:`ROUNDOFF` epsilons of the loss) is accepted, keeping the step size,
+    when the loss grew by at most ``tol`` or the step is below the solver's tolerance on
+    ``y`` (``rms(d / (atol + rtol |y + d|)) < 1``), whichever the classical rule decided.
+    The step size keeps the dtype of ``y``.
 
     **Arguments:**
 
@@ -101,9 +101,12 @@ class RoundoffTrustRegion(optx.AbstractSearch):
             scale = jax.tree_util.tree_map(lambda a: self.atol + self.rtol * jnp.abs(a), y_eval)
             relative = jax.tree_util.tree_map(lambda d, c: d / c, y_diff, scale)
             noise = noise | (optx.rms_norm(relative) < 1)
-        stalled = noise & (predicted >= -tol) & ~accept
-        step_size = jnp.where(stalled, state.step_size, step_size)
-        return step_size, accept | stalled, optx.RESULTS.successful, _TrustRegionState(step_size)
+        # Round-off: accepted with the step size kept, whatever the sign of the noise in
+        # the loss change (the classical rule's decision there is a coin flip).
+        roundoff = noise & (predicted >= -tol) & ~first_step
+        step_size = jnp.where(roundoff, state.step_size, step_size)
+        accept = accept | roundoff
+        return step_size, accept, optx.RESULTS.successful, _TrustRegionState(step_size)
 
 
 class LadderCholesky(lx.AbstractLinearSolver):
@@ -175,7 +178,10 @@ class RoundoffLevenbergMarquardt(optx.AbstractGaussNewton):
 
 
 def levenberg_marquardt(
-    rtol: float, atol: float, gauss_newton: Callable | None = None
+    rtol: float,
+    atol: float,
+    gauss_newton: Callable | None = None,
+    residual_rows: Callable | None = None,
 ) -> optx.AbstractLeastSquaresSolver:
     """The refinement's Levenberg--Marquardt: :class:`RoundoffLevenbergMarquardt`, or with
     ``gauss_newton`` the same on normal equations in closed form
@@ -185,6 +191,8 @@ def levenberg_marquardt(
 
     - `rtol`, `atol`: termination tolerances.
     - `gauss_newton`: ``(y, args) -> (r, J^T J, J^T r)``, or ``None``.
+    - `residual_rows`: with `gauss_newton`, ``args -> (n,)`` bools: the rows of ``r`` that
+      count in the termination test (``None``: all).
 
     **Returns:**
 
@@ -193,7 +201,9 @@ def levenberg_marquardt(
     if gauss_newton is not None:
         search = RoundoffTrustRegion(rtol=rtol, atol=atol)
         descent = optx.DampedNewtonDescent(LadderCholesky())
-        return NormalEquationsLevenbergMarquardt(rtol, atol, gauss_newton, search, descent)
+        return NormalEquationsLevenbergMarquardt(
+            rtol, atol, gauss_newton, search, descent, residual_rows=residual_rows
+        )
     return RoundoffLevenbergMarquardt(rtol, atol)
 
 
@@ -211,7 +221,8 @@ class _NormalEquationsState(eqx.Module):
 class NormalEquationsLevenbergMarquardt(optx.AbstractLeastSquaresSolver):
     """Levenberg--Marquardt with the Gauss--Newton normal equations given in closed form.
 
-    ``gauss_newton(y, args) -> (r, N, g)``: the residual ``r = fn(y, args)``, ``N = J^T J``
+    ``gauss_newton(y, args) -> (r, N, g)``: the residual ``r = fn(y, args)`` (rows: poses),
+    ``N = J^T J``
     and ``g = J^T r`` (``J = dr/dy``). Each step evaluates it once at the trial point; the
     trust region (``search``, e.g. :class:`RoundoffTrustRegion`) predicts the reduction
     from the last accepted point's ``g . d + d^T N d / 2`` (the Gauss--Newton model, what
@@ -235,6 +246,16 @@ class NormalEquationsLevenbergMarquardt(optx.AbstractLeastSquaresSolver):
     search: optx.AbstractSearch
     descent: optx.AbstractDescent
     norm: Callable = optx.rms_norm
+    residual_rows: Callable | None = eqx.field(static=True, default=None)
+
+    def _residual_norm(self, x, args):
+        """RMS of ``x`` over the rows ``residual_rows(args)`` marks (all rows by default):
+        rows of weight 0 (padding) change neither it nor the termination."""
+        if self.residual_rows is None:
+            return self.norm(x)
+        rows = self.residual_rows(args).astype(x.dtype)
+        count = jnp.maximum(jnp.sum(rows) * (x.size // x.shape[0]), 1.0)
+        return jnp.sqrt(jnp.sum(rows[:, None] * x.reshape(x.shape[0], -1) ** 2) / count)
 
     def _f_info(self, y, args):
         r, N, g = self.gauss_newton(y, args)
@@ -267,7 +288,7 @@ class NormalEquationsLevenbergMarquardt(optx.AbstractLeastSquaresSolver):
         y_scale = self.atol + self.rtol * jnp.abs(state.y_eval)
         r_scale = self.atol + self.rtol * jnp.abs(r_eval)
         y_converged = self.norm(jnp.abs(y_diff) / y_scale) < 1
-        converged = y_converged & (self.norm(jnp.abs(r_diff) / r_scale) < 1)
+        converged = y_converged & (self._residual_norm(jnp.abs(r_diff) / r_scale, args) < 1)
         if y.dtype != jnp.float64:
             # Below float64 the test on r cannot pass near the optimum (whitened residuals
             # carry a round-off of ~eps / sigma): a step below the tolerance on y whose

@@ -21,6 +21,8 @@ residual norm; Huber or Cauchy). The covariance is ``H^-1`` of the whitened prob
 ``docs/design-refinement.md``.
 """
 
+from functools import partial
+
 import equinox as eqx
 import jax
 import jax.numpy as jnp
@@ -72,11 +74,12 @@ def pad_poses(A, B, w, size: int):
     return cat(A, eye), cat(B, eye), jnp.concatenate([w, zeros], axis=-1)
 
 
-def over_batch(fn, batch_ndim: int):
-    """``fn`` of one problem ``jax.vmap``-ed over ``batch_ndim`` leading axes of every
-    argument: a batch runs what a caller's ``vmap`` runs."""
+def over_batch(fn, batch_ndim: int, in_axes=0):
+    """``fn`` of one problem ``jax.vmap``-ed over ``batch_ndim`` leading axes (``in_axes``
+    as for ``jax.vmap``): a leading batch runs exactly what a caller's ``vmap`` runs (and
+    shares its compiled program)."""
     for _ in range(batch_ndim):
-        fn = jax.vmap(fn)
+        fn = jax.vmap(fn, in_axes=in_axes)
     return fn
 
 
@@ -159,7 +162,7 @@ def refine(
     The pose axis is padded to :func:`pose_bucket` ``(n)`` poses (8, 16, 32, 64, 128, 256,
     then multiples of 256) with identity poses of weight 0, which change no result; per-pose
     outputs are cut back to ``n``. So one program is compiled per bucket, dtype and options.
-    A leading batch runs as ``jax.vmap`` over the single-problem refinement, the program a
+    A leading batch runs as ``jax.vmap`` over the single-problem refinement: the program a
     caller's ``vmap`` runs. Differentiable in ``A``, ``B``, ``X0``, ``Z0`` (each LM solve by
     the implicit function theorem; the rounds and noise scales by the chain rule).
     """
@@ -185,13 +188,11 @@ def refine(
     sigmas = jnp.asarray([translation_sigma or 1.0, rotation_sigma or 1.0], dtype=A.dtype)
     n = A.shape[-3]
     A, B, pose_weights = pad_poses(A, B, pose_weights, pose_bucket(n))
-    out = _refine_jitted(
-        A,
-        B,
-        X0,
-        Z0,
-        pose_weights,
-        sigmas,
+    batch = A.shape[:-3]
+    X0 = jnp.broadcast_to(X0, (*batch, 4, 4))
+    Z0 = jnp.broadcast_to(Z0, (*batch, 4, 4))
+    solve = partial(
+        _refine_jitted,
         weighting=weighting,
         loss=loss,
         loss_scale=LOSS_SCALES[loss] if loss_scale is None else float(loss_scale),
@@ -199,19 +200,13 @@ def refine(
         max_steps=int(max_steps),
         frame=None if noise_frame is None else NOISE_FRAMES.index(noise_frame),
     )
+    out = over_batch(solve, len(batch), (0, 0, 0, 0, 0, None))(A, B, X0, Z0, pose_weights, sigmas)
     return eqx.tree_at(lambda r: r.weights, out, out.weights[..., :n])
 
 
 @eqx.filter_jit
 def _refine_jitted(A, B, X0, Z0, pose_weights, sigmas, **options) -> Refinement:
-    """:func:`refine` after validation and padding: one jitted program per shape, dtype and
-    set of ``options`` (static)."""
+    """:func:`refine` of one problem after validation and padding: one jitted program per
+    pose bucket, dtype and set of ``options`` (static)."""
     A, B = drop_unused_poses(A, B, pose_weights)
-    batch = A.shape[:-3]
-    X0 = jnp.broadcast_to(X0, (*batch, 4, 4))
-    Z0 = jnp.broadcast_to(Z0, (*batch, 4, 4))
-
-    def single(A, B, X0, Z0, w):
-        return refine_single(A, B, X0, Z0, w, sigmas, **options)
-
-    return Refinement(*over_batch(single, len(batch))(A, B, X0, Z0, pose_weights))
+    return Refinement(*refine_single(A, B, X0, Z0, pose_weights, sigmas, **options))

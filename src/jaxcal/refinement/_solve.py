@@ -20,6 +20,10 @@ def tolerances(dtype):
     return (1e-8, 1e-8) if dtype == jnp.float64 else (1e-4, 1e-5)
 
 
+def _used_poses(args):
+    return args[5] > 0  # sqrt_w
+
+
 def solve_round(A, B, Xc, Zc, W, sqrt_w, max_steps: int, limit=None):
     """One LM solve around ``(Xc, Zc)`` at fixed whitening ``W`` and pose weights.
 
@@ -47,7 +51,7 @@ def solve_round(A, B, Xc, Zc, W, sqrt_w, max_steps: int, limit=None):
     whitened = W.ndim != 1
     if whitened:
         fn, args = residuals, (A, B, Xc, Zc, W, sqrt_w)
-        solver = levenberg_marquardt(rtol, atol, log_gauss_newton)
+        solver = levenberg_marquardt(rtol, atol, log_gauss_newton, _used_poses)
     else:
         R = paper_system(A, B, W, sqrt_w)
         v_c = jnp.concatenate([Xc[:3].reshape(12), Zc[:3].reshape(12), jnp.ones(1, A.dtype)])

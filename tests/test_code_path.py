@@ -1,0 +1,143 @@
+"""One code path: a plain call, ``jax.jit``, ``jax.vmap`` and a leading batch dimension of
+``calibrate`` and ``refine`` run the same algorithm (X, Z to 1e-12 and the same LM step
+counts); the pose axis is padded to buckets without changing any result, so pose counts
+within a bucket share one compiled program; importing jaxcal changes no process setting."""
+
+import logging
+import subprocess
+import sys
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+import helpers
+import jaxcal
+
+
+def _close(a, b, tol=1e-12):
+    """``|a - b| <= tol`` times the larger of 1 and the largest entry of ``b``."""
+    a, b = np.asarray(a), np.asarray(b)
+    np.testing.assert_allclose(a, b, rtol=0, atol=tol * max(1.0, float(np.abs(b).max())))
+
+
+def _agree(results, fields=("X", "Z")):
+    """Every result equals the first in ``fields`` (1e-12) and in ``num_steps`` (exactly)."""
+    first, *others = results
+    for other in others:
+        for field in fields:
+            _close(getattr(other, field), getattr(first, field))
+        np.testing.assert_array_equal(other.num_steps, first.num_steps)
+
+
+def _stack(results):
+    return jax.tree_util.tree_map(lambda *x: jnp.stack(x), *results)
+
+
+def test_calibrate_plain_jit_vmap_and_batch_agree():
+    p = helpers.catalogue_batch()
+    k = p.A.shape[0]
+
+    def cal(A, B):
+        return jaxcal.calibrate(A, B, check=False, warn=False)
+
+    batched = jaxcal.calibrate(p.A, p.B)
+    vmapped = jax.vmap(cal)(p.A, p.B)
+    plain = _stack([jaxcal.calibrate(p.A[i], p.B[i]) for i in range(k)])
+    jitted = _stack([jax.jit(cal)(p.A[i], p.B[i]) for i in range(k)])
+    _agree([batched, vmapped, plain, jitted], fields=("X", "Z", "E"))
+    assert np.all(np.asarray(batched.num_steps) > 0)
+    assert batched.weights.shape == p.A.shape[:-2]
+
+
+def test_refine_plain_jit_vmap_and_batch_agree():
+    p = helpers.catalogue_batch()
+    k = p.A.shape[0]
+    X0, Z0 = jaxcal.kronecker(p.A, p.B)
+
+    def ref(A, B, X, Z):
+        return jaxcal.refine(A, B, X, Z, check=False)
+
+    batched = jaxcal.refine(p.A, p.B, X0, Z0)
+    vmapped = jax.vmap(ref)(p.A, p.B, X0, Z0)
+    plain = _stack([jaxcal.refine(p.A[i], p.B[i], X0[i], Z0[i]) for i in range(k)])
+    jitted = _stack([jax.jit(ref)(p.A[i], p.B[i], X0[i], Z0[i]) for i in range(k)])
+    _agree([batched, vmapped, plain, jitted], fields=("X", "Z", "E", "objective"))
+
+
+def test_padding_with_zero_weight_poses_changes_nothing():
+    """The problem of n = 5 poses (bucket 8) and the same problem with 4 more poses of
+    weight 0 (n = 9, bucket 16; garbage poses: they are never read) agree in every field to
+    1e-12 and in the LM step count: translation scale, noise scales' degrees of freedom,
+    leave-one-out errors, the linear start and E all ignore weight-0 poses."""
+    p = helpers.catalogue_problem()
+    n = p.A.shape[0]
+    extra = jnp.asarray(helpers.random_poses(5, 4, 3.0))
+    A9 = jnp.concatenate([p.A, extra])
+    B9 = jnp.concatenate([p.B, extra[::-1]])
+    w9 = jnp.concatenate([jnp.ones(n), jnp.zeros(4)])
+    small = jaxcal.calibrate(p.A, p.B)
+    padded = jaxcal.calibrate(A9, B9, weights=w9)
+    fields = ("X", "Z", "E", "covariance", "noise_std", "frame_held_out")
+    for field in fields:
+        _close(getattr(padded, field), getattr(small, field))
+    assert int(padded.num_steps) == int(small.num_steps)
+    assert int(padded.noise_frame) == int(small.noise_frame)
+    assert padded.status == small.status == jaxcal.RESULTS.successful
+    for field in ("rotation_residuals_deg", "translation_residuals", "weights"):
+        assert getattr(padded, field).shape == (n + 4,)
+        _close(getattr(padded, field)[:n], getattr(small, field))
+
+
+def test_pose_counts_in_one_bucket_compile_one_program():
+    """``calibrate`` at n = 17, 18, 19 (bucket 32) compiles its program at most once."""
+
+    class Messages(logging.Handler):
+        def __init__(self):
+            super().__init__()
+            self.messages = []
+
+        def emit(self, record):
+            self.messages.append(record.getMessage())
+
+    handler, logger = Messages(), logging.getLogger("jax")
+    logger.addHandler(handler)
+    try:
+        with jax.log_compiles():
+            for n in (17, 18, 19):
+                p = helpers.catalogue_problem(n=n)
+                jax.block_until_ready(jaxcal.calibrate(p.A, p.B).X)
+    finally:
+        logger.removeHandler(handler)
+    compiled = [m for m in handler.messages if "Compiling" in m and "_calibrate_jitted" in m]
+    assert len(compiled) <= 1, compiled
+    assert jaxcal.refinement.pose_bucket(17) == jaxcal.refinement.pose_bucket(19) == 32
+
+
+def test_pose_buckets():
+    bucket = jaxcal.refinement.pose_bucket
+    assert [bucket(n) for n in (3, 8, 9, 16, 17, 100, 256, 257, 600)] == [
+        *(8, 8, 16, 16, 32, 128, 256, 512, 768)
+    ]
+    sizes = {bucket(n) for n in range(3, 201)}
+    assert sizes == {8, 16, 32, 64, 128, 256}
+
+
+_IMPORT = """
+import os, sys
+import jax
+before_env, before_cfg = dict(os.environ), dict(jax.config.values)
+import jaxcal
+after_env, after_cfg = dict(os.environ), dict(jax.config.values)
+changed = {k for k in set(before_cfg) | set(after_cfg) if before_cfg.get(k) != after_cfg.get(k)}
+print(after_env == before_env, sorted(changed), "XLA_FLAGS" in after_env)
+"""
+
+
+def test_import_changes_no_process_setting():
+    env = {k: v for k, v in __import__("os").environ.items() if k != "XLA_FLAGS"}
+    proc = subprocess.run(
+        [sys.executable, "-c", _IMPORT], capture_output=True, text=True, timeout=300, env=env
+    )
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert proc.stdout.split() == ["True", "[]", "False"], proc.stdout
