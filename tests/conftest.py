@@ -6,10 +6,7 @@ array, so every test runs with ``float64`` available, with implicit rank promoti
 promotion (no silent ``float32`` + ``float64`` mixing).
 """
 
-# Importing jaxcal first sets XLA_FLAGS before JAX starts its CPU backend (single-threaded
-# Eigen, see jaxcal/_xla_workaround.py).
-import jaxcal  # noqa: F401, I001
-import jax  # noqa: E402
+import jax
 
 jax.config.update("jax_enable_x64", True)
 jax.config.update("jax_numpy_rank_promotion", "raise")

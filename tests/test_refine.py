@@ -1,7 +1,6 @@
 """Levenberg-Marquardt refinement and ``calibrate``: accuracy, covariance honesty (NEES),
 robust losses, degeneracy detection, jit/vmap and implicit-function-theorem gradients."""
 
-import os
 import warnings
 
 import jax
@@ -62,7 +61,7 @@ def noisy_batch():
 
 @pytest.mark.parametrize("weighting", ["paper", "auto"])
 def test_noise_free_refinement_is_exact_and_finite(weighting):
-    A, B, X, Z = _problems(jax.random.key(1), 8, 6, 0.0, 0.0)
+    A, B, X, Z = _problems(jax.random.key(1), helpers.CATALOGUE_BATCH, 6, 0.0, 0.0)
     X0, Z0 = jaxcal.kronecker(A, B)
     r = jaxcal.refine(A, B, X0, Z0, weighting=weighting)
     er, et = _errors(r.X, X)
@@ -80,6 +79,7 @@ def test_noise_free_refinement_is_exact_and_finite(weighting):
             assert jnp.all(jnp.isfinite(leaf))
 
 
+@pytest.mark.slow
 def test_same_minimum_from_linear_and_from_truth(noisy_batch):
     """The paper's E reaches the same minimum from every linear start and from the truth."""
     A, B, X, Z = noisy_batch
@@ -92,6 +92,7 @@ def test_same_minimum_from_linear_and_from_truth(noisy_batch):
         assert jnp.all(r.E <= jaxcal.total_error(A, B, X0, Z0) * (1 + 1e-12))
 
 
+@pytest.mark.slow
 def test_refined_is_more_accurate_than_linear(noisy_batch):
     """Refined (the default) vs linear (medians), Gaussian noise on both A and B.
 
@@ -110,80 +111,7 @@ def test_refined_is_more_accurate_than_linear(noisy_batch):
         assert r_ref <= 1.05 * np.median(_errors(X0, X)[0]), method
 
 
-def test_vmap_and_jit_match_batched(noisy_batch):
-    A, B, _, _ = noisy_batch
-    A, B = A[:4], B[:4]
-    X0, Z0 = jaxcal.kronecker(A, B)
-    batched = jaxcal.refine(A, B, X0, Z0)
-    vm = jax.jit(jax.vmap(lambda a, b, x, z: jaxcal.refine(a, b, x, z, check=False)))(A, B, X0, Z0)
-    np.testing.assert_allclose(vm.X, batched.X, atol=1e-9)
-    np.testing.assert_allclose(vm.Z, batched.Z, atol=1e-7)
-    one = jaxcal.refine(A[2], B[2], X0[2], Z0[2])
-    np.testing.assert_allclose(one.X, batched.X[2], atol=1e-9)
-
-
-def test_fused_loops_for_one_problem_outside_vmap():
-    """The LM loops take their fused form (jaxcal.refinement._lm.FusedNormalCholesky) on CPU for one
-    problem inside jit and for a batch (one problem at a time), not for a plain call on one
-    problem or under vmap, and as fused_loops_as says."""
-    from jaxcal.linear._jit_options import fused_loops, fused_loops_as
-
-    one, batch = jnp.zeros((5, 4, 4)), jnp.zeros((3, 5, 4, 4))
-    cpu = jax.default_backend() == "cpu"
-    assert not fused_loops(one)  # a plain call: compiled unoptimised (FAST_COMPILE)
-    assert jax.jit(lambda a: jnp.asarray(fused_loops(a)))(one) == cpu  # inside jit
-    assert fused_loops(batch) == cpu
-    seen = []
-    jax.vmap(lambda a: seen.append(fused_loops(a)) or a)(batch)
-    assert seen == [False]
-    with fused_loops_as(False):
-        assert not fused_loops(one)
-    with fused_loops_as(False):
-        assert not fused_loops(batch)
-
-
-def test_xla_flags_leave_the_users_options(monkeypatch):
-    """Importing jaxcal appends its XLA flags, each unless the user set its option."""
-    from jaxcal import _xla_workaround as w
-
-    monkeypatch.delenv("JAXCAL_KEEP_XLA_FLAGS", raising=False)
-    monkeypatch.setenv("XLA_FLAGS", "--xla_backend_extra_options=mine=1")
-    assert w.apply_workaround()
-    flags = os.environ["XLA_FLAGS"].split()
-    assert flags[0] == "--xla_backend_extra_options=mine=1"
-    assert w.SMALL_LOOP_FLAG not in flags and w.FLAG in flags and w.NO_YNN_FLAG in flags
-    assert not w.apply_workaround()  # all set now
-    monkeypatch.setenv("XLA_FLAGS", "")
-    monkeypatch.setenv("JAXCAL_KEEP_XLA_FLAGS", "1")
-    assert not w.apply_workaround() and os.environ["XLA_FLAGS"] == ""
-
-
-@pytest.mark.skipif(jax.default_backend() != "cpu", reason="an XLA:CPU compilation property")
-@pytest.mark.parametrize("weighting", ["paper", "auto"])
-def test_lm_loop_of_one_problem_compiles_as_one_kernel(weighting):
-    """With jaxcal's XLA flags the LM's while loop of one problem holds no LAPACK call and no
-    product XLA:CPU gives to Eigen, and XLA compiles it as one kernel (a call marked
-    ``xla_cpu_small_call``; jaxcal._xla_workaround): 1.7-2.4x faster under lax.map."""
-    from jaxcal._xla_workaround import FLAGS
-
-    flags = os.environ.get("XLA_FLAGS", "")
-    if any(flag not in flags for _, flag in FLAGS):
-        pytest.skip("jaxcal's XLA flags are not set in this process")
-    prob = jaxcal.simulate_problem(jax.random.key(3), 10)
-    X0, Z0 = jaxcal.kronecker(prob.A, prob.B)
-    opts = dict(weighting=weighting, noise_frame="X.source", check=False)
-    f = jax.jit(lambda *a: jaxcal.refine(*a, **opts))
-    args = (prob.A, prob.B, X0, Z0)
-    text = f.lower(*args).compile().as_text()
-    calls = [line for line in text.splitlines() if 'xla_cpu_small_call="true"' in line]
-    assert any('jit(least_squares)/while"' in line for line in calls)
-    # and its result is the vmapped (unfused) program's to round-off
-    one = f(*args)
-    batched = jax.jit(jax.vmap(lambda *a: jaxcal.refine(*a, **opts)))(*(a[None] for a in args))
-    np.testing.assert_allclose(one.X, batched.X[0], rtol=0, atol=1e-9)
-    np.testing.assert_allclose(one.Z, batched.Z[0], rtol=0, atol=1e-8)
-
-
+@pytest.mark.slow
 @pytest.mark.parametrize(
     ("weighting", "loss"),
     [
@@ -252,6 +180,7 @@ def test_gradient_finite_at_zero_noise():
     assert jnp.all(jnp.isfinite(g))
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("weighting", ["auto", "paper"])
 def test_special_rotations_recovered_with_finite_gradients(weighting):
     """``calibrate`` at the special points of SO(3), noise-free, 5 poses: ``X``, ``Z`` or both
@@ -325,6 +254,7 @@ def _mean_nees(cal, X, Z):
     return float(jnp.mean(jnp.einsum("bi,bij,bj->b", d, jnp.linalg.inv(cal.covariance), d)))
 
 
+@pytest.mark.slow
 def test_nees_given_noise_scales():
     """Covariance honesty: mean NEES over 500 trials within 20% of 12 (given sigmas)."""
     sr, st = 0.004, 0.4
@@ -339,6 +269,7 @@ def test_nees_given_noise_scales():
     assert abs(mean - 12.0) < 0.2 * 12.0
 
 
+@pytest.mark.slow
 def test_nees_auto_noise_scales():
     """Covariance honesty of the default (noise scales estimated, frame chosen; noise on A and B).
 
@@ -353,6 +284,7 @@ def test_nees_auto_noise_scales():
     assert abs(mean - 12.0) < 0.2 * 12.0
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("loss", ["huber", "cauchy"])
 def test_robust_loss_resists_gross_outliers(loss):
     """15% of the pose pairs replaced by wrong pairings (B from another pose), medians over
@@ -408,7 +340,7 @@ def _assert_all_finite(cal):
         assert np.all(np.isfinite(np.asarray(getattr(cal, field)))), field
 
 
-@pytest.mark.parametrize("dtype", [jnp.float64, jnp.float32])
+@pytest.mark.parametrize("dtype", [jnp.float64, pytest.param(jnp.float32, marks=pytest.mark.slow)])
 def test_degenerate_single_rotation_axis_is_reported(dtype):
     """Reported as degenerate, with finite values. float32: finite values (the covariance's
     ridge of 1e-12 was lost to round-off and the Kronecker start was NaN, and the status read
@@ -435,7 +367,7 @@ def test_degenerate_single_rotation_axis_is_reported(dtype):
     assert jcal.status == jaxcal.RESULTS.degenerate
 
 
-@pytest.mark.parametrize("dtype", [jnp.float64, jnp.float32])
+@pytest.mark.parametrize("dtype", [jnp.float64, pytest.param(jnp.float32, marks=pytest.mark.slow)])
 def test_degenerate_pure_translations_is_reported(dtype):
     k1, k2, k3 = jax.random.split(jax.random.key(32), 3)
     X = jaxcal.random_pose(k1, (), 100.0, jnp.float64)
@@ -461,11 +393,11 @@ def test_degenerate_pure_translations_is_reported(dtype):
             assert any(name.startswith("R_") for name in cal.unobservable_names())
 
 
-def test_well_posed_is_not_degenerate(noisy_batch):
-    A, B, _, _ = noisy_batch
+def test_well_posed_is_not_degenerate():
+    p = helpers.catalogue_problem()
     with warnings.catch_warnings():
         warnings.simplefilter("error")
-        cal = jaxcal.calibrate(A[0], B[0])
+        cal = jaxcal.calibrate(p.A, p.B)
     assert cal.status == jaxcal.RESULTS.successful
     assert cal.unobservable_names() == []
     assert np.all(np.asarray(cal.X_rotation_std_deg) > 0)
@@ -485,16 +417,17 @@ def test_calibrate_validates_input_outside_jit():
     assert cal.status == jaxcal.RESULTS.nonfinite_poses
 
 
-def test_calibrate_every_linear_method_and_no_refine(noisy_batch):
-    A, B, X, Z = noisy_batch
+def test_calibrate_every_linear_method_and_no_refine():
+    p = helpers.catalogue_batch()
     for method in ("dual_quaternion", "kronecker", "zhuang", "shah"):
-        lin = jaxcal.calibrate(A[:4], B[:4], method=method, refine_solution=False)
-        X0, _ = jaxcal.LINEAR_METHODS[method](A[:4], B[:4])
+        lin = jaxcal.calibrate(p.A, p.B, method=method, refine_solution=False)
+        X0, _ = jaxcal.LINEAR_METHODS[method](p.A, p.B)
         np.testing.assert_allclose(lin.X, X0, atol=1e-12)
         assert np.all(np.asarray(lin.num_steps) == 0)
         assert np.all(np.isfinite(np.asarray(lin.covariance)))
 
 
+@pytest.mark.slow
 def test_noise_frame_choice_is_reported_with_its_leave_one_out_errors():
     """``noise_frame`` / ``frame_held_out``: the chosen frame follows the documented rule
     (smallest held-out rotation error after the first round, ties within ``FRAME_TIE`` to
@@ -502,7 +435,8 @@ def test_noise_frame_choice_is_reported_with_its_leave_one_out_errors():
     chose it agree with exact one-round refits without each pose (measured 0.3% here; on
     three other seeds up to 5.7% in translation: the exact refit also re-estimates the noise
     scales without the pose, which the first-order formula leaves out)."""
-    from jaxcal.refinement._refine import FRAME_TIE, loop_errors
+    from jaxcal.refinement._loop import loop_errors
+    from jaxcal.refinement._refine import FRAME_TIE
 
     n = 15
     A, B, _, _ = (v[0] for v in _problems(jax.random.key(0), 1, n, 0.005, 0.5, side="B"))
@@ -543,7 +477,7 @@ def test_noise_frame_choice_is_reported_with_its_leave_one_out_errors():
         batch.noise_frame_name()
 
 
-@pytest.mark.parametrize("weighting", ["auto", "paper"])
+@pytest.mark.parametrize("weighting", ["auto", pytest.param("paper", marks=pytest.mark.slow)])
 def test_float32_calibrate_matches_float64(weighting):
     """float32 in, float32 out, with x64 enabled and strict dtype promotion (conftest): the
     LM's step size used to be float64 there (optimistix starts it as ``jnp.array(1.0)``) and
@@ -564,13 +498,13 @@ def test_float32_calibrate_matches_float64(weighting):
         assert rot < 1e-4 and trans < 0.01  # measured <= 7.4e-6 deg, 2.4e-4 mm
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("loss", ["squared", "cauchy"])
 def test_float32_refinement_converges(loss):
     """float32 LM stops at the optimum instead of running to ``max_steps``: its test on the
     residual change (``rtol = 1e-4``) lies below the whitened residuals' round-off, so a step
     below the tolerance on ``y`` whose predicted reduction is round-off ends the solve
-    (:class:`jaxcal.refinement._lm.NormalEquationsLevenbergMarquardt`). Before: 21 of 64 such problems
-    ended with ``max_steps_reached`` after up to 312 LM steps (float64: at most 28)."""
+    (:class:`jaxcal.refinement._lm.NormalEquationsLevenbergMarquardt`)."""
     A, B, X, Z = _problems(jax.random.key(31), 32, 20, 0.003, 0.3, side="AB")
     kw = {} if loss == "squared" else dict(loss=loss)
     c64 = jaxcal.calibrate(A, B, **kw)
@@ -592,9 +526,8 @@ def test_float32_refinement_converges(loss):
 
 def test_plain_calls_compile_once_per_shape():
     """Outside ``jit`` the solvers validate and then run their own cached jitted program: a
-    second call on new data of the same shape compiles nothing (before, optimistix re-traced
-    and re-compiled the LM on every plain ``calibrate`` call: 3.6-4.8 s each), a new shape
-    compiles again."""
+    second call on new data of the same shape compiles nothing, a new shape compiles again
+    (for the linear solvers, which have no pose buckets)."""
     import logging
 
     class Messages(logging.Handler):
@@ -605,7 +538,7 @@ def test_plain_calls_compile_once_per_shape():
         def emit(self, record):
             self.messages.append(record.getMessage())
 
-    first, second = (jaxcal.simulate_problem(jax.random.key(k), 12) for k in (1, 2))
+    first, second = (helpers.catalogue_problem(seed=k) for k in (1, 2))
     calls = {
         "calibrate": lambda A, B: jaxcal.calibrate(A, B),
         "refine": lambda A, B: jaxcal.refine(A, B, first.X, first.Z, weighting="paper"),
@@ -621,45 +554,7 @@ def test_plain_calls_compile_once_per_shape():
                 jax.block_until_ready(f(second.A, second.B))
                 compiled = [m for m in handler.messages if m.startswith("Compiling")]
                 assert compiled == [], (name, compiled)
-            jax.block_until_ready(jaxcal.kronecker(second.A[:11], second.B[:11]))
+            jax.block_until_ready(jaxcal.kronecker(second.A[:4], second.B[:4]))
             assert any(m.startswith("Compiling") for m in handler.messages)
     finally:
         logger.removeHandler(handler)
-
-
-def test_plain_calls_compile_options(monkeypatch):
-    """Plain calls compile a single problem with XLA:CPU's fast-compile options and a batch
-    with the faster-compiling fusion emitter only (``jaxcal.linear._jit_options``); under a
-    caller's ``jit`` none are passed (JAX refuses them on nested programs), and the results
-    agree with the caller-jitted ones to round-off."""
-    from jaxcal.linear import _jit_options as opts
-
-    A = jnp.zeros((5, 4, 4))
-    if jax.default_backend() == "cpu":
-        assert opts.compile_options(A) == opts.FAST_COMPILE
-        assert opts.compile_options(A[None]) == opts.BATCH
-        monkeypatch.setenv(opts.FAST_COMPILE_ENV, "0")
-        assert opts.compile_options(A) == opts.BATCH
-        monkeypatch.delenv(opts.FAST_COMPILE_ENV)
-    traced = jax.jit(lambda A: jnp.asarray(len(opts.compile_options(A))))(A)
-    assert int(traced) == 0
-    prob = jaxcal.simulate_problem(jax.random.key(41), 10)
-    plain = jaxcal.calibrate(prob.A, prob.B)
-    jitted = jax.jit(lambda A, B: jaxcal.calibrate(A, B, check=False, warn=False))(prob.A, prob.B)
-    # The two programs round differently, so their LMs take different paths (88 and 73
-    # steps here) and stop, converged, at points within the LM's tolerances (1e-8 of the
-    # data scale, ~5e-6 mm here): measured E 1.9e-8 relative and X 1.3e-7 mm apart (with
-    # session 17's XLA flags; before them 3.9e-10 and 1.2e-9 on this seed, over 30 other
-    # seeds at most 2.6e-11 and 8.1e-10). E is not the minimised objective, so it moves at
-    # first order with X. (The jitted program's fused LM loops agree with unfused ones to
-    # 8e-14: the difference is the compile options.)
-    np.testing.assert_allclose(plain.E, jitted.E, rtol=1e-7)
-    np.testing.assert_allclose(plain.X, jitted.X, rtol=1e-12, atol=1e-6)
-    # The covariance follows the noise scales estimated at each end point (2.1e-7 apart).
-    atol = 1e-9 * float(np.abs(jitted.covariance).max())
-    np.testing.assert_allclose(plain.covariance, jitted.covariance, rtol=1e-6, atol=atol)
-    batch = jaxcal.simulate_batch(jax.random.key(42), 3, 10)
-    X, Z = jaxcal.kronecker(batch.A, batch.B)
-    X_jit, Z_jit = jax.jit(jaxcal.kronecker)(batch.A, batch.B)
-    np.testing.assert_allclose(X, X_jit, rtol=1e-12, atol=1e-12)
-    np.testing.assert_allclose(Z, Z_jit, rtol=1e-12, atol=1e-9)

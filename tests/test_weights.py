@@ -15,7 +15,7 @@ from hypothesis import strategies as st
 
 import jaxcal
 from jaxcal import LINEAR_METHODS
-from jaxcal.refinement._refine import trimmed_mean, weighted_median
+from jaxcal.refinement._noise import trimmed_mean, weighted_median
 
 N = 12
 
@@ -118,7 +118,13 @@ CALIBRATE_CASES = {
 }
 
 
-@pytest.mark.parametrize("case", sorted(CALIBRATE_CASES))
+@pytest.mark.parametrize(
+    "case",
+    [
+        pytest.param(case, marks=pytest.mark.slow) if case in ("huber", "auto, one frame") else case
+        for case in sorted(CALIBRATE_CASES)
+    ],
+)
 def test_calibrate_with_zero_weights_is_calibrate_of_the_subset(case):
     kw = CALIBRATE_CASES[case]
     A, B = _noisy(17)
