@@ -17,7 +17,7 @@ from ..geometry._validate import (
 )
 from ..linear._solution import prepare_pose_pairs, translation_scale
 from ..refinement._noise import NOISE_FRAMES, Loss, Weighting
-from ..refinement._refine import over_batch, pad_poses, pose_bucket, refine
+from ..refinement._refine import over_batch, pad_poses, pose_bucket, refine, shared_weights
 from ..refinement._residuals import pose_residuals
 from ._status import RESULTS
 
@@ -191,10 +191,12 @@ def calibrate(
         max_steps=int(max_steps) if refine_solution else 0,
         noise_frame=noise_frame,
     )
-    n = A.shape[-3]
+    n, batch = A.shape[-3], A.shape[:-3]
+    pose_weights = shared_weights(pose_weights, weights, batch)
     A, B, pose_weights = pad_poses(A, B, pose_weights, pose_bucket(n))
     solve = partial(_calibrate_jitted, method=method, **options)
-    cal = over_batch(solve, A.ndim - 3)(A, B, pose_weights)
+    in_axes = (0, 0, None if pose_weights.ndim == 1 else 0)
+    cal = over_batch(solve, len(batch), in_axes)(A, B, pose_weights)
     per_pose = lambda c: (c.rotation_residuals_deg, c.translation_residuals, c.weights)  # noqa: E731
     cal = eqx.tree_at(per_pose, cal, tuple(x[..., :n] for x in per_pose(cal)))
     if warn and not is_traced(A, B, cal.X) and bool(jnp.any(cal.status == RESULTS.degenerate)):

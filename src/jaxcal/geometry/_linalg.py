@@ -101,10 +101,8 @@ def upper_cholesky(G: Float[Array, "k k"], floor=None) -> Float[Array, "k k"]:
     every squared pivot is at least ``floor``, which keeps ``R`` finite and invertible for a
     singular or slightly indefinite ``G``).
 
-    No LAPACK kernel: a batched LAPACK Cholesky beside the initialiser's deadlocked XLA:CPU
-    under ``vmap`` (two batched LAPACK kernels at once, see _xla_workaround.py), and a while
-    loop without custom calls can be compiled by XLA:CPU as one kernel (see
-    :class:`jaxcal._lm.FusedNormalCholesky`).
+    No LAPACK kernel, so it can never run beside another batched LAPACK kernel under
+    ``vmap`` (see ``docs/design-refinement.md``).
     """
     k = G.shape[-1]
     idx = jnp.arange(k)

@@ -42,7 +42,7 @@ def solve_batched(
     single: Callable, A, B, check: bool, weights=None, chunked: bool = True
 ) -> LinearSolution:
     """Apply a single-problem solver ``(n,4,4),(n,4,4),(n) -> (4,4),(4,4)`` over batch dims
-    (the last argument: per-pose weights, see :func:`jaxcal._validate.as_pose_weights`).
+    (the last argument: per-pose weights, see :func:`jaxcal.geometry._validate.as_pose_weights`).
 
     Validation (``check``) runs outside, the solve as one jitted program (cached per solver,
     shape and dtype; inside a caller's ``jit`` it is inlined). ``chunked``: large batches in

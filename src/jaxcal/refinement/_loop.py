@@ -191,7 +191,7 @@ def log_gauss_newton(y, args):
     [., Jz^T S_2 Jz]]`` with ``S_0 = sum_i Q_i``, ``S_1 = sum_i Q_i Ad_i``, ``S_2 = sum_i
     Ad_i^T Q_i Ad_i``, and ``J^T r = [Jx^T sum_i P_i^T r_i, -Jz^T sum_i Ad_i^T P_i^T r_i]``:
     four products of (n, 6, 6) stacks instead of forming the (6n, 12) ``J`` and its Gram
-    matrix (the LM's normal equations, see :class:`jaxcal._lm.NormalEquationsLevenbergMarquardt`).
+    matrix (the LM's normal equations, see :class:`._lm.NormalEquationsLevenbergMarquardt`).
     """
     r, P, Ad, Jx, Jz = log_linearisation(y, args)
     Pt, Adt = jnp.swapaxes(P, -1, -2), jnp.swapaxes(Ad, -1, -2)

@@ -59,7 +59,7 @@ def paper_system(A, B, entry_weights, sqrt_w) -> Float[Array, "25 25"]:
     ``A_i X - Z B_i = Z B_i (E_i - I)`` with ``Z B_i`` rigid.)
 
     float64: Cholesky of ``M^T M`` summed pose by pose (:func:`paper_gram`; with
-    :func:`~jaxcal._small_linalg.upper_cholesky` 2x faster than the QR of ``M`` on CPU,
+    :func:`~jaxcal.geometry._linalg.upper_cholesky`; cheaper than the QR of ``M``,
     vmapped), with a ridge of ``1e-13`` of its trace so that an exactly consistent
     (noise-free) system, whose ``M^T M`` is singular, stays factorable; the ridge adds
     ``1e-13 tr(M^T M) (|t_X|^2 + |t_Z|^2 + 7)`` to the objective. float32: the QR of ``M``

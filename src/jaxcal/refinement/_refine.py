@@ -83,6 +83,22 @@ def over_batch(fn, batch_ndim: int, in_axes=0):
     return fn
 
 
+def shared_or_batched(x, core_ndim: int, batch: tuple[int, ...]):
+    """``(x, None)`` when ``x`` has no batch axes (one value for every problem, as a
+    caller's ``vmap`` sees an unmapped argument), else ``(x broadcast to batch, 0)``."""
+    if x.ndim == core_ndim:
+        return x, None
+    return jnp.broadcast_to(x, (*batch, *x.shape[x.ndim - core_ndim :])), 0
+
+
+def shared_weights(pose_weights, weights, batch: tuple[int, ...]):
+    """The pose weights as the caller gave them: ``(n,)`` when they are the same for every
+    problem of the batch (``weights`` ``None`` or ``(n,)``), else ``(*batch, n)``."""
+    if batch and (weights is None or jnp.ndim(weights) == 1):
+        return pose_weights[(0,) * len(batch)]
+    return pose_weights
+
+
 class Refinement(eqx.Module):
     """Result of :func:`refine` (batch dimensions lead every field).
 
@@ -186,11 +202,14 @@ def refine(
                 f"translation_sigma={translation_sigma}"
             )
     sigmas = jnp.asarray([translation_sigma or 1.0, rotation_sigma or 1.0], dtype=A.dtype)
-    n = A.shape[-3]
+    n, batch = A.shape[-3], A.shape[:-3]
+    pose_weights = shared_weights(pose_weights, weights, batch)
     A, B, pose_weights = pad_poses(A, B, pose_weights, pose_bucket(n))
-    batch = A.shape[:-3]
-    X0 = jnp.broadcast_to(X0, (*batch, 4, 4))
-    Z0 = jnp.broadcast_to(Z0, (*batch, 4, 4))
+    (X0, x_axis), (Z0, z_axis), w_axis = (
+        shared_or_batched(X0, 2, batch),
+        shared_or_batched(Z0, 2, batch),
+        None if pose_weights.ndim == 1 else 0,
+    )
     solve = partial(
         _refine_jitted,
         weighting=weighting,
@@ -200,7 +219,8 @@ def refine(
         max_steps=int(max_steps),
         frame=None if noise_frame is None else NOISE_FRAMES.index(noise_frame),
     )
-    out = over_batch(solve, len(batch), (0, 0, 0, 0, 0, None))(A, B, X0, Z0, pose_weights, sigmas)
+    in_axes = (0, 0, x_axis, z_axis, w_axis, None)
+    out = over_batch(solve, len(batch), in_axes)(A, B, X0, Z0, pose_weights, sigmas)
     return eqx.tree_at(lambda r: r.weights, out, out.weights[..., :n])
 
 
