@@ -21,13 +21,20 @@ def _close(a, b, tol=1e-12):
     np.testing.assert_allclose(a, b, rtol=0, atol=tol * max(1.0, float(np.abs(b).max())))
 
 
-def _agree(results, fields=("X", "Z")):
-    """Every result equals the first in ``fields`` (1e-12) and in ``num_steps`` (exactly)."""
-    first, *others = results
-    for other in others:
+def _agree(batched, vmapped, plain, jitted, fields=("X", "Z")):
+    """All four agree in ``fields`` to 1e-12. A batch and a caller's ``vmap`` run one
+    compiled program, and so do a plain call and one inside ``jax.jit``: their LM step counts
+    are equal. The batched and the single-problem programs round differently (XLA compiles
+    vmapped kernels by batch size), and a termination test can fall one LM step later in
+    one of them: their step counts agree to one step."""
+    for other in (vmapped, plain, jitted):
         for field in fields:
-            _close(getattr(other, field), getattr(first, field))
-        np.testing.assert_array_equal(other.num_steps, first.num_steps)
+            _close(getattr(other, field), getattr(batched, field))
+    np.testing.assert_array_equal(vmapped.num_steps, batched.num_steps)
+    np.testing.assert_array_equal(jitted.num_steps, plain.num_steps)
+    steps = np.asarray(plain.num_steps) - np.asarray(batched.num_steps)
+    assert np.abs(steps).max() <= 1, (plain.num_steps, batched.num_steps)
+    print(f"\nLM steps: batched {batched.num_steps}, single {plain.num_steps}")
 
 
 def _stack(results):
@@ -45,7 +52,7 @@ def test_calibrate_plain_jit_vmap_and_batch_agree():
     vmapped = jax.vmap(cal)(p.A, p.B)
     plain = _stack([jaxcal.calibrate(p.A[i], p.B[i]) for i in range(k)])
     jitted = _stack([jax.jit(cal)(p.A[i], p.B[i]) for i in range(k)])
-    _agree([batched, vmapped, plain, jitted], fields=("X", "Z", "E"))
+    _agree(batched, vmapped, plain, jitted, fields=("X", "Z", "E"))
     assert np.all(np.asarray(batched.num_steps) > 0)
     assert batched.weights.shape == p.A.shape[:-2]
 
@@ -62,7 +69,7 @@ def test_refine_plain_jit_vmap_and_batch_agree():
     vmapped = jax.vmap(ref)(p.A, p.B, X0, Z0)
     plain = _stack([jaxcal.refine(p.A[i], p.B[i], X0[i], Z0[i]) for i in range(k)])
     jitted = _stack([jax.jit(ref)(p.A[i], p.B[i], X0[i], Z0[i]) for i in range(k)])
-    _agree([batched, vmapped, plain, jitted], fields=("X", "Z", "E", "objective"))
+    _agree(batched, vmapped, plain, jitted, fields=("X", "Z", "E", "objective"))
 
 
 def test_padding_with_zero_weight_poses_changes_nothing():

@@ -4,6 +4,7 @@ import warnings
 from functools import partial
 
 import equinox as eqx
+import jax
 import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Bool, Float, Int
@@ -220,6 +221,8 @@ def _calibrate_jitted(A, B, pose_weights, method: str, **options) -> Calibration
     per pose bucket, dtype, method and options)."""
     from ..linear import LINEAR_METHODS
 
+    # Barriers: inlined into a caller's jit, the program is compiled as it is alone.
+    A, B, pose_weights = jax.lax.optimization_barrier((A, B, pose_weights))
     As, Bs = drop_unused_poses(A, B, pose_weights)
     X0, Z0 = LINEAR_METHODS[method](As, Bs, weights=pose_weights, check=False)
     ref = refine(As, Bs, X0, Z0, weights=pose_weights, check=False, **options)
@@ -250,7 +253,7 @@ def _calibrate_jitted(A, B, pose_weights, method: str, **options) -> Calibration
         status=status,
         method=method,
     )
-    return cal
+    return jax.lax.optimization_barrier(cal)
 
 
 class DegenerateCalibrationWarning(UserWarning):

@@ -228,5 +228,11 @@ def refine(
 def _refine_jitted(A, B, X0, Z0, pose_weights, sigmas, **options) -> Refinement:
     """:func:`refine` of one problem after validation and padding: one jitted program per
     pose bucket, dtype and set of ``options`` (static)."""
+    # Barriers: inlined into a caller's jit, the program is compiled as it is alone (XLA
+    # would otherwise fold the padding's constant poses into it and round differently).
+    A, B, X0, Z0, pose_weights, sigmas = jax.lax.optimization_barrier(
+        (A, B, X0, Z0, pose_weights, sigmas)
+    )
     A, B = drop_unused_poses(A, B, pose_weights)
-    return Refinement(*refine_single(A, B, X0, Z0, pose_weights, sigmas, **options))
+    out = Refinement(*refine_single(A, B, X0, Z0, pose_weights, sigmas, **options))
+    return jax.lax.optimization_barrier(out)
