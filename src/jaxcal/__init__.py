@@ -11,8 +11,6 @@ name work as plain attributes.
 import importlib
 from typing import TYPE_CHECKING
 
-from . import _xla_workaround  # noqa: F401  (first: sets XLA_FLAGS before JAX starts)
-
 __version__ = "0.1.0"
 
 #: ``{public name: the subpackage it comes from}``; ``""`` for a subpackage itself.
