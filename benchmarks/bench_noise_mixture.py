@@ -12,7 +12,7 @@ which whitens by noise in one of the four :data:`jaxcal.NOISE_FRAMES`). Here the
 
 with the two scales ``v_t, v_r`` estimated by maximum likelihood (fixed point
 ``v <- v mean(a^T S_v a) / mean(tr(Sigma^-1 S_v))``, ``a = Sigma^-1 log(E_i)``) in each of
-four rounds of LM (``jaxcal.refinement._refine._solve_round`` with the per-pose whitening
+four rounds of LM (``jaxcal.refinement._solve.solve_round`` with the per-pose whitening
 ``chol(Sigma_i)^-1``). (Scales per frame by EM instead, in any set of frames, were measured
 as not helping: the translation scales of different frames are not identifiable, isotropic
 translation noise being invariant under rotation, and the likelihood favours the frames that
@@ -42,14 +42,14 @@ jax.config.update("jax_enable_x64", True)
 import jaxcal  # noqa: E402
 from jaxcal.geometry._se3 import se3_inverse, se3_log  # noqa: E402
 from jaxcal.linear._solution import translation_scale  # noqa: E402
-from jaxcal.refinement._refine import (  # noqa: E402
-    _solve_round,
+from jaxcal.refinement._loop import (  # noqa: E402
     adjoint,
-    linearised_statistics,
     loop_errors,
     noise_frame_poses,
     orthonormal_rotations,
 )
+from jaxcal.refinement._solve import solve_round as _solve_round  # noqa: E402
+from jaxcal.refinement._statistics import linearised_statistics  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).parent))
 from bench_crossval import _residuals, fold_masks  # noqa: E402

@@ -61,6 +61,7 @@ def one_line_error(err: str) -> str:
     return lines[0]
 
 
+@pytest.mark.slow
 def test_demo_prints_every_method_and_the_report(capsys):
     assert main(["demo", "--report"]) == 0
     out = capsys.readouterr().out
@@ -140,6 +141,7 @@ def test_exclude_leaves_poses_out_and_reports_them_held_out(files, scene, tmp_pa
     assert held_out > 10 * np.median(np.delete(result["translation_residuals"], 5))
 
 
+@pytest.mark.slow
 def test_noise_model_options(files, scene, tmp_path, capsys):
     """--weighting given/paper and --noise-frame reach calibrate, the report and the file."""
     robot, camera = files

@@ -10,6 +10,7 @@ import sys
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
 
 import helpers
 import jaxcal
@@ -57,6 +58,7 @@ def test_calibrate_plain_jit_vmap_and_batch_agree():
     assert batched.weights.shape == p.A.shape[:-2]
 
 
+@pytest.mark.slow
 def test_refine_plain_jit_vmap_and_batch_agree():
     p = helpers.catalogue_batch()
     k = p.A.shape[0]
@@ -96,6 +98,7 @@ def test_padding_with_zero_weight_poses_changes_nothing():
         _close(getattr(padded, field)[:n], getattr(small, field))
 
 
+@pytest.mark.slow
 def test_pose_counts_in_one_bucket_compile_one_program():
     """``calibrate`` at n = 17, 18, 19 (bucket 32) compiles its program at most once."""
 

@@ -292,8 +292,10 @@ def test_one_code_path(name):
         single = JIT[name](prob.A[i], prob.B[i])
         Xi, Zi = single
         assert Xi is single.X and Zi is single.Z
-        np.testing.assert_allclose(np.asarray(Xi), X[i], rtol=0, atol=1e-12, err_msg=str(i))
-        np.testing.assert_allclose(np.asarray(Zi), Z[i], rtol=0, atol=1e-12, err_msg=str(i))
+        # 1e-12 relative to the problem's length scale (translations may be in millimetres).
+        tol = 1e-12 * max(1.0, float(np.abs(X[i]).max()), float(np.abs(Z[i]).max()))
+        np.testing.assert_allclose(np.asarray(Xi), X[i], rtol=0, atol=tol, err_msg=str(i))
+        np.testing.assert_allclose(np.asarray(Zi), Z[i], rtol=0, atol=tol, err_msg=str(i))
 
 
 # ------------------------------------------------------------------------- noise-free recovery

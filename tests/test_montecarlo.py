@@ -103,6 +103,7 @@ def _check_fields(result, methods, n_poses=N_POSES):
     assert np.all(result.sigma_1 >= result.translation_X * (1 - 1e-12))
 
 
+@pytest.mark.slow
 def test_shapes_and_fields(study):
     _check_fields(study, METHODS)
     # "auto": the refinements one problem at a time, the linear solvers vmapped, everywhere

@@ -15,9 +15,9 @@ import pytest
 
 import jaxcal
 from jaxcal.calibration._conventions import convention_check
-from jaxcal.geometry._host import rigid_inverse as _inv
 from jaxcal.calibration._report import status_name
 from jaxcal.cli._solve import calibrate_with_settings
+from jaxcal.geometry._host import rigid_inverse as _inv
 from jaxcal.io._opencv import opencv_solve
 
 DATA = jaxcal.find_datasets_dir()
@@ -104,6 +104,7 @@ def cross_validate(name, ds):
         "ali2019_kuka_1",
     ],
 )
+@pytest.mark.slow
 def test_cross_validation_against_opencv(name, datasets):
     pytest.importorskip("cv2")
     ds = datasets[name]

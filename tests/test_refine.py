@@ -168,6 +168,7 @@ def test_gradient_matches_finite_differences(weighting, loss):
         np.testing.assert_allclose(g[i, j], fd, rtol=1e-5, atol=1e-8)
 
 
+@pytest.mark.slow
 def test_gradient_finite_at_zero_noise():
     A, B, _, _ = _problems(jax.random.key(8), 1, 6, 0.0, 0.0)
     A, B = A[0], B[0]
@@ -393,6 +394,7 @@ def test_degenerate_pure_translations_is_reported(dtype):
             assert any(name.startswith("R_") for name in cal.unobservable_names())
 
 
+@pytest.mark.slow
 def test_well_posed_is_not_degenerate():
     p = helpers.catalogue_problem()
     with warnings.catch_warnings():
@@ -417,6 +419,7 @@ def test_calibrate_validates_input_outside_jit():
     assert cal.status == jaxcal.RESULTS.nonfinite_poses
 
 
+@pytest.mark.slow
 def test_calibrate_every_linear_method_and_no_refine():
     p = helpers.catalogue_batch()
     for method in ("dual_quaternion", "kronecker", "zhuang", "shah"):
@@ -524,6 +527,7 @@ def test_float32_refinement_converges(loss):
         assert np.max(rot) < 1e-3 and np.max(trans) < 0.02
 
 
+@pytest.mark.slow
 def test_plain_calls_compile_once_per_shape():
     """Outside ``jit`` the solvers validate and then run their own cached jitted program: a
     second call on new data of the same shape compiles nothing, a new shape compiles again

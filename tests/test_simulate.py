@@ -96,6 +96,7 @@ def test_euler_angles_recovered_away_from_gimbal_lock():
     assert np.abs(_wrap(e - angles)).max() < 1e-10  # conditioning ~ eps / sin b
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("b", [0.0, 1e-9, np.pi - 1e-9, np.pi])
 def test_euler_near_and_at_gimbal_lock(b):
     a = np.array([-3.0, -1.0, 0.0, 0.4, 2.5, 3.1])

@@ -34,6 +34,7 @@ def _close(a, b, scale=1.0, tol=1e-9):
     np.testing.assert_allclose(np.asarray(a), b, rtol=0, atol=bound)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("method", sorted(LINEAR_METHODS))
 @given(seed=st.integers(0, 2**16), keep=st.integers(3, N - 1))
 def test_zero_weight_drops_the_pose(method, seed, keep):
@@ -51,6 +52,7 @@ def test_zero_weight_drops_the_pose(method, seed, keep):
     _close(Z1, Z2, 1e3)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("method", sorted(LINEAR_METHODS))
 def test_integer_weights_are_copies_and_scale_is_irrelevant(method):
     A, B = _noisy(3)
@@ -70,6 +72,7 @@ def test_integer_weights_are_copies_and_scale_is_irrelevant(method):
     _close(Z4, Z5, 1e3, 1e-13)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("method", sorted(LINEAR_METHODS))
 def test_batched_weights_broadcast_and_vmap(method):
     A, B = _noisy(5, batch=(2, 3))
@@ -88,6 +91,7 @@ def test_batched_weights_broadcast_and_vmap(method):
     _close(X1[1, 2], solve(A[1, 2], B[1, 2], weights=w[0, 0]).X, 1e3, 1e-11)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("method", ["kronecker", "dual_quaternion"])
 def test_gradient_with_respect_to_weights(method):
     A, B = _noisy(9)
@@ -154,6 +158,7 @@ def test_calibrate_with_zero_weights_is_calibrate_of_the_subset(case):
     assert np.all(np.isfinite(full.translation_residuals[out]))
 
 
+@pytest.mark.slow
 def test_refine_weights_under_vmap_match_one_by_one():
     A, B = _noisy(21, batch=(3,))
     X0, Z0 = jaxcal.kronecker(A, B)
@@ -171,6 +176,7 @@ def test_refine_weights_under_vmap_match_one_by_one():
     x=st.lists(st.floats(-1e3, 1e3), min_size=3, max_size=15),
     data=st.data(),
 )
+@pytest.mark.slow
 def test_weighted_median_with_zero_one_weights_is_the_median_of_the_selection(x, data):
     x = np.asarray(x)
     mask = np.asarray(data.draw(st.lists(st.booleans(), min_size=len(x), max_size=len(x))))
@@ -180,6 +186,7 @@ def test_weighted_median_with_zero_one_weights_is_the_median_of_the_selection(x,
     np.testing.assert_allclose(got, np.median(x[mask]), rtol=1e-12, atol=1e-12)
 
 
+@pytest.mark.slow
 @given(x=st.lists(st.floats(0.0, 10.0), min_size=3, max_size=15), data=st.data())
 def test_trimmed_mean_leaves_out_gross_outliers_only(x, data):
     """The robust losses' frame score: the mean of the selected ``x_i`` up to 9x their
@@ -217,6 +224,7 @@ def test_bad_weights_are_rejected_with_the_pose_named():
         jaxcal.refine(Ab, Bb, *jaxcal.kronecker(Ab, Bb), weights=jnp.zeros((2, N)))
 
 
+@pytest.mark.slow
 def test_poses_of_weight_zero_may_hold_nan():
     """A missing detection as a nan pose with weight 0: validated, solved and differentiated
     as if the pose were not there (inside jit too); its residual is nan, the status clean."""

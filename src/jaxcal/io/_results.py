@@ -40,6 +40,7 @@ __all__ = [
 #: Status enumerations written by name: jaxcal's and those it extends.
 STATUS_ENUMERATIONS = (RESULTS, optx.RESULTS, lx.RESULTS)
 
+
 def status_names(status):
     """The name of a solver status, or the nested list of names of a batch of them, as
     plain Python data (:func:`jaxcal.status_names`, converted for JSON/YAML).
