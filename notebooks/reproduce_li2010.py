@@ -186,7 +186,8 @@ for better, worse in CLAIMS:
 #
 # The cell after this one states the outcome for the run you are looking at, computed from
 # the tables above. What we saw in our own run (same key, every method at 1000 trials for
-# n = 3, 5, 10, 15, 20, 25, 30; jaxcal at commit 5b95b96; numbers are medians). An earlier run of this notebook (commit 60a34d6, before the
+# n = 3, 5, 10, 15, 20, 25, 30; jaxcal at commit 5b95b96; numbers are medians). An earlier
+# run of this notebook (commit 60a34d6, before the
 # Kronecker translations were re-solved given the projected `R_Z`) had the first claim the
 # other way round: dual quaternion lower in all 21 cells, 3.19 against Kronecker's 3.70 at
 # n = 30, noise on A.
