@@ -45,42 +45,6 @@ def block_squares(e):
     return jnp.sum(jnp.where(is_t, 0.0, e2), axis=-1), jnp.sum(jnp.where(is_t, e2, 0.0), axis=-1)
 
 
-def paper_jacobian(A, B, X, Z) -> Float[Array, "n 12 12"]:
-    """Jacobian of the entries of ``E_i - I`` (:func:`entries`) with respect to ``(dx, dz)``
-    at ``dx = dz = 0``, in closed form.
-
-    ``E_i(dx, dz) = B_i^-1 exp(-dz) Z^-1 A_i X exp(dx)``, so
-    ``dE_i = E_i hat(dx) - B_i^-1 hat(dz) C_i`` with ``C_i = B_i E_i`` and, for the
-    generators, ``hat(rho, omega) = [[hat(omega), rho], [0, 0]]``.
-    """
-    E = loop_errors(A, B, X, Z)
-    C = B @ E
-    RE, RB, RC, tC = E[:, :3, :3], B[:, :3, :3], C[:, :3, :3], C[:, :3, 3]
-    hats = hat(jnp.eye(3, dtype=A.dtype))  # hats[k] = hat(e_k)
-    zeros = jnp.zeros_like(RE)
-    # Per tangent coordinate k: the 3 x 3 rotation block and the translation column of dE.
-    rot = jnp.concatenate(
-        [
-            jnp.broadcast_to(zeros[:, None], (A.shape[0], 3, 3, 3)),  # rho_X
-            jnp.einsum("nra,kac->nkrc", RE, hats),  # omega_X: R_E hat(e_k)
-            jnp.broadcast_to(zeros[:, None], (A.shape[0], 3, 3, 3)),  # rho_Z
-            -jnp.einsum("nar,kab,nbc->nkrc", RB, hats, RC),  # omega_Z: -R_B^T hat(e_k) R_C
-        ],
-        axis=1,
-    )
-    trans = jnp.concatenate(
-        [
-            jnp.swapaxes(RE, -1, -2),  # rho_X: R_E e_k
-            jnp.zeros_like(RE),
-            -RB,  # rho_Z: -R_B^T e_k
-            -jnp.einsum("nar,kab,nb->nkr", RB, hats, tC),  # omega_Z: -R_B^T hat(e_k) t_C
-        ],
-        axis=1,
-    )
-    dE = jnp.concatenate([rot, trans[..., None]], axis=-1)  # (n, 12 tangents, 3, 4)
-    return jnp.swapaxes(dE.reshape(A.shape[0], 12, 12), -1, -2)
-
-
 def adjoint(T: Float[Array, "*batch 4 4"]) -> Float[Array, "*batch 6 6"]:
     """``Ad(T) = [[R, [t]x R], [0, R]]`` on ``(rho, omega)``: ``log(T e T^-1) = Ad(T) log(e)``."""
     R, t = T[..., :3, :3], T[..., :3, 3]
