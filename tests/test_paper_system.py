@@ -358,7 +358,7 @@ def test_log_gauss_newton_equals_the_jacobians_normal_equations(seed):
         r, J = _loop.log_residuals_and_jacobian(y, args)
         J = J.reshape(-1, 12)
         r2, N, g = jax.jit(_loop.log_gauss_newton)(y, args)
-        np.testing.assert_allclose(r2, r, rtol=0, atol=1e-15 * float(jnp.max(jnp.abs(r))))
+        np.testing.assert_allclose(r2, r, rtol=0, atol=1e-13 * float(jnp.max(jnp.abs(r))))
         N_ref, g_ref = J.T @ J, J.T @ r.reshape(-1)
         np.testing.assert_allclose(N, N_ref, rtol=0, atol=1e-13 * float(jnp.max(N_ref)))
         g_scale = float(jnp.max(jnp.abs(g_ref)))

@@ -1,7 +1,8 @@
-"""Small dense linear algebra for the linear solvers: products and SPD normal equations.
+"""Small dense linear algebra: products, sums and SPD normal equations.
 
-Under ``vmap`` on CPU a batched ``dot`` of tiny matrices runs slower than the same product
-written as a multiply and a sum, which XLA fuses with the operations around it; the
+Products of small matrices (:func:`matmul`, :func:`matvec`) are a multiply and a sum, and
+sums over poses are pairwise (:func:`pairwise_sum`), which XLA:CPU compiles to its own fused
+loops at every batch size; see ``docs/numerics.md``, section 18. The
 normal equations are solved by LAPACK's Cholesky with a ridge and iterative refinement,
 except the 6 x 6 translation systems ``[[W I, -M], [-M^T, W I]]``, inverted in closed form
 (:func:`translation_pair_inverse`). In float32, where squaring a condition number costs too
@@ -9,6 +10,7 @@ many digits, least-squares rows are factored by QR instead (:func:`lstsq_by_qr`)
 """
 
 from collections.abc import Callable
+from functools import partial
 
 import jax
 import jax.numpy as jnp
@@ -16,16 +18,66 @@ from jax.scipy.linalg import cho_factor, cho_solve, solve_triangular
 from jaxtyping import Array, Float
 
 
-def matvec(M: Float[Array, "*batch p q"], x: Float[Array, " q"]) -> Float[Array, "*batch p"]:
-    """``M x`` as a multiply and a sum (for stacks of matrices too)."""
-    return jnp.sum(M * jnp.expand_dims(x, tuple(range(M.ndim - 1))), axis=-1)
+def matvec(M: Float[Array, "*batch p q"], x: Float[Array, "*#batch q"]) -> Float[Array, "*batch p"]:
+    """``M x`` as products and sums over the columns (for stacks of matrices and vectors
+    too)."""
+    M, x = _common_batch(M, 2, x, 1)
+    return _sum_over(M * x[..., None, :], -1)
 
 
 def matmul(
     M: Float[Array, "*batch p q"], P: Float[Array, "*batch q r"]
 ) -> Float[Array, "*batch p r"]:
-    """``M P`` as a multiply and a sum (for stacks of matrices too)."""
-    return jnp.sum(M[..., :, :, None] * P[..., None, :, :], axis=-2)
+    """``M P`` as products and sums over the inner index (for stacks of matrices too)."""
+    M, P = _common_batch(M, 2, P, 2)
+    return _sum_over(M[..., :, :, None] * P[..., None, :, :], -2)
+
+
+def pairwise_sum(x: Float[Array, "..."], axis: int | tuple[int, ...] = -1) -> Float[Array, "..."]:
+    """``jnp.sum(x, axis)`` by pairwise halving: each level adds the first half of the
+    slices to the second (an odd last slice carried along), so the sum is elementwise
+    additions that XLA fuses with the operations around it, with no reduction kernel.
+
+    **Arguments:**
+
+    - `x`: an array.
+    - `axis`: the axis or axes summed over.
+
+    **Returns:**
+
+    ``x`` summed over `axis` (those axes removed).
+    """
+    axes = sorted({a % x.ndim for a in ((axis,) if isinstance(axis, int) else axis)})
+    x = jnp.moveaxis(x, axes, tuple(range(len(axes))))
+    x = x.reshape(-1, *x.shape[len(axes) :])
+    while x.shape[0] > 1:
+        half = x.shape[0] // 2
+        head = x[:half] + x[half : 2 * half]
+        x = head if x.shape[0] % 2 == 0 else jnp.concatenate([head, x[2 * half :]])
+    return x[0]
+
+
+def _common_batch(a, a_core: int, b, b_core: int):
+    """``a`` and ``b`` broadcast to their common leading (batch) axes, the last ``a_core``
+    and ``b_core`` axes kept: equal ranks, as strict rank promotion asks."""
+    batch = jnp.broadcast_shapes(a.shape[: a.ndim - a_core], b.shape[: b.ndim - b_core])
+    a = jnp.broadcast_to(a, (*batch, *a.shape[a.ndim - a_core :]))
+    return a, jnp.broadcast_to(b, (*batch, *b.shape[b.ndim - b_core :]))
+
+
+@partial(jax.custom_jvp, nondiff_argnums=(1,))
+def _sum_over(x, axis: int):
+    """``jnp.sum(x, axis)`` with the reducer ``-((-a) - b)``, which equals ``a + b`` in
+    every IEEE case: XLA:CPU hands a plain ``add`` reduction of a large array to YNNPACK,
+    whose kernels are slow for the short axes summed here (docs/numerics.md). Its tangent
+    (and so its transpose) is the plain ``jnp.sum``."""
+    return jax.lax.reduce(x, jnp.zeros((), x.dtype), lambda a, b: -((-a) - b), (axis % x.ndim,))
+
+
+@_sum_over.defjvp
+def _sum_over_jvp(axis, primals, tangents):
+    (x,), (dx,) = primals, tangents
+    return _sum_over(x, axis), jnp.sum(dx, axis=axis)
 
 
 #: Ridge of the normal equations relative to their largest diagonal entry (see below).
@@ -108,7 +160,7 @@ def upper_cholesky(G: Float[Array, "k k"], floor=None) -> Float[Array, "k k"]:
     idx = jnp.arange(k)
 
     def row(j, R):
-        v = G[j] - R[:, j] @ R  # G[j, :] minus the rows already done (zero rows beyond)
+        v = G[j] - matvec(R.T, R[:, j])  # G[j, :] minus the rows already done (zero rows beyond)
         pivot = jnp.sqrt(v[j] if floor is None else jnp.maximum(v[j], floor))
         return R.at[j].set(jnp.where(idx >= j, v / pivot, 0.0))
 
@@ -121,13 +173,13 @@ def cholesky_solve(R: Float[Array, "k k"], b: Float[Array, " k"]) -> Float[Array
     k = R.shape[-1]
 
     def forward(j, z):  # R^T z = b
-        return z.at[j].set((b[j] - R[:, j] @ z) / R[j, j])
+        return z.at[j].set((b[j] - pairwise_sum(R[:, j] * z)) / R[j, j])
 
     z = jax.lax.fori_loop(0, k, forward, jnp.zeros_like(b))
 
     def backward(i, x):  # R x = z
         j = k - 1 - i
-        return x.at[j].set((z[j] - R[j] @ x) / R[j, j])
+        return x.at[j].set((z[j] - pairwise_sum(R[j] * x)) / R[j, j])
 
     return jax.lax.fori_loop(0, k, backward, jnp.zeros_like(b))
 

@@ -11,6 +11,7 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Float
 
+from ._linalg import pairwise_sum
 from ._shapes import trailing
 
 
@@ -162,7 +163,7 @@ def quaternion_from_matrix(R: Float[Array, "*batch 3 3"]) -> Float[Array, "*batc
     scale = 0.5 / jnp.sqrt(jnp.maximum(t, 1e-6))
     candidates = candidates * scale[..., None]
     onehot = jax.nn.one_hot(jnp.argmax(t, axis=-1), 4, dtype=R.dtype)
-    q = jnp.sum(candidates * onehot[..., None], axis=-2)
+    q = pairwise_sum(candidates * onehot[..., None], axis=-2)
     sign = jnp.where(q[..., :1] < 0, -1.0, 1.0).astype(R.dtype)
     return q * sign
 

@@ -9,6 +9,7 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Float, PRNGKeyArray
 
+from ._linalg import matmul, matvec, pairwise_sum
 from ._shapes import trailing
 from ._so3 import _theta_from_squared, hat, random_rotation, so3_exp, so3_log
 
@@ -52,7 +53,7 @@ def se3_inverse(T: Float[Array, "*batch 4 4"]) -> Float[Array, "*batch 4 4"]:
     """
     T = trailing(T, (4, 4), "se3_inverse", "T")
     Rt = jnp.swapaxes(rotation(T), -1, -2)
-    return make_pose(Rt, -jnp.einsum("...ij,...j->...i", Rt, translation(T)))
+    return make_pose(Rt, -matvec(Rt, translation(T)))
 
 
 def _left_jacobian_coefficients(theta2):
@@ -80,8 +81,8 @@ def _inverse_left_jacobian_coefficient(theta2):
 
 def _left_jacobian_times(K, b, c, rho):
     """``V(omega) rho = rho + b K rho + c K^2 rho`` with ``K = hat(omega)``."""
-    Kr = jnp.einsum("...ij,...j->...i", K, rho)
-    KKr = jnp.einsum("...ij,...j->...i", K, Kr)
+    Kr = matvec(K, rho)
+    KKr = matvec(K, Kr)
     return rho + b[..., None] * Kr + c[..., None] * KKr
 
 
@@ -117,7 +118,9 @@ def se3_exp_minus_identity(xi: Float[Array, "*batch 6"]) -> Float[Array, "*batch
     a = jnp.where(small, 1.0 - theta2 / 6 + theta2**2 / 120, jnp.sin(theta) / theta)
     K = hat(omega)
     t = _left_jacobian_times(K, b, c, rho)
-    top = jnp.concatenate([a[..., None, None] * K + b[..., None, None] * (K @ K), t[..., None]], -1)
+    top = jnp.concatenate(
+        [a[..., None, None] * K + b[..., None, None] * matmul(K, K), t[..., None]], -1
+    )
     return jnp.concatenate([top, jnp.zeros_like(top[..., :1, :])], axis=-2)
 
 
@@ -135,10 +138,10 @@ def se3_log(T: Float[Array, "*batch 4 4"]) -> Float[Array, "*batch 6"]:
     T = trailing(T, (4, 4), "se3_log", "T")
     omega = so3_log(rotation(T))
     t = translation(T)
-    d = _inverse_left_jacobian_coefficient(jnp.sum(omega * omega, axis=-1))
+    d = _inverse_left_jacobian_coefficient(pairwise_sum(omega * omega, axis=-1))
     K = hat(omega)
-    Kt = jnp.einsum("...ij,...j->...i", K, t)
-    KKt = jnp.einsum("...ij,...j->...i", K, Kt)
+    Kt = matvec(K, t)
+    KKt = matvec(K, Kt)
     rho = t - 0.5 * Kt + d[..., None] * KKt
     return jnp.concatenate([rho, omega], axis=-1)
 
@@ -176,14 +179,14 @@ def _q_coefficients(theta2):
 def _q_matrix(rho, omega):
     """Barfoot's ``Q(rho, omega)``, the translation-rotation block of SE(3)'s left Jacobian."""
     P, Rh = hat(omega), hat(rho)
-    c1, c2, c3 = (c[..., None, None] for c in _q_coefficients(jnp.sum(omega * omega, axis=-1)))
-    PR, RP = P @ Rh, Rh @ P
-    PRP = PR @ P
+    c1, c2, c3 = (c[..., None, None] for c in _q_coefficients(pairwise_sum(omega * omega)))
+    PR, RP = matmul(P, Rh), matmul(Rh, P)
+    PRP = matmul(PR, P)
     return (
         0.5 * Rh
         + c1 * (PR + RP + PRP)
-        + c2 * (P @ PR + RP @ P - 3.0 * PRP)
-        + c3 * (PRP @ P + P @ PRP)
+        + c2 * (matmul(P, PR) + matmul(RP, P) - 3.0 * PRP)
+        + c3 * (matmul(PRP, P) + matmul(P, PRP))
     )
 
 
@@ -209,7 +212,7 @@ def se3_right_jacobian(xi: Float[Array, "*batch 6"]) -> Float[Array, "*batch 6 6
     b, c = _left_jacobian_coefficients(jnp.sum(omega * omega, axis=-1))
     K = hat(omega)
     eye = jnp.broadcast_to(jnp.eye(3, dtype=xi.dtype), K.shape)
-    J = eye + b[..., None, None] * K + c[..., None, None] * (K @ K)
+    J = eye + b[..., None, None] * K + c[..., None, None] * matmul(K, K)
     return _blocks(J, _q_matrix(rho, omega))
 
 
@@ -225,11 +228,11 @@ def se3_inverse_right_jacobian(xi: Float[Array, "*batch 6"]) -> Float[Array, "*b
     """
     xi = trailing(xi, (6,), "se3_inverse_right_jacobian", "xi")
     rho, omega = -xi[..., :3], -xi[..., 3:]
-    d = _inverse_left_jacobian_coefficient(jnp.sum(omega * omega, axis=-1))
+    d = _inverse_left_jacobian_coefficient(pairwise_sum(omega * omega, axis=-1))
     K = hat(omega)
     eye = jnp.broadcast_to(jnp.eye(3, dtype=xi.dtype), K.shape)
-    J_inv = eye - 0.5 * K + d[..., None, None] * (K @ K)
-    return _blocks(J_inv, -(J_inv @ _q_matrix(rho, omega)) @ J_inv)
+    J_inv = eye - 0.5 * K + d[..., None, None] * matmul(K, K)
+    return _blocks(J_inv, -matmul(matmul(J_inv, _q_matrix(rho, omega)), J_inv))
 
 
 def random_pose(

@@ -9,7 +9,7 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Float, PRNGKeyArray
 
-from ._linalg import matmul, symmetric_3x3_adjugate
+from ._linalg import matmul, pairwise_sum, symmetric_3x3_adjugate
 from ._quaternion import (
     quaternion_canonical,
     quaternion_from_matrix,
@@ -88,7 +88,7 @@ def quaternion_log(q: Float[Array, "*batch 4"]) -> Float[Array, "*batch 3"]:
     """
     q = quaternion_canonical(q)
     w, v = q[..., 0], q[..., 1:]
-    n2 = jnp.sum(v * v, axis=-1)
+    n2 = pairwise_sum(v * v, axis=-1)
     small = n2 < 1e-6
     n = jnp.sqrt(jnp.where(small, 1.0, n2))
     w_safe = jnp.where(small, w, 1.0)
@@ -177,9 +177,9 @@ def _horn_top_eigenvalue(K: Float[Array, "*batch 4 4"]) -> Float[Array, "*batch"
     iterates decrease to it monotonically.
     """
     K2 = matmul(K, K)
-    p2 = jnp.sum(K * K, axis=(-2, -1))
-    p3 = jnp.sum(K2 * K, axis=(-2, -1))
-    p4 = jnp.sum(K2 * K2, axis=(-2, -1))
+    p2 = pairwise_sum(K * K, (-2, -1))
+    p3 = pairwise_sum(K2 * K, (-2, -1))
+    p4 = pairwise_sum(K2 * K2, (-2, -1))
     e2, e3, e4 = -0.5 * p2, p3 / 3.0, 0.125 * p2 * p2 - 0.25 * p4
 
     def newton_step(_, lam):
@@ -218,7 +218,7 @@ def _adjugate_top_column(adj: Float[Array, "*batch 4 4"]) -> Float[Array, "*batc
     """The column of ``adj`` with the largest diagonal entry, divided by its largest entry."""
     diag = jnp.abs(jnp.diagonal(adj, axis1=-2, axis2=-1))
     pick = jax.nn.one_hot(jnp.argmax(diag, axis=-1), 4, dtype=adj.dtype)
-    q = jnp.sum(adj * pick[..., None, :], axis=-1)
+    q = pairwise_sum(adj * pick[..., None, :], axis=-1)
     size = jnp.max(jnp.abs(q), axis=-1, keepdims=True)
     return q / jnp.where(size > 0, size, 1.0)
 
@@ -241,9 +241,9 @@ def _horn_top_quaternion(M: Float[Array, "*batch 3 3"]) -> Float[Array, "*batch 
     def rayleigh_step(_, carry):
         lam, _ = carry
         q = _adjugate_top_column(_symmetric_adjugate4(K - lam[..., None, None] * eye))
-        Kq = jnp.sum(K * q[..., None, :], axis=-1)
-        q2 = jnp.sum(q * q, axis=-1)
-        return jnp.sum(q * Kq, axis=-1) / jnp.where(q2 > 0, q2, 1.0), q
+        Kq = pairwise_sum(K * q[..., None, :], axis=-1)
+        q2 = pairwise_sum(q * q, axis=-1)
+        return pairwise_sum(q * Kq, axis=-1) / jnp.where(q2 > 0, q2, 1.0), q
 
     # A loop of two, so that the cofactors are compiled once.
     start = (_horn_top_eigenvalue(K), jnp.zeros(K.shape[:-1], dtype=M.dtype))
@@ -291,9 +291,9 @@ def _nearest_rotation_jvp(primals, tangents):
     scale = jnp.abs(trace) ** 3
     ok = jnp.abs(G_det) > 64.0 * jnp.finfo(M.dtype).eps * scale
     inv_det = jnp.where(ok, 1.0 / jnp.where(ok, G_det, 1.0), 0.0)
-    a = vee(matmul(Rt, dM) - matmul(jnp.swapaxes(dM, -1, -2), R))
+    a = vee(Rt @ dM - jnp.swapaxes(dM, -1, -2) @ R)
     omega = jnp.sum(G_adj * a[..., None, :], axis=-1) * inv_det[..., None]
-    return R, matmul(R, hat(omega))
+    return R, R @ hat(omega)
 
 
 def det3(M: Float[Array, "*batch 3 3"]) -> Float[Array, "*batch"]:

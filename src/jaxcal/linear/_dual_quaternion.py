@@ -9,6 +9,7 @@ from jaxtyping import Array, Float
 
 from ..geometry._dual_quaternion import dual_quaternion_from_se3, dual_quaternion_to_se3
 from ..geometry._eigh import eigh_extreme
+from ..geometry._linalg import matmul, matvec, pairwise_sum
 from ..geometry._quaternion import quaternion_left_matrix, quaternion_right_matrix
 from ._signs import consistent_signs
 from ._solution import LinearSolution, solve_batched, translation_scale
@@ -76,8 +77,8 @@ def dual_quaternion_gram(
     the stacked ``T_i`` and their product (docs/design-linear.md).
     """
     Q = _sign_aligned_dual_quaternions(A, B, w)
-    S = (Q * w[:, None]).T @ Q
-    return (S.reshape(256) @ jnp.asarray(_gram_map(), Q.dtype)).reshape(16, 16)
+    S = matmul((Q * w[:, None]).T, Q)
+    return matvec(jnp.asarray(_gram_map().T, Q.dtype), S.reshape(256)).reshape(16, 16)
 
 
 def unit_dual_quaternion_in_span(V: Float[Array, "16 2"]) -> Float[Array, " 16"]:
@@ -95,9 +96,9 @@ def unit_dual_quaternion_in_span(V: Float[Array, "16 2"]) -> Float[Array, " 16"]
     transforms is symmetric in X and Z and identical on exact data.)
     """
     a, b, c, e = V[0:4], V[4:8], V[8:12], V[12:16]
-    P = a.T @ b + c.T @ e
+    P = matmul(a.T, b) + matmul(c.T, e)
     P = 0.5 * (P + P.T)
-    N = a.T @ a + c.T @ c
+    N = matmul(a.T, a) + matmul(c.T, c)
     p, q, r = P[0, 0], P[0, 1], P[1, 1]
     mean = 0.5 * (p + r)
     half_gap = _positive_sqrt((0.5 * (p - r)) ** 2 + q * q)
@@ -105,7 +106,7 @@ def unit_dual_quaternion_in_span(V: Float[Array, "16 2"]) -> Float[Array, " 16"]
     # Eigenvector of alpha: the better conditioned of (q, alpha - p) and (alpha - r, q).
     v1 = jnp.stack([q, alpha - p])
     v2 = jnp.stack([alpha - r, q])
-    n1, n2 = jnp.sum(v1 * v1), jnp.sum(v2 * v2)
+    n1, n2 = pairwise_sum(v1 * v1), pairwise_sum(v2 * v2)
     ea = jnp.where(n1 >= n2, v1, v2)
     ea_n2 = jnp.maximum(n1, n2)
     ea = jnp.where(
@@ -114,11 +115,11 @@ def unit_dual_quaternion_in_span(V: Float[Array, "16 2"]) -> Float[Array, " 16"]
     eb = jnp.stack([-ea[1], ea[0]])
     u, w = _positive_sqrt(-beta), _positive_sqrt(alpha)
     g_plus, g_minus = u * ea + w * eb, u * ea - w * eb
-    n_plus, n_minus = g_plus @ N @ g_plus, g_minus @ N @ g_minus
+    n_plus, n_minus = (pairwise_sum(g * matvec(N, g)) for g in (g_plus, g_minus))
     g = jnp.where(n_plus >= n_minus, g_plus, g_minus)
     ng = jnp.maximum(n_plus, n_minus)
     g = g * jnp.sqrt(2.0 / jnp.where(ng > 0, ng, 1.0))
-    return V @ g
+    return matvec(V, g)
 
 
 def _dual_quaternion_single(A, B, w):

@@ -10,6 +10,7 @@ from ..geometry._linalg import (
     lstsq_by_qr,
     matmul,
     matvec,
+    pairwise_sum,
     ridged_cholesky,
     translation_pair_inverse,
     translation_pair_matrix,
@@ -51,7 +52,7 @@ def _normal_equation_blocks(A, B, w, scale):
     # S1[3a + c, 3b + d] = sum w R_B[b, a] R_A[d, c] = P[b, a, d, c]
     S1 = jnp.transpose(P[:3, :3, :3, :3], (1, 3, 0, 2)).reshape(9, 9)
     S3 = m.tB_RA.reshape(9, 3) * inv  # S3[3a + c, e] = sum w t_B[a] R_A[c, e]
-    S2 = jnp.einsum("n,na,nb->ab", w, tB, tB) * inv**2  # sum w t_B t_B^T
+    S2 = matmul((w[:, None] * tB).T, tB) * inv**2  # sum w t_B t_B^T
     eye3 = jnp.eye(3, dtype=dt)
     S4 = (m.sum_tB[:, None, None] * eye3[None]).reshape(9, 3) * inv  # (sum w t_B) (x) I
     N_zz = m.W * jnp.eye(9, dtype=dt) + jnp.kron(S2, eye3)
@@ -88,7 +89,7 @@ def _solve_normal_equations(W, S1, N_zz, N_zt, SA, b_z, b_t):
     # ridge of a last factorisation, only where the plain ridges fail (ridged_cholesky).
     # (A ridge size, not differentiated: the square roots are 0 for zero translations.)
     sizes = jax.lax.stop_gradient((N_tt, N_tt_inv, N_zt, G))
-    norms = [jnp.sqrt(jnp.sum(M**2)) for M in sizes]
+    norms = [jnp.sqrt(pairwise_sum(M**2, tuple(range(M.ndim)))) for M in sizes]
     roundoff = 2.0 * jnp.finfo(W.dtype).eps * norms[0] * norms[1] * norms[2] * norms[3]
     factor_z = ridged_cholesky(0.5 * (schur + schur.T), roundoff)
 

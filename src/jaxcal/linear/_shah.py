@@ -4,6 +4,7 @@ import jax.numpy as jnp
 from jaxtyping import Array, Float
 
 from ..geometry._eigh import eigh_extreme
+from ..geometry._linalg import matmul, matvec
 from ..geometry._se3 import make_pose
 from ..geometry._so3 import project_to_so3
 from ._kronecker import _unvec
@@ -23,10 +24,12 @@ def shah_rotations(
     onto SO(3) after fixing its determinant sign, as OpenCV does.
     """
     wRA = A[:, :3, :3] * w[:, None, None]
-    K = jnp.einsum("nab,ncd->acbd", B[:, :3, :3], wRA).reshape(9, 9)
-    _, v = eigh_extreme(K.T @ K, 1, True)
+    n = A.shape[0]
+    K = matmul(B[:, :3, :3].reshape(n, 9).T, wRA.reshape(n, 9))  # [(a, b), (c, d)]
+    K = K.reshape(3, 3, 3, 3).transpose(0, 2, 1, 3).reshape(9, 9)
+    _, v = eigh_extreme(matmul(K.T, K), 1, True)
     v = v[:, 0]
-    u = K @ v
+    u = matvec(K, v)
     # The projections use no LAPACK kernel, so the eigh above stays the only one until the
     # float32 translations' QR, which depends on R_Z (docs/design-linear.md, "LAPACK kernels").
     R_X, R_Z = project_to_so3(jnp.stack([_unvec(v), _unvec(u)]))

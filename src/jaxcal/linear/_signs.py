@@ -14,6 +14,7 @@ so the choice is exact on noise-free data for any rotations and robust under noi
 import jax.numpy as jnp
 from jaxtyping import Array, Float
 
+from ..geometry._linalg import pairwise_sum
 from ..geometry._quaternion import quaternion_from_matrix, quaternion_multiply
 from ._shah import shah_rotations
 
@@ -28,6 +29,6 @@ def consistent_signs(
     qB = quaternion_from_matrix(B[:, :3, :3])
     qX0 = jnp.broadcast_to(quaternion_from_matrix(R_X0), qA.shape)
     qZ0 = jnp.broadcast_to(quaternion_from_matrix(R_Z0), qB.shape)
-    dot = jnp.sum(quaternion_multiply(qA, qX0) * quaternion_multiply(qZ0, qB), axis=-1)
+    dot = pairwise_sum(quaternion_multiply(qA, qX0) * quaternion_multiply(qZ0, qB))
     s = jnp.where(dot < 0, -1.0, 1.0).astype(A.dtype)
     return qA, qB, s

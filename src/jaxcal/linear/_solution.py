@@ -6,6 +6,7 @@ import equinox as eqx
 import jax.numpy as jnp
 from jaxtyping import Array, Float
 
+from ..geometry._linalg import pairwise_sum
 from ..geometry._validate import as_pose_array, as_pose_weights, check_pose_pairs, drop_unused_poses
 from ._batching import vectorize_pose_problems
 
@@ -68,8 +69,8 @@ def translation_scale(
     unit: scaling all translations by ``s`` scales this by ``s`` and leaves the normalised
     problem unchanged. Poses of weight ``w_i = 0`` do not count.
     """
-    sq = jnp.sum(A[:, :3, 3] ** 2, axis=-1) + jnp.sum(B[:, :3, 3] ** 2, axis=-1)
-    total = jnp.sum(w)
-    ms = 0.5 * jnp.sum(w * sq) / jnp.where(total > 0, total, 1.0)
+    sq = pairwise_sum(A[:, :3, 3] ** 2) + pairwise_sum(B[:, :3, 3] ** 2)
+    total = pairwise_sum(w)
+    ms = 0.5 * pairwise_sum(w * sq) / jnp.where(total > 0, total, 1.0)
     positive = ms > 0
     return jnp.where(positive, jnp.sqrt(jnp.where(positive, ms, 1.0)), 1.0)

@@ -9,6 +9,7 @@ from ..geometry._linalg import (
     lstsq_by_qr,
     matmul,
     matvec,
+    pairwise_sum,
     refined_solve,
     translation_pair_inverse,
     translation_pair_matrix,
@@ -37,7 +38,8 @@ def pose_product(
     stored. Their bottom rows ``(0, 0, 0, 1)`` make it hold the plain sums as well:
     ``P[3, 3] = sum w A``, ``P[:, :, 3, 3] = sum w B``. (The full contraction, not one per
     block: slicing copies, docs/design-linear.md.)"""
-    return jnp.einsum("nij,nkl->ijkl", B * w[:, None, None], A)
+    n = A.shape[0]
+    return matmul((B * w[:, None, None]).reshape(n, 16).T, A.reshape(n, 16)).reshape(4, 4, 4, 4)
 
 
 def translation_moments(
@@ -53,7 +55,7 @@ def translation_moments(
     RA, tA, tB = A[:, :3, :3], A[:, :3, 3], B[:, :3, 3]
     # Multiplies and sums rather than einsums (see geometry/_linalg.py).
     wRA = w[:, None, None] * RA
-    RAt_tA = jnp.sum(wRA * tA[:, :, None], axis=(0, 1))
+    RAt_tA = pairwise_sum(wRA * tA[:, :, None], (0, 1))
     if P is not None:
         return TranslationMoments(
             W=P[3, 3, 3, 3],
@@ -64,11 +66,11 @@ def translation_moments(
             RAt_tA=RAt_tA,
         )
     return TranslationMoments(
-        W=jnp.sum(w),
-        S_A=jnp.sum(wRA, axis=0),
-        sum_tA=jnp.sum(w[:, None] * tA, axis=0),
-        sum_tB=jnp.sum(w[:, None] * tB, axis=0),
-        tB_RA=jnp.sum(tB[:, :, None, None] * wRA[:, None], axis=0),
+        W=pairwise_sum(w),
+        S_A=pairwise_sum(wRA, 0),
+        sum_tA=pairwise_sum(w[:, None] * tA, 0),
+        sum_tB=pairwise_sum(w[:, None] * tB, 0),
+        tB_RA=pairwise_sum(tB[:, :, None, None] * wRA[:, None], 0),
         RAt_tA=RAt_tA,
     )
 
@@ -84,7 +86,7 @@ def translations_from_moments(
     ``R_Z``: ``sum w R_A^T R_Z t_B = sum_{a,c} R_Z[c, a] tB_RA[a, c, :]``.
     """
     SR = matmul(m.S_A.T, R_Z)
-    rhs_x = jnp.einsum("ca,ace->e", R_Z, m.tB_RA) - m.RAt_tA
+    rhs_x = pairwise_sum(R_Z.T[:, :, None] * m.tB_RA, (0, 1)) - m.RAt_tA
     rhs_u = matvec(R_Z.T, m.sum_tA) - m.sum_tB
     N = translation_pair_matrix(m.W, SR)
     N_inv = translation_pair_inverse(m.W, SR)
@@ -130,6 +132,6 @@ def _translations_by_qr(RA, tA, tB, R_Z, w):
     sqrt_w = jnp.sqrt(w)
     eye = jnp.broadcast_to(jnp.eye(3, dtype=RA.dtype), RA.shape)
     M = jnp.concatenate([RA, -eye], axis=2) * sqrt_w[:, None, None]
-    c = (jnp.sum(R_Z[None] * tB[:, None, :], axis=-1) - tA) * sqrt_w[:, None]
+    c = (matvec(R_Z[None], tB) - tA) * sqrt_w[:, None]
     t = lstsq_by_qr(M.reshape(3 * n, 6), c.reshape(3 * n))
     return t[:3], t[3:]

@@ -3,7 +3,7 @@
 import jax.numpy as jnp
 from jaxtyping import Array, Float
 
-from ..geometry._linalg import solve_normal_equations
+from ..geometry._linalg import matmul, matvec, solve_normal_equations
 from ..geometry._quaternion import (
     quaternion_left_matrix,
     quaternion_right_matrix,
@@ -24,8 +24,9 @@ def _zhuang_single(A, B, w):
     M = jnp.concatenate([L, -Rb[:, :, 1:]], axis=-1)  # (n, 4, 7)
     rhs = Rb[:, :, 0]
     wM = M * w[:, None, None]
-    N = jnp.einsum("nij,nik->jk", wM, M)
-    b = jnp.einsum("nij,ni->j", wM, rhs)
+    wM_t = wM.reshape(-1, wM.shape[-1]).T  # (7, 4 n)
+    N = matmul(wM_t, M.reshape(-1, M.shape[-1]))
+    b = matvec(wM_t, rhs.reshape(-1))
     u = solve_normal_equations(N, b)
     qX = u[:4]
     qZ = jnp.concatenate([jnp.ones((1,), A.dtype), u[4:]])

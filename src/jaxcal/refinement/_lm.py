@@ -18,7 +18,7 @@ from jax.custom_derivatives import SymbolicZero
 from jax.scipy.linalg import cho_factor, cho_solve
 from jaxtyping import Array
 
-from ..geometry._linalg import ridged_cholesky
+from ..geometry._linalg import pairwise_sum, ridged_cholesky
 
 #: Loss changes below this many epsilons of the loss count as round-off.
 ROUNDOFF = 64.0
@@ -254,13 +254,16 @@ class NormalEquationsLevenbergMarquardt(optx.AbstractLeastSquaresSolver):
         if self.residual_rows is None:
             return self.norm(x)
         rows = self.residual_rows(args).astype(x.dtype)
-        count = jnp.maximum(jnp.sum(rows) * (x.size // x.shape[0]), 1.0)
-        return jnp.sqrt(jnp.sum(rows[:, None] * x.reshape(x.shape[0], -1) ** 2) / count)
+        count = jnp.maximum(pairwise_sum(rows) * (x.size // x.shape[0]), 1.0)
+        squares = rows[:, None] * x.reshape(x.shape[0], -1) ** 2
+        return jnp.sqrt(pairwise_sum(squares, axis=(0, 1)) / count)
 
     def _f_info(self, y, args):
         r, N, g = self.gauss_newton(y, args)
         hessian = lx.MatrixLinearOperator(N, lx.positive_semidefinite_tag)
-        return optx.FunctionInfo.EvalGradHessian(0.5 * jnp.sum(r * r), g, hessian), r
+        return optx.FunctionInfo.EvalGradHessian(
+            0.5 * pairwise_sum(r * r, tuple(range(r.ndim))), g, hessian
+        ), r
 
     def init(self, fn, y, args, options, f_struct, aux_struct, tags):
         if aux_struct is not None:

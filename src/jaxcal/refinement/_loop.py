@@ -9,6 +9,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float
 
+from ..geometry._linalg import matmul, matvec, pairwise_sum
 from ..geometry._se3 import (
     _blocks,
     se3_exp,
@@ -29,7 +30,7 @@ def broadcast_pose(T, like):
 
 def loop_errors(A, B, X, Z):
     """``E_i = (Z B_i)^-1 A_i X`` for every pose."""
-    return se3_inverse(broadcast_pose(Z, B) @ B) @ A @ broadcast_pose(X, A)
+    return matmul(matmul(se3_inverse(matmul(broadcast_pose(Z, B), B)), A), broadcast_pose(X, A))
 
 
 def entries(E):
@@ -48,7 +49,7 @@ def block_squares(e):
 def adjoint(T: Float[Array, "*batch 4 4"]) -> Float[Array, "*batch 6 6"]:
     """``Ad(T) = [[R, [t]x R], [0, R]]`` on ``(rho, omega)``: ``log(T e T^-1) = Ad(T) log(e)``."""
     R, t = T[..., :3, :3], T[..., :3, 3]
-    return _blocks(R, hat(t) @ R)
+    return _blocks(R, matmul(hat(t), R))
 
 
 def noise_frame_poses(A, B, X, Z, frame: Float[Array, "4"]) -> Float[Array, "n 4 4"]:
@@ -62,7 +63,7 @@ def noise_frame_poses(A, B, X, Z, frame: Float[Array, "4"]) -> Float[Array, "n 4
     return (
         frame[0] * eye
         + frame[1] * broadcast_pose(X, A)
-        + frame[2] * (broadcast_pose(Z, B) @ B)
+        + frame[2] * matmul(broadcast_pose(Z, B), B)
         + frame[3] * B
     )
 
@@ -74,11 +75,11 @@ def residuals(y, args):
     the (n, 6, 6) per-pose whitening of ``log(E_i)`` (``"given"``, ``"auto"``).
     """
     A, B, Xc, Zc, W, sqrt_w = args
-    E = loop_errors(A, B, Xc @ se3_exp(y[:6]), Zc @ se3_exp(y[6:]))
+    E = loop_errors(A, B, matmul(Xc, se3_exp(y[:6])), matmul(Zc, se3_exp(y[6:])))
     if W.ndim == 1:
         r = entries(E) * W[None, :]
     else:
-        r = jnp.einsum("nij,nj->ni", W, se3_log(E))
+        r = matvec(W, se3_log(E))
     return r * sqrt_w[:, None]
 
 
@@ -96,7 +97,7 @@ def orthonormal_rotations(T: Float[Array, "*batch 4 4"], iterations: int = 3):
     R = T[..., :3, :3]
     eye = jnp.broadcast_to(jnp.eye(3, dtype=T.dtype), R.shape)
     for _ in range(iterations):
-        R = 0.5 * R @ (3.0 * eye - jnp.swapaxes(R, -1, -2) @ R)
+        R = 0.5 * matmul(R, 3.0 * eye - matmul(jnp.swapaxes(R, -1, -2), R))
     return T.at[..., :3, :3].set(R)
 
 
@@ -115,7 +116,7 @@ def log_linearisation(y, args):
     the data's rotations are (see :func:`orthonormal_rotations`).
     """
     A, B, Xc, Zc, W, sqrt_w = args
-    E = loop_errors(A, B, Xc @ se3_exp(y[:6]), Zc @ se3_exp(y[6:]))
+    E = loop_errors(A, B, matmul(Xc, se3_exp(y[:6])), matmul(Zc, se3_exp(y[6:])))
     Jx, Jz = se3_right_jacobian(y.reshape(2, 6))
     return (*_loop_linearisation(E, B, W, sqrt_w), Jx, Jz)
 
@@ -123,9 +124,9 @@ def log_linearisation(y, args):
 def _loop_linearisation(E, B, W, sqrt_w):
     """``(r, P, Ad)`` of :func:`log_linearisation` at the loop errors ``E``."""
     xi = se3_log(E)
-    P = (W @ se3_inverse_right_jacobian(xi)) * sqrt_w[:, None, None]
-    Ad = adjoint(se3_inverse(B @ E))
-    r = jnp.einsum("nij,nj->ni", W, xi) * sqrt_w[:, None]
+    P = matmul(W, se3_inverse_right_jacobian(xi)) * sqrt_w[:, None, None]
+    Ad = adjoint(se3_inverse(matmul(B, E)))
+    r = matvec(W, xi) * sqrt_w[:, None]
     return r, P, Ad
 
 
@@ -134,7 +135,7 @@ def log_residuals_and_jacobian(y, args):
     (n, 6, 12) Jacobian of :func:`log_linearisation`, formed (the reference that
     :func:`log_gauss_newton`'s sums over poses are tested against)."""
     r, P, Ad, Jx, Jz = log_linearisation(y, args)
-    return r, jnp.concatenate([P @ Jx, -(P @ Ad) @ Jz], axis=-1)
+    return r, jnp.concatenate([matmul(P, Jx), -matmul(matmul(P, Ad), Jz)], axis=-1)
 
 
 def log_residuals_and_jacobian_at_start(args):
@@ -143,7 +144,7 @@ def log_residuals_and_jacobian_at_start(args):
     expression the whitening evaluates too, which XLA then computes once)."""
     A, B, Xc, Zc, W, sqrt_w = args
     r, P, Ad = _loop_linearisation(loop_errors(A, B, Xc, Zc), B, W, sqrt_w)
-    return r, jnp.concatenate([P, -(P @ Ad)], axis=-1)
+    return r, jnp.concatenate([P, -matmul(P, Ad)], axis=-1)
 
 
 def log_gauss_newton(y, args):
@@ -159,11 +160,11 @@ def log_gauss_newton(y, args):
     """
     r, P, Ad, Jx, Jz = log_linearisation(y, args)
     Pt, Adt = jnp.swapaxes(P, -1, -2), jnp.swapaxes(Ad, -1, -2)
-    Q = Pt @ P
-    QA = Q @ Ad
-    S0, S1, S2 = jnp.sum(Q, axis=0), jnp.sum(QA, axis=0), jnp.sum(Adt @ QA, axis=0)
-    Pr = jnp.sum(Pt * r[:, None, :], axis=-1)
-    gx, gz = jnp.sum(Pr, axis=0), jnp.sum(jnp.sum(Adt * Pr[:, None, :], axis=-1), axis=0)
-    xz = -(Jx.T @ S1 @ Jz)
-    N = jnp.block([[Jx.T @ S0 @ Jx, xz], [xz.T, Jz.T @ S2 @ Jz]])
-    return r, N, jnp.concatenate([Jx.T @ gx, -(Jz.T @ gz)])
+    Q = matmul(Pt, P)
+    QA = matmul(Q, Ad)
+    S0, S1, S2 = pairwise_sum(Q, 0), pairwise_sum(QA, 0), pairwise_sum(matmul(Adt, QA), 0)
+    Pr = matvec(Pt, r)
+    gx, gz = pairwise_sum(Pr, 0), pairwise_sum(matvec(Adt, Pr), 0)
+    xz = -matmul(matmul(Jx.T, S1), Jz)
+    N = jnp.block([[matmul(matmul(Jx.T, S0), Jx), xz], [xz.T, matmul(matmul(Jz.T, S2), Jz)]])
+    return r, N, jnp.concatenate([matvec(Jx.T, gx), -matvec(Jz.T, gz)])

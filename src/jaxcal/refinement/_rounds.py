@@ -6,6 +6,7 @@ from functools import partial
 import jax
 import jax.numpy as jnp
 
+from ..geometry._linalg import matmul, matvec, pairwise_sum
 from ..geometry._se3 import se3_inverse, se3_log
 from ..linear._solution import translation_scale
 from ._loop import (
@@ -92,7 +93,7 @@ def refine_single(
         (the median of chi^2_3), which gross outliers cannot inflate.
         """
         if loss == "squared":
-            return jnp.sum(w * sq) / (3.0 * jnp.maximum(jnp.sum(w) - 2.0, 1.0)) + floor
+            return pairwise_sum(w * sq) / (3.0 * jnp.maximum(pairwise_sum(w) - 2.0, 1.0)) + floor
         return weighted_median(sq, p) / CHI2_3_MEDIAN + floor
 
     def paper_whitening(X, Z, w):
@@ -111,14 +112,14 @@ def refine_single(
         if weighting == "paper":
             return paper_whitening(X, Z, w)
         AdG = adjoint(noise_frame_poses(An, Bn, X, Z, onehot))
-        r = jnp.einsum("nij,nj->ni", AdG, se3_log(loop_errors(An, Bn, X, Z)))
+        r = matvec(AdG, se3_log(loop_errors(An, Bn, X, Z)))
         if weighting == "given":
             vt, vr = (sigmas[0] / s) ** 2, sigmas[1] ** 2
         else:
-            vt = variance(jnp.sum(r[:, :3] ** 2, axis=-1), w)
-            vr = variance(jnp.sum(r[:, 3:] ** 2, axis=-1), w)
+            vt = variance(pairwise_sum(r[:, :3] ** 2), w)
+            vr = variance(pairwise_sum(r[:, 3:] ** 2), w)
         block = jnp.concatenate([jnp.full(3, vt), jnp.full(3, vr)])
-        u = jnp.sqrt(jnp.sum(r**2 / block[None, :], axis=-1) + floor)
+        u = jnp.sqrt(pairwise_sum(r**2 / block[None, :]) + floor)
         return jax.lax.rsqrt(block)[None, :, None] * AdG, u, (vt, vr)
 
     def one_round(onehot, carry, limit=None):
@@ -162,11 +163,11 @@ def refine_single(
             # W = diag(block)^-1/2 Ad(G_i), so W^-1 = Ad(G_i^-1) diag(block)^1/2.
             G_inv = se3_inverse(noise_frame_poses(An, Bn, X, Z, onehot))
             block_std = jnp.sqrt(jnp.concatenate([jnp.full(3, vt), jnp.full(3, vr)]))
-            held_out = jnp.einsum("nij,nj->ni", adjoint(G_inv), loo * block_std[None, :])
-            omega_sq = jnp.sum(held_out[:, 3:] ** 2, axis=-1)
-            rho_sq = jnp.sum(held_out[:, :3] ** 2, axis=-1)
+            held_out = matvec(adjoint(G_inv), loo * block_std[None, :])
+            omega_sq = pairwise_sum(held_out[:, 3:] ** 2)
+            rho_sq = pairwise_sum(held_out[:, :3] ** 2)
             if loss == "squared":  # loo is 0 for poses of weight 0
-                held_out_errors = jnp.stack([jnp.sum(omega_sq), jnp.sum(rho_sq)])
+                held_out_errors = jnp.stack([pairwise_sum(omega_sq), pairwise_sum(rho_sq)])
             else:
                 pooled = [trimmed_mean(e, used.astype(dtype)) for e in (omega_sq, rho_sq)]
                 held_out_errors = jnp.stack(pooled)
@@ -261,7 +262,7 @@ def refine_single(
     cov_user = cov * D[:, None] * D[None, :]
     noise_std = jnp.sqrt(variances) * jnp.stack([s, jnp.ones((), dtype)])
     Xu, Zu = X.at[:3, 3].multiply(s), Z.at[:3, 3].multiply(s)
-    D_loop = A @ broadcast_pose(Xu, A) - broadcast_pose(Zu, B) @ B
+    D_loop = matmul(A, broadcast_pose(Xu, A)) - matmul(broadcast_pose(Zu, B), B)
     E = jnp.sum(pose_weights * jnp.sum(D_loop * D_loop, axis=(-2, -1)))
     return (
         *(Xu, Zu, E, objective, w, noise_std, info_user, cov_user, steps, result),

@@ -7,7 +7,7 @@ import jax
 import jax.numpy as jnp
 import optimistix as optx
 
-from ..geometry._linalg import cholesky_solve, relative_ridge, upper_cholesky
+from ..geometry._linalg import cholesky_solve, matmul, relative_ridge, upper_cholesky
 from ..geometry._se3 import se3_exp
 from ._lm import StepLimit, levenberg_marquardt
 from ._loop import log_gauss_newton, residuals
@@ -69,7 +69,12 @@ def solve_round(A, B, Xc, Zc, W, sqrt_w, max_steps: int, limit=None):
         throw=False,
     )
     y = at_optimum(sol.value, args) if whitened else sol.value
-    return Xc @ se3_exp(y[:6]), Zc @ se3_exp(y[6:]), sol.stats["num_steps"], sol.result
+    return (
+        matmul(Xc, se3_exp(y[:6])),
+        matmul(Zc, se3_exp(y[6:])),
+        sol.stats["num_steps"],
+        sol.result,
+    )
 
 
 @jax.custom_jvp

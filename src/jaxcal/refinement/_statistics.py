@@ -7,7 +7,7 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array
 
-from ..geometry._linalg import cholesky_solve, relative_ridge, upper_cholesky
+from ..geometry._linalg import cholesky_solve, matmul, pairwise_sum, relative_ridge, upper_cholesky
 from ._loop import log_residuals_and_jacobian_at_start, residuals
 from ._paper import paper_jacobian
 
@@ -37,16 +37,18 @@ def linearised_statistics(
         J = paper_jacobian(A, B, X, Z) * W[None, :, None] * jnp.sqrt(w)[:, None, None]
     else:
         resid, J = log_residuals_and_jacobian_at_start(args)  # (n, k), (n, k, 12)
-    # Sums over poses as one flat matmul.
+    # Sums over poses of per-pose products.
     k = resid.shape[-1]
-    J_flat = J.reshape(-1, 12)
-    H = J_flat.T @ J_flat
+    Jt = jnp.swapaxes(J, -1, -2)
+    H = pairwise_sum(matmul(Jt, J), 0)
     if model_is_exact:
         M = H
     else:
         n_used = resid.shape[0] if n_eff is None else n_eff
-        S = resid.T @ resid / jnp.maximum(n_used - 12.0 / k, 1.0)
-        M = J_flat.T @ (S @ J).reshape(-1, 12)
+        S = pairwise_sum(resid[:, :, None] * resid[:, None, :], 0) / jnp.maximum(
+            n_used - 12.0 / k, 1.0
+        )
+        M = pairwise_sum(matmul(Jt, matmul(S, J)), 0)
     # Inverse by Cholesky with a ridge of 1e-12 of the largest diagonal entry (at least 16
     # eps: relative_ridge), in array operations: no LAPACK kernel that could run beside
     # another batched one (docs/design-refinement.md).
@@ -56,13 +58,13 @@ def linearised_statistics(
     eye = jnp.eye(12, dtype=dtype)
     R_H = upper_cholesky(Hs + ridge * eye)
     H_inv = jax.vmap(partial(cholesky_solve, R_H))(eye)  # rows = columns: H_inv is symmetric
-    cov = H_inv @ M @ H_inv
+    cov = matmul(matmul(H_inv, M), H_inv)
 
     def held_out():
         # (I - J_i H^-1 J_i^T) is positive semi-definite (leverages in [0, 1]): Cholesky
         # in array operations, pivots floored at eps (a pose of leverage 1 gets a huge,
         # finite error).
-        lev = J @ H_inv @ jnp.swapaxes(J, -1, -2)
+        lev = matmul(matmul(J, H_inv), Jt)
         eps = jnp.finfo(dtype).eps
         R = jax.vmap(partial(upper_cholesky, floor=eps))(jnp.eye(k, dtype=dtype)[None] - lev)
         loo = jax.vmap(cholesky_solve)(R, resid)
@@ -74,4 +76,4 @@ def linearised_statistics(
         loo = held_out()
     elif leave_one_out is not False:
         loo = jax.lax.cond(leave_one_out, held_out, lambda: jnp.zeros_like(resid))
-    return H, 0.5 * (cov + cov.T), jnp.sum(resid**2), loo
+    return H, 0.5 * (cov + cov.T), pairwise_sum(resid**2, (0, 1)), loo
