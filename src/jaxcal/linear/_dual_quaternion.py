@@ -78,7 +78,7 @@ def dual_quaternion_gram(
     """
     Q = _sign_aligned_dual_quaternions(A, B, w)
     S = matmul((Q * w[:, None]).T, Q)
-    return matvec(jnp.asarray(_gram_map().T, Q.dtype), S.reshape(256)).reshape(16, 16)
+    return (S.reshape(256) @ jnp.asarray(_gram_map(), Q.dtype)).reshape(16, 16)
 
 
 def unit_dual_quaternion_in_span(V: Float[Array, "16 2"]) -> Float[Array, " 16"]:

@@ -3,7 +3,7 @@
 import jax.numpy as jnp
 from jaxtyping import Array, Float
 
-from ..geometry._linalg import matmul, matvec, solve_normal_equations
+from ..geometry._linalg import matmul, matvec, pairwise_sum, solve_normal_equations
 from ..geometry._quaternion import (
     quaternion_left_matrix,
     quaternion_right_matrix,
@@ -24,9 +24,9 @@ def _zhuang_single(A, B, w):
     M = jnp.concatenate([L, -Rb[:, :, 1:]], axis=-1)  # (n, 4, 7)
     rhs = Rb[:, :, 0]
     wM = M * w[:, None, None]
-    wM_t = wM.reshape(-1, wM.shape[-1]).T  # (7, 4 n)
-    N = matmul(wM_t, M.reshape(-1, M.shape[-1]))
-    b = matvec(wM_t, rhs.reshape(-1))
+    wM_t = jnp.swapaxes(wM, -1, -2)  # (n, 7, 4)
+    N = pairwise_sum(matmul(wM_t, M), 0)
+    b = pairwise_sum(matvec(wM_t, rhs), 0)
     u = solve_normal_equations(N, b)
     qX = u[:4]
     qZ = jnp.concatenate([jnp.ones((1,), A.dtype), u[4:]])
