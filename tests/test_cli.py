@@ -647,10 +647,18 @@ def test_degenerate_poses_are_reported(tmp_path, capsys):
 
 
 def test_exactly_degenerate_poses(tmp_path, capsys):
+    """Rotations about one axis only, no noise: the rotation about that axis and a translation
+    are not determined, so round-off picks the linear fits' null-space components. Either the
+    convention check finds no clear interpretation and says the rotations must vary about two
+    axes (exit 2), or the calibration runs and is flagged (exit 3); never ``successful``."""
     robot, camera = planar_files(tmp_path, noise=False)
     out = tmp_path / "r.json"
     code = main(["calibrate", str(robot), str(camera), "-o", str(out)])
     captured = capsys.readouterr()
+    if code == 2:
+        assert "at least two axes" in one_line_error(captured.err)
+        assert not out.exists()
+        return
     assert code == 3
     if out.exists():  # a finite, flagged result is written with its status
         assert io.load_result(out)["status"] != "successful"
