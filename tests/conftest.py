@@ -16,20 +16,21 @@ import os  # noqa: E402
 from pathlib import Path  # noqa: E402
 
 import pytest  # noqa: E402
+from hypothesis import HealthCheck, settings  # noqa: E402
+
+import jaxcal  # noqa: E402
 
 # The test session's choice (the library sets no cache): JAX's persistent compilation cache
 # in .pytest_cache/, so that the pytest-xdist workers, the slow tier and the modules after a
 # clear_caches() load the programs another one compiled. JAXCAL_TEST_COMPILE_CACHE=0 leaves
-# it off; another value is the folder. Set through jax.config only: subprocesses started by
-# the tests see the environment as it was.
+# it off; another value is the folder. Set through jax.config (enable_compilation_cache)
+# only: subprocesses started by the tests see the environment as it was.
 _TEST_CACHE = os.environ.get(
     "JAXCAL_TEST_COMPILE_CACHE",
     str(Path(__file__).resolve().parent.parent / ".pytest_cache" / "jax-compilation-cache"),
 )
 if _TEST_CACHE != "0":
-    jax.config.update("jax_compilation_cache_dir", _TEST_CACHE)
-    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.2)
-from hypothesis import HealthCheck, settings  # noqa: E402
+    jaxcal.enable_compilation_cache(_TEST_CACHE)
 
 # Default profile: derandomized, so the examples a run here draws are the ones CI draws (a
 # property test that fails on a fresh random example must not decide whether a change lands).
