@@ -33,7 +33,9 @@ def matmul(
     return _sum_over(M[..., :, :, None] * P[..., None, :, :], -2)
 
 
-def pairwise_sum(x: Float[Array, "..."], axis: int | tuple[int, ...] = -1) -> Float[Array, "..."]:
+def pairwise_sum(
+    x: Float[Array, "..."], axis: int | tuple[int, ...] | None = -1
+) -> Float[Array, "..."]:
     """``jnp.sum(x, axis)`` by pairwise halving: each level adds the first half of the
     slices to the second (an odd last slice carried along), so the sum is elementwise
     additions that XLA fuses with the operations around it, with no reduction kernel.
@@ -41,12 +43,14 @@ def pairwise_sum(x: Float[Array, "..."], axis: int | tuple[int, ...] = -1) -> Fl
     **Arguments:**
 
     - `x`: an array.
-    - `axis`: the axis or axes summed over.
+    - `axis`: the axis or axes summed over; ``None``: all of them.
 
     **Returns:**
 
     ``x`` summed over `axis` (those axes removed).
     """
+    if axis is None:
+        axis = tuple(range(x.ndim))
     axes = sorted({a % x.ndim for a in ((axis,) if isinstance(axis, int) else axis)})
     x = jnp.moveaxis(x, axes, tuple(range(len(axes))))
     x = x.reshape(-1, *x.shape[len(axes) :])

@@ -89,7 +89,7 @@ def _solve_normal_equations(W, S1, N_zz, N_zt, SA, b_z, b_t):
     # ridge of a last factorisation, only where the plain ridges fail (ridged_cholesky).
     # (A ridge size, not differentiated: the square roots are 0 for zero translations.)
     sizes = jax.lax.stop_gradient((N_tt, N_tt_inv, N_zt, G))
-    norms = [jnp.sqrt(pairwise_sum(M**2, tuple(range(M.ndim)))) for M in sizes]
+    norms = [jnp.sqrt(pairwise_sum(M**2, None)) for M in sizes]
     roundoff = 2.0 * jnp.finfo(W.dtype).eps * norms[0] * norms[1] * norms[2] * norms[3]
     factor_z = ridged_cholesky(0.5 * (schur + schur.T), roundoff)
 

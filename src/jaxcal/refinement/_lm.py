@@ -256,14 +256,12 @@ class NormalEquationsLevenbergMarquardt(optx.AbstractLeastSquaresSolver):
         rows = self.residual_rows(args).astype(x.dtype)
         count = jnp.maximum(pairwise_sum(rows) * (x.size // x.shape[0]), 1.0)
         squares = rows[:, None] * x.reshape(x.shape[0], -1) ** 2
-        return jnp.sqrt(pairwise_sum(squares, axis=(0, 1)) / count)
+        return jnp.sqrt(pairwise_sum(squares, None) / count)
 
     def _f_info(self, y, args):
         r, N, g = self.gauss_newton(y, args)
         hessian = lx.MatrixLinearOperator(N, lx.positive_semidefinite_tag)
-        return optx.FunctionInfo.EvalGradHessian(
-            0.5 * pairwise_sum(r * r, tuple(range(r.ndim))), g, hessian
-        ), r
+        return optx.FunctionInfo.EvalGradHessian(0.5 * pairwise_sum(r * r, None), g, hessian), r
 
     def init(self, fn, y, args, options, f_struct, aux_struct, tags):
         if aux_struct is not None:

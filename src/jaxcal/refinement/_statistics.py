@@ -76,4 +76,4 @@ def linearised_statistics(
         loo = held_out()
     elif leave_one_out is not False:
         loo = jax.lax.cond(leave_one_out, held_out, lambda: jnp.zeros_like(resid))
-    return H, 0.5 * (cov + cov.T), pairwise_sum(resid**2, (0, 1)), loo
+    return H, 0.5 * (cov + cov.T), pairwise_sum(resid**2, None), loo
