@@ -1,5 +1,7 @@
 """Geometry: quaternions, SO(3), SE(3), dual quaternions; values, special points, gradients."""
 
+import logging
+
 import hypothesis.strategies as st
 import jax
 import jax.numpy as jnp
@@ -890,3 +892,60 @@ def test_bad_shapes_raise():
             f(*args)
         with pytest.raises(ValueError, match=rf"{name}: .* got \("):
             jax.jit(f)(*args)
+
+
+# ------------------------------------------------------------------ small-product kernels
+
+
+def test_small_products_and_sums_match_jax_numpy():
+    """``matmul``, ``matvec`` and ``pairwise_sum`` (products as multiply-and-sum loops,
+    sums by halving) equal ``jnp.matmul`` and ``jnp.sum`` to round-off, batch axes
+    broadcast, in values and in gradients."""
+    from jaxcal.geometry._linalg import matmul, matvec, pairwise_sum
+
+    rng = np.random.default_rng(7)
+    M, P = jnp.asarray(rng.normal(size=(5, 3, 4))), jnp.asarray(rng.normal(size=(4, 2)))
+    x, s = jnp.asarray(rng.normal(size=(4,))), jnp.asarray(rng.normal(size=(37, 6, 5)))
+
+    @jax.jit
+    def both(M, P, x, s):
+        ours = (matmul(M, P), matvec(M, x), pairwise_sum(s, 0), pairwise_sum(s, (0, 2)))
+        theirs = (M @ P, M @ x, jnp.sum(s, 0), jnp.sum(s, (0, 2)))
+        f = lambda M: jnp.sum(jnp.sin(matmul(M, P)))  # noqa: E731
+        g = lambda M: jnp.sum(jnp.sin(M @ P))  # noqa: E731
+        return ours, theirs, jax.grad(f)(M), jax.grad(g)(M), pairwise_sum(s, None), jnp.sum(s)
+
+    ours, theirs, grad_ours, grad_theirs, total, jnp_total = both(M, P, x, s)
+    for a, b in zip(ours, theirs, strict=True):
+        assert a.shape == b.shape
+        np.testing.assert_allclose(a, b, rtol=1e-13, atol=1e-13)
+    np.testing.assert_allclose(grad_ours, grad_theirs, rtol=1e-13, atol=1e-13)
+    np.testing.assert_allclose(total, jnp_total, rtol=1e-13)
+
+
+def test_eager_small_product_compiles_once():
+    """An eager ``matmul`` reuses its compiled program on the next call (its reduction's
+    reducer is one function object, not a new one per call)."""
+    from jaxcal.geometry._linalg import matmul
+
+    M = jnp.asarray(np.random.default_rng(3).normal(size=(2, 3, 3)))
+    jax.block_until_ready(matmul(M, M))
+    messages = []
+    handler, logger = _Collect(messages), logging.getLogger("jax")
+    logger.addHandler(handler)
+    try:
+        with jax.log_compiles():
+            for k in range(3):
+                jax.block_until_ready(matmul(M, M + k))
+    finally:
+        logger.removeHandler(handler)
+    assert not [m for m in messages if "Compiling" in m and "reduce" in m], messages
+
+
+class _Collect(logging.Handler):
+    def __init__(self, messages):
+        super().__init__()
+        self.messages = messages
+
+    def emit(self, record):
+        self.messages.append(record.getMessage())

@@ -75,7 +75,14 @@ def _sum_over(x, axis: int):
     every IEEE case: XLA:CPU hands a plain ``add`` reduction of a large array to YNNPACK,
     whose kernels are slow for the short axes summed here (docs/numerics.md). Its tangent
     (and so its transpose) is the plain ``jnp.sum``."""
-    return jax.lax.reduce(x, jnp.zeros((), x.dtype), lambda a, b: -((-a) - b), (axis % x.ndim,))
+    return jax.lax.reduce(x, jnp.zeros((), x.dtype), _add_by_negation, (axis % x.ndim,))
+
+
+def _add_by_negation(a, b):
+    """``-((-a) - b)``: ``a + b`` for every IEEE value, up to the sign of an exact zero. One
+    function object, so that JAX reuses the reduction's jaxpr (and an eager call its
+    compiled program) from call to call."""
+    return -((-a) - b)
 
 
 @_sum_over.defjvp
