@@ -6,13 +6,23 @@ array, so every test runs with ``float64`` available, with implicit rank promoti
 promotion (no silent ``float32`` + ``float64`` mixing).
 """
 
-import jax
+import os
+
+# The test session's compile options (the library sets none): XLA:CPU's loop emitters and
+# no backend optimisation, which compile jaxcal's programs in about a third of the time
+# and compute the same values to round-off. Set before JAX creates its CPU client, for this
+# process and the command-line subprocesses it starts; the hang and import tests start
+# theirs without XLA_FLAGS (XLA's defaults). JAXCAL_TEST_XLA_DEFAULTS=1 keeps XLA's defaults.
+if os.environ.get("JAXCAL_TEST_XLA_DEFAULTS") != "1":
+    _FAST = "--xla_cpu_use_fusion_emitters=false --xla_backend_optimization_level=0"
+    os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} {_FAST}".strip()
+
+import jax  # noqa: E402
 
 jax.config.update("jax_enable_x64", True)
 jax.config.update("jax_numpy_rank_promotion", "raise")
 jax.config.update("jax_numpy_dtype_promotion", "strict")
 
-import os  # noqa: E402
 from pathlib import Path  # noqa: E402
 
 import pytest  # noqa: E402
