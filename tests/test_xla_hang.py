@@ -2,6 +2,10 @@
 running at once, each waiting for the pool the other occupies) finishes, in fresh processes
 with no XLA flag set, several times over: ``calibrate`` with a leading batch dimension,
 ``jit(vmap(refine))`` and the four linear solvers vmapped (see docs/design-refinement.md).
+
+The wedge was a matter of scheduling at run time, so the runs share one shape and a
+persistent compilation cache: the first process compiles, the others load its programs and
+run them on other data.
 """
 
 import os
@@ -29,14 +33,26 @@ for solve in jaxcal.LINEAR_METHODS.values():
 print(bool(np.isfinite(np.asarray(cal.X)).all() and np.isfinite(np.asarray(r.X)).all()))
 """
 
+#: The problems of every run: a batch of 128 problems of 20 poses.
+BATCH, N_POSES = 128, 20
+
+
+@pytest.fixture(scope="module")
+def cache_dir(tmp_path_factory):
+    """The runs' shared persistent compilation cache."""
+    return tmp_path_factory.mktemp("xla-hang-cache")
+
 
 @pytest.mark.slow
-@pytest.mark.parametrize(("batch", "n", "seed"), [(128, 20, 0), (256, 10, 1), (64, 30, 2)])
-def test_batched_refinement_finishes_without_xla_flags(batch, n, seed):
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_batched_refinement_finishes_without_xla_flags(seed, cache_dir):
     env = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"}
+    env.update(
+        JAX_COMPILATION_CACHE_DIR=str(cache_dir), JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0"
+    )
     try:
         proc = subprocess.run(
-            [sys.executable, "-c", _BATCHED, str(batch), str(n), str(seed)],
+            [sys.executable, "-c", _BATCHED, str(BATCH), str(N_POSES), str(seed)],
             capture_output=True,
             text=True,
             timeout=900,
@@ -44,6 +60,6 @@ def test_batched_refinement_finishes_without_xla_flags(batch, n, seed):
             check=False,
         )
     except subprocess.TimeoutExpired:
-        pytest.fail(f"batched refinement (batch {batch}, n = {n}) did not finish in 900 s")
+        pytest.fail(f"batched refinement (seed {seed}) did not finish in 900 s")
     assert proc.returncode == 0, proc.stderr[-4000:]
     assert proc.stdout.strip().splitlines()[-1] == "True"
