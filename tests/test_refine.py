@@ -183,7 +183,7 @@ def test_gradient_finite_at_zero_noise():
         c = jaxcal.calibrate(A, B, check=False, warn=False)
         return jnp.sum(c.X) + jnp.sum(c.Z) + jnp.sum(c.X_rotation_std_deg)
 
-    g = jax.grad(f)(A)
+    g = jax.jit(jax.grad(f))(A)
     assert jnp.all(jnp.isfinite(g))
 
 

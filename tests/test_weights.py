@@ -36,8 +36,10 @@ def _close(a, b, scale=1.0, tol=1e-9):
 
 @pytest.mark.slow
 @pytest.mark.parametrize("method", sorted(LINEAR_METHODS))
-@given(seed=st.integers(0, 2**16), keep=st.integers(3, N - 1))
+@given(seed=st.integers(0, 2**16), keep=st.sampled_from([3, 7, N - 1]))
 def test_zero_weight_drops_the_pose(method, seed, keep):
+    """A pose of weight 0 is left out: the solve equals the solve of the poses kept (random
+    subsets of the smallest, a middle and the largest size; each size compiles a solve)."""
     A, B = _noisy(seed)
     solve = LINEAR_METHODS[method]
     order = np.random.default_rng(seed).permutation(N)
@@ -46,10 +48,13 @@ def test_zero_weight_drops_the_pose(method, seed, keep):
     w[chosen] = 1.0
     X1, Z1 = solve(A[chosen], B[chosen])
     X2, Z2 = solve(A, B, weights=jnp.asarray(w))
-    # 1e-9 relative to the largest translation (seed 1716, keep 3: Shah's Z is 6e4 mm off,
-    # and the two solves differed by 1.0e-6 mm there, 1.7e-11 relative)
-    _close(X1, X2, 1e3)
-    _close(Z1, Z2, 1e3)
+    # Relative to the largest translation: 1e-9, and 1e-7 for 3 poses, whose normal equations
+    # can have a condition number of 1e9-1e10, so that two exact solves (of 3 poses, and of
+    # 12 with 9 of weight 0) round apart by up to ~1e-7 (seed 612, keep 3: Kronecker's X
+    # 3.3e-6 mm apart, 3.6e-8 relative; seed 1716, keep 3: Shah's Z 1.7e-11 relative).
+    tol = 1e-7 if keep == 3 else 1e-9
+    _close(X1, X2, 1e3, tol)
+    _close(Z1, Z2, 1e3, tol)
 
 
 @pytest.mark.slow
