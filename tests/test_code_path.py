@@ -76,7 +76,7 @@ def test_refine_plain_jit_vmap_and_batch_agree():
 
 def test_padding_with_zero_weight_poses_changes_nothing():
     """The problem of n = 5 poses (bucket 8) and the same problem with 4 more poses of
-    weight 0 (n = 9, bucket 16; garbage poses: they are never read) agree in every field to
+    weight 0 (n = 9, bucket 12; garbage poses: they are never read) agree in every field to
     1e-12 and in the LM step count: translation scale, noise scales' degrees of freedom,
     leave-one-out errors, the linear start and E all ignore weight-0 poses."""
     p = helpers.catalogue_problem()
@@ -100,7 +100,7 @@ def test_padding_with_zero_weight_poses_changes_nothing():
 
 @pytest.mark.slow
 def test_pose_counts_in_one_bucket_compile_one_program():
-    """``calibrate`` at n = 17, 18, 19 (bucket 32) compiles its program at most once."""
+    """``calibrate`` at n = 17, 18, 19 (bucket 24) compiles its program at most once."""
 
     class Messages(logging.Handler):
         def __init__(self):
@@ -121,16 +121,18 @@ def test_pose_counts_in_one_bucket_compile_one_program():
         logger.removeHandler(handler)
     compiled = [m for m in handler.messages if "Compiling" in m and "_calibrate_jitted" in m]
     assert len(compiled) <= 1, compiled
-    assert jaxcal.refinement.pose_bucket(17) == jaxcal.refinement.pose_bucket(19) == 32
+    assert jaxcal.refinement.pose_bucket(17) == jaxcal.refinement.pose_bucket(19) == 24
 
 
 def test_pose_buckets():
     bucket = jaxcal.refinement.pose_bucket
-    assert [bucket(n) for n in (3, 8, 9, 16, 17, 100, 256, 257, 600)] == [
-        *(8, 8, 16, 16, 32, 128, 256, 512, 768)
+    assert [bucket(n) for n in (3, 8, 9, 16, 17, 20, 100, 256, 257, 600)] == [
+        *(8, 8, 12, 16, 24, 24, 128, 256, 384, 640)
     ]
     sizes = {bucket(n) for n in range(3, 201)}
-    assert sizes == {8, 16, 32, 64, 128, 256}
+    assert sizes == {8, 12, 16, 24, 32, 48, 64, 96, 128, 192, 256}
+    # each bucket holds at most 1.5 times the poses of the smallest count it serves
+    assert all(bucket(n) <= 1.5 * max(n, 8) for n in range(3, 257))
 
 
 _IMPORT = """

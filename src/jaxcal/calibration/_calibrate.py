@@ -171,11 +171,11 @@ def calibrate(
 
     A :class:`Calibration`, batch axes leading every field.
 
-    The pose axis is padded to :func:`jaxcal.refinement.pose_bucket` ``(n)`` poses (8, 16,
-    32, 64, 128, 256, then multiples of 256) with identity poses of weight 0, which change
-    no result; per-pose outputs are cut back to ``n``. The solve is one jitted program per
-    bucket, dtype, method and options (inlined into a caller's ``jit``); a leading batch
-    runs the program a caller's ``vmap`` runs.
+    The pose axis is padded to :func:`jaxcal.refinement.pose_bucket` ``(n)`` poses (8, 12,
+    16, 24, 32, 48, 64, 96, 128, 192, 256, then multiples of 128) with identity poses of
+    weight 0, which change no result; per-pose outputs are cut back to ``n``. The solve is
+    one jitted program per bucket, dtype, method and options (inlined into a caller's
+    ``jit``); a leading batch runs the program a caller's ``vmap`` runs.
     """
     from ..linear import LINEAR_METHODS
 

@@ -38,9 +38,9 @@ __all__ = ["FRAME_TIE", "NOISE_FRAMES", "POSE_BUCKETS", "Refinement", "pose_buck
 
 #: Pose counts the pose axis is padded to (then multiples of :data:`BUCKET_STEP`): a loop
 #: over many ``n`` compiles one program per bucket, not one per ``n``.
-POSE_BUCKETS = (8, 16, 32, 64, 128, 256)
+POSE_BUCKETS = (8, 12, 16, 24, 32, 48, 64, 96, 128, 192, 256)
 #: Above the last bucket, pose counts are padded to a multiple of this.
-BUCKET_STEP = 256
+BUCKET_STEP = 128
 
 
 def pose_bucket(n: int) -> int:
@@ -175,12 +175,13 @@ def refine(
 
     A :class:`Refinement`, batch axes leading every field.
 
-    The pose axis is padded to :func:`pose_bucket` ``(n)`` poses (8, 16, 32, 64, 128, 256,
-    then multiples of 256) with identity poses of weight 0, which change no result; per-pose
-    outputs are cut back to ``n``. So one program is compiled per bucket, dtype and options.
-    A leading batch runs as ``jax.vmap`` over the single-problem refinement: the program a
-    caller's ``vmap`` runs. Differentiable in ``A``, ``B``, ``X0``, ``Z0`` (each LM solve by
-    the implicit function theorem; the rounds and noise scales by the chain rule).
+    The pose axis is padded to :func:`pose_bucket` ``(n)`` poses (8, 12, 16, 24, 32, 48,
+    64, 96, 128, 192, 256, then multiples of 128) with identity poses of weight 0, which
+    change no result; per-pose outputs are cut back to ``n``. So one program is compiled per
+    bucket, dtype and options. A leading batch runs as ``jax.vmap`` over the single-problem
+    refinement: the program a caller's ``vmap`` runs. Differentiable in ``A``, ``B``, ``X0``,
+    ``Z0`` (each LM solve by the implicit function theorem; the rounds and noise scales by
+    the chain rule).
     """
     A, B, pose_weights = prepare_pose_pairs(A, B, check, weights)
     X0 = jnp.asarray(X0, A.dtype)
