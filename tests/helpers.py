@@ -4,6 +4,8 @@ Error measures are plain NumPy (not jaxcal's own ``rotation_angle``), so a bug i
 geometry cannot hide a bug in a solver.
 """
 
+import contextlib
+import logging
 from typing import NamedTuple
 
 import jax
@@ -250,3 +252,26 @@ def catalogue_batch(k: int = CATALOGUE_BATCH, n: int = CATALOGUE_N, seed: int = 
     """``k`` noisy float64 problems of ``n`` poses, stacked (``catalogue_problem`` seeds
     ``seed .. seed + k - 1``)."""
     return stack_problems([catalogue_problem(n, seed + i) for i in range(k)])
+
+
+class _Messages(logging.Handler):
+    def __init__(self, messages):
+        super().__init__()
+        self.messages = messages
+
+    def emit(self, record):
+        self.messages.append(record.getMessage())
+
+
+@contextlib.contextmanager
+def compile_log():
+    """``with compile_log() as messages:`` the ``jax`` logger's messages while the block
+    runs under ``jax.log_compiles()`` (``"Compiling ..."`` for each program compiled)."""
+    messages = []
+    handler, logger = _Messages(messages), logging.getLogger("jax")
+    logger.addHandler(handler)
+    try:
+        with jax.log_compiles():
+            yield messages
+    finally:
+        logger.removeHandler(handler)

@@ -3,7 +3,6 @@
 counts); the pose axis is padded to buckets without changing any result, so pose counts
 within a bucket share one compiled program; importing jaxcal changes no process setting."""
 
-import logging
 import subprocess
 import sys
 
@@ -101,25 +100,11 @@ def test_padding_with_zero_weight_poses_changes_nothing():
 @pytest.mark.slow
 def test_pose_counts_in_one_bucket_compile_one_program():
     """``calibrate`` at n = 17, 18, 19 (bucket 24) compiles its program at most once."""
-
-    class Messages(logging.Handler):
-        def __init__(self):
-            super().__init__()
-            self.messages = []
-
-        def emit(self, record):
-            self.messages.append(record.getMessage())
-
-    handler, logger = Messages(), logging.getLogger("jax")
-    logger.addHandler(handler)
-    try:
-        with jax.log_compiles():
-            for n in (17, 18, 19):
-                p = helpers.catalogue_problem(n=n)
-                jax.block_until_ready(jaxcal.calibrate(p.A, p.B).X)
-    finally:
-        logger.removeHandler(handler)
-    compiled = [m for m in handler.messages if "Compiling" in m and "_calibrate_jitted" in m]
+    with helpers.compile_log() as messages:
+        for n in (17, 18, 19):
+            p = helpers.catalogue_problem(n=n)
+            jax.block_until_ready(jaxcal.calibrate(p.A, p.B).X)
+    compiled = [m for m in messages if "Compiling" in m and "_calibrate_jitted" in m]
     assert len(compiled) <= 1, compiled
     assert jaxcal.refinement.pose_bucket(17) == jaxcal.refinement.pose_bucket(19) == 24
 

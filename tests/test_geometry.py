@@ -1,7 +1,5 @@
 """Geometry: quaternions, SO(3), SE(3), dual quaternions; values, special points, gradients."""
 
-import logging
-
 import hypothesis.strategies as st
 import jax
 import jax.numpy as jnp
@@ -11,7 +9,7 @@ import pytest
 from hypothesis import given, settings
 
 import jaxcal
-from helpers import ROT180, jaxlie_call, pose, random_poses, rotation_angle_np
+from helpers import ROT180, compile_log, jaxlie_call, pose, random_poses, rotation_angle_np
 from jaxcal.geometry._quaternion import quaternion_canonical
 
 AXES = {
@@ -930,22 +928,7 @@ def test_eager_small_product_compiles_once():
 
     M = jnp.asarray(np.random.default_rng(3).normal(size=(2, 3, 3)))
     jax.block_until_ready(matmul(M, M))
-    messages = []
-    handler, logger = _Collect(messages), logging.getLogger("jax")
-    logger.addHandler(handler)
-    try:
-        with jax.log_compiles():
-            for k in range(3):
-                jax.block_until_ready(matmul(M, M + k))
-    finally:
-        logger.removeHandler(handler)
+    with compile_log() as messages:
+        for k in range(3):
+            jax.block_until_ready(matmul(M, M + k))
     assert not [m for m in messages if "Compiling" in m and "reduce" in m], messages
-
-
-class _Collect(logging.Handler):
-    def __init__(self, messages):
-        super().__init__()
-        self.messages = messages
-
-    def emit(self, record):
-        self.messages.append(record.getMessage())

@@ -538,16 +538,6 @@ def test_plain_calls_compile_once_per_shape():
     """Outside ``jit`` the solvers validate and then run their own cached jitted program: a
     second call on new data of the same shape compiles nothing, a new shape compiles again
     (for the linear solvers, which have no pose buckets)."""
-    import logging
-
-    class Messages(logging.Handler):
-        def __init__(self):
-            super().__init__()
-            self.messages = []
-
-        def emit(self, record):
-            self.messages.append(record.getMessage())
-
     first, second = (helpers.catalogue_problem(seed=k) for k in (1, 2))
     calls = {
         "calibrate": lambda A, B: jaxcal.calibrate(A, B),
@@ -556,15 +546,10 @@ def test_plain_calls_compile_once_per_shape():
     }
     for f in calls.values():
         jax.block_until_ready(f(first.A, first.B))
-    handler, logger = Messages(), logging.getLogger("jax")
-    logger.addHandler(handler)
-    try:
-        with jax.log_compiles():
-            for name, f in calls.items():
-                jax.block_until_ready(f(second.A, second.B))
-                compiled = [m for m in handler.messages if m.startswith("Compiling")]
-                assert compiled == [], (name, compiled)
-            jax.block_until_ready(jaxcal.kronecker(second.A[:4], second.B[:4]))
-            assert any(m.startswith("Compiling") for m in handler.messages)
-    finally:
-        logger.removeHandler(handler)
+    with helpers.compile_log() as messages:
+        for name, f in calls.items():
+            jax.block_until_ready(f(second.A, second.B))
+            compiled = [m for m in messages if m.startswith("Compiling")]
+            assert compiled == [], (name, compiled)
+        jax.block_until_ready(jaxcal.kronecker(second.A[:4], second.B[:4]))
+        assert any(m.startswith("Compiling") for m in messages)
