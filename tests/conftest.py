@@ -28,6 +28,16 @@ from pathlib import Path  # noqa: E402
 import pytest  # noqa: E402
 from hypothesis import HealthCheck, settings  # noqa: E402
 
+# Runtime shape and dtype checks of every annotated jaxcal function and result class
+# (jaxtyping with beartype), installed before jaxcal is imported, as optimistix's tests do.
+# JAXCAL_TEST_TYPECHECK=0 leaves them off.
+if os.environ.get("JAXCAL_TEST_TYPECHECK") != "0":
+    from jaxtyping import install_import_hook  # noqa: E402
+
+    install_import_hook(
+        "jaxcal", "beartype.beartype(conf=beartype.BeartypeConf(is_pep484_tower=True))"
+    )
+
 import jaxcal  # noqa: E402
 
 # The test session's choice (the library sets no cache): JAX's persistent compilation cache

@@ -368,11 +368,11 @@ def test_result_to_dict_and_save_result_json(tmp_path):
 
     from jaxcal import LinearSolution, PoseResiduals
 
-    X, Z = T5[0], T5[1]
+    X, Z = jnp.asarray(T5[0]), jnp.asarray(T5[1])
     sol = LinearSolution(X=X, Z=Z)
     res = PoseResiduals(
         rotation_deg=jnp.asarray([0.5, 0.25], dtype=jnp.float32),
-        translation=np.array([1.0, np.nan]),
+        translation=jnp.asarray([1.0, np.nan]),
     )
     d = io.save_result(
         tmp_path / "calib.json",

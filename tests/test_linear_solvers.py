@@ -747,7 +747,7 @@ def test_kronecker_solves_the_papers_tall_system(weighted):
     from jaxcal.linear._solution import translation_scale
 
     prob = noisy_problem()
-    A, B = prob.A[0], prob.B[0]
+    A, B = jnp.asarray(prob.A[0]), jnp.asarray(prob.B[0])
     n = A.shape[0]
     w = jnp.linspace(0.5, 2.0, n) if weighted else jnp.ones(n)
     x, z, t, _ = jax.jit(_unprojected_solution)(A, B, w)

@@ -7,7 +7,7 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
-from jaxtyping import Array, Bool, Float, Int
+from jaxtyping import Array, ArrayLike, Bool, Float, Int
 
 from ..geometry._validate import (
     POSES_NONFINITE,
@@ -17,7 +17,7 @@ from ..geometry._validate import (
     pose_pairs_status,
 )
 from ..linear._solution import prepare_pose_pairs, translation_scale
-from ..refinement._noise import NOISE_FRAMES, Loss, Weighting
+from ..refinement._noise import NOISE_FRAMES
 from ..refinement._refine import over_batch, pad_poses, pose_bucket, refine, shared_weights
 from ..refinement._residuals import pose_residuals
 from ._status import RESULTS
@@ -133,20 +133,20 @@ def _combine_status(result, degenerate, pstatus):
 
 
 def calibrate(
-    A: Float[Array, "*batch n 4 4"],
-    B: Float[Array, "*batch n 4 4"],
+    A: Float[ArrayLike, "..."],
+    B: Float[ArrayLike, "..."],
     method: str = "kronecker",
     refine_solution: bool = True,
     *,
-    weighting: Weighting = "auto",
+    weighting: str = "auto",
     rotation_sigma: float | None = None,
     translation_sigma: float | None = None,
-    loss: Loss = "squared",
+    loss: str = "squared",
     loss_scale: float | None = None,
     rounds: int = 4,
     max_steps: int = 100,
     noise_frame: str | None = None,
-    weights: Float[Array, "*batch n"] | None = None,
+    weights: Float[ArrayLike, "..."] | None = None,
     check: bool = True,
     warn: bool = True,
 ) -> Calibration:

@@ -183,13 +183,13 @@ def demo_scene(
     )
 
 
-def _rotation_error_deg(T, T_true) -> np.ndarray:
+def _rotation_error_deg(T, T_true) -> np.ndarray | np.floating:
     dR = np.swapaxes(np.asarray(T)[..., :3, :3], -1, -2) @ np.asarray(T_true)[..., :3, :3]
     c = np.clip((np.trace(dR, axis1=-2, axis2=-1) - 1.0) / 2.0, -1.0, 1.0)
     return np.degrees(np.arccos(c))
 
 
-def solution_errors(X, Z, X_true, Z_true) -> dict[str, np.ndarray]:
+def solution_errors(X, Z, X_true, Z_true) -> dict[str, np.ndarray | np.floating]:
     """Rotation errors (degrees) and translation errors (length units) of ``X`` and ``Z``."""
     X, Z = np.asarray(X, np.float64), np.asarray(Z, np.float64)
     return {

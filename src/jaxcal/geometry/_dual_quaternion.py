@@ -7,7 +7,7 @@ Unit constraints: ``|r| = 1`` and ``r . d = 0``. ``q`` and ``-q`` are the same t
 """
 
 import jax.numpy as jnp
-from jaxtyping import Array, Float
+from jaxtyping import Array, ArrayLike, Float
 
 from ._quaternion import (
     quaternion_conjugate,
@@ -23,7 +23,7 @@ def _pure(v):
     return jnp.concatenate([jnp.zeros_like(v[..., :1]), v], axis=-1)
 
 
-def dual_quaternion_from_se3(T: Float[Array, "*batch 4 4"]) -> Float[Array, "*batch 8"]:
+def dual_quaternion_from_se3(T: Float[ArrayLike, "..."]) -> Float[Array, "*batch 8"]:
     """The unit dual quaternion ``(r, d)`` of ``T = [[R, t], [0, 1]]``: ``r = q(R)`` with
     ``w >= 0`` (:func:`quaternion_from_matrix`) and ``d = (1/2) (0, t) r``.
 
@@ -38,7 +38,7 @@ def dual_quaternion_from_se3(T: Float[Array, "*batch 4 4"]) -> Float[Array, "*ba
     return jnp.concatenate([r, d], axis=-1)
 
 
-def dual_quaternion_to_se3(q: Float[Array, "*batch 8"]) -> Float[Array, "*batch 4 4"]:
+def dual_quaternion_to_se3(q: Float[ArrayLike, "..."]) -> Float[Array, "*batch 4 4"]:
     """The pose ``[[R(r), t], [0, 1]]`` of a dual quaternion ``(r, d)``, with
     ``t = 2 vec(d r*) / |r|^2``.
 
@@ -59,7 +59,7 @@ def dual_quaternion_to_se3(q: Float[Array, "*batch 8"]) -> Float[Array, "*batch 
 
 
 def dual_quaternion_multiply(
-    p: Float[Array, "*batch 8"], q: Float[Array, "*batch 8"]
+    p: Float[ArrayLike, "..."], q: Float[ArrayLike, "..."]
 ) -> Float[Array, "*batch 8"]:
     """Dual quaternion product ``p q = p_r q_r + eps (p_r q_d + p_d q_r)``: the pose of
     ``p q`` is ``T(p) T(q)``.

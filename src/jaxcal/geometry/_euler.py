@@ -18,12 +18,12 @@ everywhere, the singular configurations included.
 """
 
 import jax.numpy as jnp
-from jaxtyping import Array, Float
+from jaxtyping import Array, ArrayLike, Float
 
 from ._shapes import trailing
 
 
-def euler_zyz_to_matrix(angles: Float[Array, "*batch 3"]) -> Float[Array, "*batch 3 3"]:
+def euler_zyz_to_matrix(angles: Float[ArrayLike, "..."]) -> Float[Array, "*batch 3 3"]:
     """Rotation matrix ``R = Rz(a) Ry(b) Rz(c)`` of Z-Y-Z Euler angles (intrinsic z-y'-z'').
 
     **Arguments:** ``angles``, ``(..., 3)``: ``(a, b, c)`` in radians.
@@ -49,7 +49,7 @@ def _wrap(angle):
     return jnp.arctan2(jnp.sin(angle), jnp.cos(angle))
 
 
-def matrix_to_euler_zyz(R: Float[Array, "*batch 3 3"]) -> Float[Array, "*batch 3"]:
+def matrix_to_euler_zyz(R: Float[ArrayLike, "..."]) -> Float[Array, "*batch 3"]:
     """Z-Y-Z Euler angles ``(a, b, c)`` with ``R = Rz(a) Ry(b) Rz(c)``, ``b`` in ``[0, pi]``.
 
     Method (no ``arccos``/``arcsin``; every ``atan2`` is well conditioned where it is used):

@@ -15,10 +15,10 @@ from functools import partial
 import jax
 import jax.numpy as jnp
 from jax.scipy.linalg import cho_factor, cho_solve, solve_triangular
-from jaxtyping import Array, Float
+from jaxtyping import Array, ArrayLike, Float
 
 
-def matvec(M: Float[Array, "*batch p q"], x: Float[Array, "*#batch q"]) -> Float[Array, "*batch p"]:
+def matvec(M: Float[Array, "*#batch p q"], x: Float[Array, "*#batch q"]) -> Float[Array, "... p"]:
     """``M x`` as products and sums over the columns (for stacks of matrices and vectors
     too)."""
     M, x = _common_batch(M, 2, x, 1)
@@ -26,15 +26,15 @@ def matvec(M: Float[Array, "*batch p q"], x: Float[Array, "*#batch q"]) -> Float
 
 
 def matmul(
-    M: Float[Array, "*batch p q"], P: Float[Array, "*batch q r"]
-) -> Float[Array, "*batch p r"]:
+    M: Float[Array, "*#batch p q"], P: Float[Array, "*#batch q r"]
+) -> Float[Array, "... p r"]:
     """``M P`` as products and sums over the inner index (for stacks of matrices too)."""
     M, P = _common_batch(M, 2, P, 2)
     return _sum_over(M[..., :, :, None] * P[..., None, :, :], -2)
 
 
 def pairwise_sum(
-    x: Float[Array, "..."], axis: int | tuple[int, ...] | None = -1
+    x: Float[ArrayLike, "..."], axis: int | tuple[int, ...] | None = -1
 ) -> Float[Array, "..."]:
     """``jnp.sum(x, axis)`` by pairwise halving: each level adds the first half of the
     slices to the second (an odd last slice carried along), so the sum is elementwise

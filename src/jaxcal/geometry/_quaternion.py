@@ -9,13 +9,13 @@ A rotation matrix ``R`` and a quaternion ``q`` are related by ``R v = q (0, v) q
 
 import jax
 import jax.numpy as jnp
-from jaxtyping import Array, Float
+from jaxtyping import Array, ArrayLike, Float
 
 from ._linalg import pairwise_sum
 from ._shapes import trailing
 
 
-def wxyz_to_xyzw(q: Float[Array, "*batch 4"]) -> Float[Array, "*batch 4"]:
+def wxyz_to_xyzw(q: Float[ArrayLike, "..."]) -> Float[Array, "*batch 4"]:
     """Scalar-first ``(w, x, y, z)`` to scalar-last ``(x, y, z, w)`` (ROS, SciPy order).
 
     **Arguments:** ``q``, quaternions ``(..., 4)``, scalar first.
@@ -26,7 +26,7 @@ def wxyz_to_xyzw(q: Float[Array, "*batch 4"]) -> Float[Array, "*batch 4"]:
     return jnp.roll(q, -1, axis=-1)
 
 
-def xyzw_to_wxyz(q: Float[Array, "*batch 4"]) -> Float[Array, "*batch 4"]:
+def xyzw_to_wxyz(q: Float[ArrayLike, "..."]) -> Float[Array, "*batch 4"]:
     """Scalar-last ``(x, y, z, w)`` to scalar-first ``(w, x, y, z)`` (jaxcal's order).
 
     **Arguments:** ``q``, quaternions ``(..., 4)``, scalar last.
@@ -37,7 +37,7 @@ def xyzw_to_wxyz(q: Float[Array, "*batch 4"]) -> Float[Array, "*batch 4"]:
     return jnp.roll(q, 1, axis=-1)
 
 
-def quaternion_conjugate(q: Float[Array, "*batch 4"]) -> Float[Array, "*batch 4"]:
+def quaternion_conjugate(q: Float[ArrayLike, "..."]) -> Float[Array, "*batch 4"]:
     """Conjugate ``q* = (w, -x, -y, -z)``: the inverse of a unit quaternion,
     ``R(q*) = R(q)^T``.
 
@@ -74,7 +74,7 @@ def quaternion_right_matrix(p: Float[Array, "*batch 4"]) -> Float[Array, "*batch
 
 
 def quaternion_multiply(
-    p: Float[Array, "*batch 4"], q: Float[Array, "*batch 4"]
+    p: Float[ArrayLike, "..."], q: Float[ArrayLike, "..."]
 ) -> Float[Array, "*batch 4"]:
     """Hamilton product ``p q = (p_w q_w - p_v . q_v, p_w q_v + q_w p_v + p_v x q_v)``.
 
@@ -101,7 +101,7 @@ def quaternion_multiply(
     )
 
 
-def quaternion_to_matrix(q: Float[Array, "*batch 4"]) -> Float[Array, "*batch 3 3"]:
+def quaternion_to_matrix(q: Float[ArrayLike, "..."]) -> Float[Array, "*batch 3 3"]:
     """Rotation matrix ``R(q)`` with ``R v = q (0, v) q*`` for a unit ``q``.
 
     ``R = I + 2 w hat(v) + 2 hat(v)^2`` (``q = (w, v)``), with ``2`` replaced by ``2 / |q|^2``:
@@ -124,7 +124,7 @@ def quaternion_to_matrix(q: Float[Array, "*batch 4"]) -> Float[Array, "*batch 3 
     return jnp.stack([jnp.stack(r, axis=-1) for r in rows], axis=-2)
 
 
-def quaternion_from_matrix(R: Float[Array, "*batch 3 3"]) -> Float[Array, "*batch 4"]:
+def quaternion_from_matrix(R: Float[ArrayLike, "..."]) -> Float[Array, "*batch 4"]:
     """Unit quaternion ``q = (w, x, y, z)`` with ``w >= 0`` and ``R(q) = R``.
 
     Shepperd's method: ``4 w^2 = 1 + tr R``, ``4 x^2 = 1 + R00 - R11 - R22`` (and so on), and

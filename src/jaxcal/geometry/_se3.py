@@ -7,16 +7,14 @@ Tangent vectors are ordered ``xi = (rho, omega)``, translation part first (jaxli
 
 import jax
 import jax.numpy as jnp
-from jaxtyping import Array, Float, PRNGKeyArray
+from jaxtyping import Array, ArrayLike, Float, PRNGKeyArray
 
 from ._linalg import matmul, matvec, pairwise_sum
 from ._shapes import trailing
 from ._so3 import _theta_from_squared, hat, random_rotation, so3_exp, so3_log
 
 
-def make_pose(
-    R: Float[Array, "*batch 3 3"], t: Float[Array, "*batch 3"]
-) -> Float[Array, "*batch 4 4"]:
+def make_pose(R: Float[ArrayLike, "..."], t: Float[ArrayLike, "..."]) -> Float[Array, "*batch 4 4"]:
     """The homogeneous matrix ``T = [[R, t], [0, 1]]``, so that ``x_a = R x_b + t``.
 
     **Arguments:** ``R``, rotations ``(..., 3, 3)``; ``t``, translations ``(..., 3)`` (same
@@ -44,7 +42,7 @@ def translation(T: Float[Array, "*batch 4 4"]) -> Float[Array, "*batch 3"]:
     return T[..., :3, 3]
 
 
-def se3_inverse(T: Float[Array, "*batch 4 4"]) -> Float[Array, "*batch 4 4"]:
+def se3_inverse(T: Float[ArrayLike, "..."]) -> Float[Array, "*batch 4 4"]:
     """Rigid inverse ``T^-1 = [[R^T, -R^T t], [0, 1]]`` (exact, no general matrix inverse).
 
     **Arguments:** ``T``, rigid poses ``(..., 4, 4)``, ``T_a<-b``.
@@ -86,7 +84,7 @@ def _left_jacobian_times(K, b, c, rho):
     return rho + b[..., None] * Kr + c[..., None] * KKr
 
 
-def se3_exp(xi: Float[Array, "*batch 6"]) -> Float[Array, "*batch 4 4"]:
+def se3_exp(xi: Float[ArrayLike, "..."]) -> Float[Array, "*batch 4 4"]:
     """``T = exp(xi) = expm([[hat(omega), rho], [0, 0]])`` for ``xi = (rho, omega)``.
 
     ``R = exp(hat(omega))`` and ``t = V(omega) rho`` with SO(3)'s left Jacobian
@@ -124,7 +122,7 @@ def se3_exp_minus_identity(xi: Float[Array, "*batch 6"]) -> Float[Array, "*batch
     return jnp.concatenate([top, jnp.zeros_like(top[..., :1, :])], axis=-2)
 
 
-def se3_log(T: Float[Array, "*batch 4 4"]) -> Float[Array, "*batch 6"]:
+def se3_log(T: Float[ArrayLike, "..."]) -> Float[Array, "*batch 6"]:
     """``xi = log(T) = (rho, omega)`` with ``exp(xi) = T`` and ``|omega|`` in ``[0, pi]``.
 
     ``omega = so3_log(R)`` and ``rho = V(omega)^-1 t`` with
@@ -196,7 +194,7 @@ def _blocks(diag, corner):
     return jnp.concatenate([top, jnp.concatenate([jnp.zeros_like(diag), diag], axis=-1)], -2)
 
 
-def se3_right_jacobian(xi: Float[Array, "*batch 6"]) -> Float[Array, "*batch 6 6"]:
+def se3_right_jacobian(xi: Float[ArrayLike, "..."]) -> Float[Array, "*batch 6 6"]:
     """SE(3)'s right Jacobian: ``exp(xi + d) = exp(xi) exp(J_r(xi) d + O(d^2))``.
 
     ``J_r(xi) = J_l(-xi) = [[J(-omega), Q(-rho, -omega)], [0, J(-omega)]]`` in the
@@ -216,7 +214,7 @@ def se3_right_jacobian(xi: Float[Array, "*batch 6"]) -> Float[Array, "*batch 6 6
     return _blocks(J, _q_matrix(rho, omega))
 
 
-def se3_inverse_right_jacobian(xi: Float[Array, "*batch 6"]) -> Float[Array, "*batch 6 6"]:
+def se3_inverse_right_jacobian(xi: Float[ArrayLike, "..."]) -> Float[Array, "*batch 6 6"]:
     """The inverse right Jacobian: ``log(exp(xi) exp(eta)) = xi + J_r(xi)^-1 eta + O(eta^2)``.
 
     ``J_l(-xi)^-1 = [[J^-1, -J^-1 Q J^-1], [0, J^-1]]`` at ``(-rho, -omega)``, with

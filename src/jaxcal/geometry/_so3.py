@@ -7,7 +7,7 @@ finite, with finite gradients, at the identity and at 180 degrees.
 
 import jax
 import jax.numpy as jnp
-from jaxtyping import Array, Float, PRNGKeyArray
+from jaxtyping import Array, ArrayLike, Float, PRNGKeyArray
 
 from ._linalg import matmul, pairwise_sum, symmetric_3x3_adjugate
 from ._quaternion import (
@@ -22,7 +22,7 @@ from ._shapes import trailing
 _SMALL_ANGLE2 = 1e-4
 
 
-def hat(omega: Float[Array, "*batch 3"]) -> Float[Array, "*batch 3 3"]:
+def hat(omega: Float[ArrayLike, "..."]) -> Float[Array, "*batch 3 3"]:
     """Skew-symmetric matrix ``hat(omega) = [[0, -z, y], [z, 0, -x], [-y, x, 0]]``, so that
     ``hat(a) b = a x b``.
 
@@ -43,7 +43,7 @@ def hat(omega: Float[Array, "*batch 3"]) -> Float[Array, "*batch 3 3"]:
     )
 
 
-def vee(K: Float[Array, "*batch 3 3"]) -> Float[Array, "*batch 3"]:
+def vee(K: Float[ArrayLike, "..."]) -> Float[Array, "*batch 3"]:
     """Inverse of :func:`hat`: ``vee(hat(a)) = a``; of a general ``K``, the vector of its skew
     part ``(K - K^T) / 2``.
 
@@ -99,7 +99,7 @@ def quaternion_log(q: Float[Array, "*batch 4"]) -> Float[Array, "*batch 3"]:
     return factor[..., None] * v
 
 
-def so3_exp(omega: Float[Array, "*batch 3"]) -> Float[Array, "*batch 3 3"]:
+def so3_exp(omega: Float[ArrayLike, "..."]) -> Float[Array, "*batch 3 3"]:
     """``R = exp(hat(omega)) = I + sin(t)/t hat(omega) + (1 - cos t)/t^2 hat(omega)^2``,
     ``t = |omega|`` (Rodrigues), through the unit quaternion
     ``(cos(t/2), sin(t/2) omega / t)``; Taylor series below ``t = 1e-2`` keep it exact, with
@@ -114,7 +114,7 @@ def so3_exp(omega: Float[Array, "*batch 3"]) -> Float[Array, "*batch 3 3"]:
     return quaternion_to_matrix(quaternion_exp(omega))
 
 
-def so3_log(R: Float[Array, "*batch 3 3"]) -> Float[Array, "*batch 3"]:
+def so3_log(R: Float[ArrayLike, "..."]) -> Float[Array, "*batch 3"]:
     """``omega = log(R)``, with ``exp(hat(omega)) = R`` and ``|omega|`` in ``[0, pi]``.
 
     Through the quaternion ``q = (w, v)`` of :func:`quaternion_from_matrix` (``w >= 0``):
@@ -130,7 +130,7 @@ def so3_log(R: Float[Array, "*batch 3 3"]) -> Float[Array, "*batch 3"]:
     return quaternion_log(quaternion_from_matrix(R))
 
 
-def rotation_angle(R: Float[Array, "*batch 3 3"]) -> Float[Array, "*batch"]:
+def rotation_angle(R: Float[ArrayLike, "..."]) -> Float[Array, "*batch"]:
     """Geodesic angle ``theta = |log(R)|`` in ``[0, pi]``: ``cos(theta) = (tr R - 1) / 2``,
     computed as ``2 atan2(|v|, |w|)`` of the quaternion ``(w, v)`` of ``R`` (no ``arccos``:
     accurate, with finite gradients, at 0 and ``pi``). ``rotation_angle(R_1^T R_2)`` is the
@@ -251,7 +251,7 @@ def _horn_top_quaternion(M: Float[Array, "*batch 3 3"]) -> Float[Array, "*batch 
 
 
 @jax.custom_jvp
-def nearest_rotation(M: Float[Array, "*batch 3 3"]) -> Float[Array, "*batch 3 3"]:
+def nearest_rotation(M: Float[ArrayLike, "..."]) -> Float[Array, "*batch 3 3"]:
     """The rotation closest to ``M`` in the Frobenius norm: ``argmax_R tr(R^T M)`` over SO(3).
 
     Equals ``U diag(1, 1, det(U V^T)) V^T`` for the SVD ``M = U S V^T`` (the rotation factor of
@@ -301,7 +301,7 @@ def det3(M: Float[Array, "*batch 3 3"]) -> Float[Array, "*batch"]:
     return jnp.sum(M[..., 0, :] * jnp.cross(M[..., 1, :], M[..., 2, :]), axis=-1)
 
 
-def project_to_so3(M: Float[Array, "*batch 3 3"]) -> Float[Array, "*batch 3 3"]:
+def project_to_so3(M: Float[ArrayLike, "..."]) -> Float[Array, "*batch 3 3"]:
     """``nearest_rotation(sign(det M) M)``: the rotation closest to ``M`` up to its sign.
 
     What a linear solver whose rotation unknowns have an arbitrary sign (a singular vector) or

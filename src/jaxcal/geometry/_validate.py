@@ -3,7 +3,7 @@
 import jax
 import jax.numpy as jnp
 import numpy as np
-from jaxtyping import Array, Float, Int
+from jaxtyping import Array, ArrayLike, Float, Int
 
 from ._so3 import is_rotation_error
 
@@ -176,10 +176,10 @@ def drop_unused_poses(A, B, w) -> tuple[Array, Array]:
 
 
 def pose_pairs_status(
-    A: Float[Array, "*batch n 4 4"],
-    B: Float[Array, "*batch n 4 4"],
+    A: Float[ArrayLike, "..."],
+    B: Float[ArrayLike, "..."],
     atol: float = RIGID_TOLERANCE,
-    weights: Float[Array, "*batch n"] | None = None,
+    weights: Float[ArrayLike, "..."] | None = None,
 ) -> Int[Array, "*batch"]:
     """The checks of :func:`check_pose_pairs` on values, as a status code per problem
     (jittable: for use inside ``jit``, where nothing can be raised).

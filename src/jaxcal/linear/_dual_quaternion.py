@@ -5,7 +5,7 @@ import functools
 import jax
 import jax.numpy as jnp
 import numpy as np
-from jaxtyping import Array, Float
+from jaxtyping import Array, ArrayLike, Float
 
 from ..geometry._dual_quaternion import dual_quaternion_from_se3, dual_quaternion_to_se3
 from ..geometry._eigh import eigh_extreme
@@ -134,10 +134,10 @@ def _dual_quaternion_single(A, B, w):
 
 
 def dual_quaternion(
-    A: Float[Array, "*batch n 4 4"],
-    B: Float[Array, "*batch n 4 4"],
+    A: Float[ArrayLike, "..."],
+    B: Float[ArrayLike, "..."],
     *,
-    weights: Float[Array, "*batch n"] | None = None,
+    weights: Float[ArrayLike, "..."] | None = None,
     check: bool = True,
 ) -> LinearSolution:
     """Li, Wang & Wu's dual-quaternion solution of ``A_i X = Z B_i``.

@@ -4,7 +4,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 from jax.scipy.linalg import cho_solve
-from jaxtyping import Array, Float
+from jaxtyping import ArrayLike, Float
 
 from ..geometry._linalg import (
     lstsq_by_qr,
@@ -164,10 +164,10 @@ def _kronecker_single(A, B, w):
 
 
 def kronecker(
-    A: Float[Array, "*batch n 4 4"],
-    B: Float[Array, "*batch n 4 4"],
+    A: Float[ArrayLike, "..."],
+    B: Float[ArrayLike, "..."],
     *,
-    weights: Float[Array, "*batch n"] | None = None,
+    weights: Float[ArrayLike, "..."] | None = None,
     check: bool = True,
 ) -> LinearSolution:
     """Li, Wang & Wu's Kronecker-product solution of ``A_i X = Z B_i``.

@@ -1,7 +1,7 @@
 """Shah (2013): rotations from the 9 x 9 sum of Kronecker products, then translations."""
 
 import jax.numpy as jnp
-from jaxtyping import Array, Float
+from jaxtyping import Array, ArrayLike, Float
 
 from ..geometry._eigh import eigh_extreme
 from ..geometry._linalg import matmul, matvec
@@ -43,10 +43,10 @@ def _shah_single(A, B, w):
 
 
 def shah(
-    A: Float[Array, "*batch n 4 4"],
-    B: Float[Array, "*batch n 4 4"],
+    A: Float[ArrayLike, "..."],
+    B: Float[ArrayLike, "..."],
     *,
-    weights: Float[Array, "*batch n"] | None = None,
+    weights: Float[ArrayLike, "..."] | None = None,
     check: bool = True,
 ) -> LinearSolution:
     """Shah's Kronecker-product solution of ``A_i X = Z B_i`` (OpenCV's default method).

@@ -1,7 +1,7 @@
 """Zhuang, Roth & Sudhakar (1994): linear quaternion method, rotations then translations."""
 
 import jax.numpy as jnp
-from jaxtyping import Array, Float
+from jaxtyping import ArrayLike, Float
 
 from ..geometry._linalg import matmul, matvec, pairwise_sum, solve_normal_equations
 from ..geometry._quaternion import (
@@ -36,10 +36,10 @@ def _zhuang_single(A, B, w):
 
 
 def zhuang(
-    A: Float[Array, "*batch n 4 4"],
-    B: Float[Array, "*batch n 4 4"],
+    A: Float[ArrayLike, "..."],
+    B: Float[ArrayLike, "..."],
     *,
-    weights: Float[Array, "*batch n"] | None = None,
+    weights: Float[ArrayLike, "..."] | None = None,
     check: bool = True,
 ) -> LinearSolution:
     """Zhuang, Roth & Sudhakar's linear quaternion solution of ``A_i X = Z B_i``.

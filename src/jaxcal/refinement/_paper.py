@@ -72,7 +72,7 @@ def paper_system(A, B, entry_weights, sqrt_w) -> Float[Array, "25 25"]:
     return jnp.linalg.qr(paper_matrix(A, B, entry_weights, sqrt_w), mode="r")
 
 
-def paper_matrix(A, B, entry_weights, sqrt_w) -> Float[Array, "12n 25"]:
+def paper_matrix(A, B, entry_weights, sqrt_w) -> Float[Array, "rows 25"]:
     """The 12n x 25 matrix ``M`` of :func:`paper_system`, weights applied to its rows."""
     n, dtype = A.shape[0], A.dtype
     MX = jnp.einsum("nrk,cd->nrckd", A[:, :3, :3], jnp.eye(4, dtype=dtype))

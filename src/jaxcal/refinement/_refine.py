@@ -27,11 +27,11 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 import optimistix as optx
-from jaxtyping import Array, Float, Int
+from jaxtyping import Array, ArrayLike, Float, Int
 
 from ..geometry._validate import drop_unused_poses
 from ..linear._solution import prepare_pose_pairs
-from ._noise import LOSS_SCALES, NOISE_FRAMES, Loss, Weighting
+from ._noise import LOSS_SCALES, NOISE_FRAMES
 from ._rounds import FRAME_TIE, refine_single
 
 __all__ = ["FRAME_TIE", "NOISE_FRAMES", "POSE_BUCKETS", "Refinement", "pose_bucket", "refine"]
@@ -133,20 +133,20 @@ class Refinement(eqx.Module):
 
 
 def refine(
-    A: Float[Array, "*batch n 4 4"],
-    B: Float[Array, "*batch n 4 4"],
-    X0: Float[Array, "*batch 4 4"],
-    Z0: Float[Array, "*batch 4 4"],
+    A: Float[ArrayLike, "..."],
+    B: Float[ArrayLike, "..."],
+    X0: Float[ArrayLike, "..."],
+    Z0: Float[ArrayLike, "..."],
     *,
-    weighting: Weighting = "auto",
+    weighting: str = "auto",
     rotation_sigma: float | None = None,
     translation_sigma: float | None = None,
     noise_frame: str | None = None,
-    loss: Loss = "squared",
+    loss: str = "squared",
     loss_scale: float | None = None,
     rounds: int = 4,
     max_steps: int = 100,
-    weights: Float[Array, "*batch n"] | None = None,
+    weights: Float[ArrayLike, "..."] | None = None,
     check: bool = True,
 ) -> Refinement:
     """Refine ``(X0, Z0)`` by Levenberg--Marquardt on SE(3) (see the module docstring).

@@ -2,7 +2,7 @@
 
 import equinox as eqx
 import jax.numpy as jnp
-from jaxtyping import Array, Float
+from jaxtyping import Array, ArrayLike, Float
 
 from ..geometry._so3 import rotation_angle, safe_norm
 
@@ -12,20 +12,20 @@ def _broadcast_pose(X, A):
 
 
 def loop_difference(
-    A: Float[Array, "*batch n 4 4"],
-    B: Float[Array, "*batch n 4 4"],
-    X: Float[Array, "*batch 4 4"],
-    Z: Float[Array, "*batch 4 4"],
+    A: Float[ArrayLike, "*batch n 4 4"],
+    B: Float[ArrayLike, "*batch n 4 4"],
+    X: Float[ArrayLike, "*batch 4 4"],
+    Z: Float[ArrayLike, "*batch 4 4"],
 ) -> Float[Array, "*batch n 4 4"]:
     """``A_i X - Z B_i`` for every pose (bottom row is zero)."""
     return A @ _broadcast_pose(X, A) - _broadcast_pose(Z, B) @ B
 
 
 def total_error(
-    A: Float[Array, "*batch n 4 4"],
-    B: Float[Array, "*batch n 4 4"],
-    X: Float[Array, "*batch 4 4"],
-    Z: Float[Array, "*batch 4 4"],
+    A: Float[ArrayLike, "*batch n 4 4"],
+    B: Float[ArrayLike, "*batch n 4 4"],
+    X: Float[ArrayLike, "*batch 4 4"],
+    Z: Float[ArrayLike, "*batch 4 4"],
 ) -> Float[Array, "*batch"]:
     """The paper's ``E = sum_i ||A_i X - Z B_i||_F^2``.
 
@@ -48,10 +48,10 @@ class PoseResiduals(eqx.Module):
 
 
 def pose_residuals(
-    A: Float[Array, "*batch n 4 4"],
-    B: Float[Array, "*batch n 4 4"],
-    X: Float[Array, "*batch 4 4"],
-    Z: Float[Array, "*batch 4 4"],
+    A: Float[ArrayLike, "*batch n 4 4"],
+    B: Float[ArrayLike, "*batch n 4 4"],
+    X: Float[ArrayLike, "*batch 4 4"],
+    Z: Float[ArrayLike, "*batch 4 4"],
 ) -> PoseResiduals:
     """Rotation (degrees) and translation residual of each pose; see :class:`PoseResiduals`."""
     AX = A @ _broadcast_pose(X, A)

@@ -2,7 +2,7 @@
 
 import jax
 import jax.numpy as jnp
-from jaxtyping import Array, Float
+from jaxtyping import Array, ArrayLike, Float
 
 from ..geometry import rotation_angle
 
@@ -45,10 +45,10 @@ def _one(T: Array, T_true: Array) -> tuple[Array, Array, Array]:
 
 
 def pose_errors(
-    X: Float[Array, "*batch 4 4"],
-    Z: Float[Array, "*batch 4 4"],
-    X_true: Float[Array, "*batch 4 4"],
-    Z_true: Float[Array, "*batch 4 4"],
+    X: Float[ArrayLike, "*batch 4 4"],
+    Z: Float[ArrayLike, "*batch 4 4"],
+    X_true: Float[ArrayLike, "*batch 4 4"],
+    Z_true: Float[ArrayLike, "*batch 4 4"],
 ) -> Float[Array, "*batch 6"]:
     """The errors of an estimate ``(X, Z)`` of ``A_i X = Z B_i`` against the truth.
 

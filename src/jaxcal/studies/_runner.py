@@ -13,7 +13,7 @@ import time
 import warnings
 from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any
 
 import jax
 import jax.numpy as jnp
@@ -25,9 +25,6 @@ from ._methods import STUDY_METHODS, check_method, resolve_map_mode
 from ._problems import freeze_options, sim_options, simulate_chunk, trial_keys
 from ._result import StudyResult
 from ._simulate import NOISE_CONDITIONS, PAPER_NOISE, NoiseModel
-
-MapMode = Literal["auto", "vmap", "map"]
-ShardMode = Literal["dispatch", "spmd"]
 
 #: Default numbers of poses (the paper's Figure 1 spans 3 to 30).
 DEFAULT_N_POSES = (3, 5, 10, 15, 20, 25, 30)
@@ -97,8 +94,8 @@ def run_study(
     progress: bool = True,
     devices: Sequence[jax.Device] | None = None,
     mesh: jax.sharding.Mesh | None = None,
-    shard_mode: ShardMode = "dispatch",
-    map_mode: MapMode = "auto",
+    shard_mode: str = "dispatch",
+    map_mode: str = "auto",
     map_batch_size: int = 1,
     callback: Callable[[StudyResult], None] | None = None,
     checkpoint: str | Path | None = None,

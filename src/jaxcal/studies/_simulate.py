@@ -17,7 +17,7 @@ vmappable over keys, which is what :func:`simulate_batch` does.
 import equinox as eqx
 import jax
 import jax.numpy as jnp
-from jaxtyping import Array, Float, PRNGKeyArray
+from jaxtyping import Array, ArrayLike, Float, PRNGKeyArray
 
 from ..geometry._euler import euler_zyz_to_matrix, matrix_to_euler_zyz
 from ..geometry._quaternion import quaternion_to_matrix
@@ -93,7 +93,7 @@ class SimulatedProblem(eqx.Module):
 
 
 def perturb_poses(
-    key: PRNGKeyArray, T: Float[Array, "*batch 4 4"], noise: NoiseModel = PAPER_NOISE
+    key: PRNGKeyArray, T: Float[ArrayLike, "..."], noise: NoiseModel = PAPER_NOISE
 ) -> Float[Array, "*batch 4 4"]:
     """``T`` with independent noise on every pose (``noise.condition`` is not used here).
 
