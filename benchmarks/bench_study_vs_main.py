@@ -47,6 +47,9 @@ def main():
     p.add_argument("--current-cmd", default=DEFAULT_CMD, help="the current tree's command")
     p.add_argument("--baseline-cmd", default=DEFAULT_CMD, help="the baseline tree's command")
     p.add_argument("--pattern", default=r"wall ([0-9.]+) s", help="regex of the wall time (s)")
+    p.add_argument(
+        "--name", default="study_vs_main", help="results file: benchmarks/results/NAME.md"
+    )
     bl.add_arguments(p)
     a = p.parse_args()
     tree_list = bl.trees(a.baseline)
@@ -96,9 +99,7 @@ def main():
     body += f"\n\n{a.trials} trials per (condition, n); median of {a.repeat} run(s) per tree, "
     body += "trees alternating. Commands (each tree's own script and src):\n\n"
     body += "\n".join(f"- {lab}: `python {shlex.join(cmds[lab])}`" for lab in labels)
-    bl.write_results(
-        "study_vs_main", "Figure-1 study against the baseline", tree_list, body, reports
-    )
+    bl.write_results(a.name, "Figure-1 study against the baseline", tree_list, body, reports)
 
 
 if __name__ == "__main__":

@@ -106,8 +106,8 @@ def _check_fields(result, methods, n_poses=N_POSES):
 @pytest.mark.slow
 def test_shapes_and_fields(study):
     _check_fields(study, METHODS)
-    # "auto": the refinements one problem at a time, the linear solvers vmapped, everywhere
-    assert study.info["map_mode"] == {"kronecker": "vmap", "refined_paper": "map"}
+    # "auto": every method vmapped, everywhere
+    assert study.info["map_mode"] == {"kronecker": "vmap", "refined_paper": "vmap"}
     assert study.info["shard_mode"] == "single"
     assert study.info["compiler_options"] == {"simulate": FAST}
     assert study.info["compile_threads"] == 1 and study.info["pad_poses"] == 5
@@ -241,12 +241,12 @@ def test_map_and_vmap_agree_linear(study):
 @pytest.mark.slow
 def test_map_and_vmap_agree_refined(full_study):
     methods = ("refined", "refined_paper")
-    vmapped = run_study(_key(), methods=methods, map_mode="vmap", **DEFAULT)
-    assert vmapped.info["map_mode"] == {"refined": "vmap", "refined_paper": "vmap"}
-    grouped = run_study(_key(), methods=("refined",), map_batch_size=4, **DEFAULT)
+    mapped = run_study(_key(), methods=methods, map_mode="map", **DEFAULT)
+    assert mapped.info["map_mode"] == {"refined": "map", "refined_paper": "map"}
+    grouped = run_study(_key(), methods=("refined",), map_mode="map", map_batch_size=4, **DEFAULT)
     # The LM under vmap stops where the batch's slowest problem allows: equal to the
     # solver's tolerance (sigma in mm, rotations in degrees).
-    _same(vmapped, full_study, atol=1e-5, rtol=1e-6, methods=methods)
+    _same(mapped, full_study, atol=1e-5, rtol=1e-6, methods=methods)
     _same(grouped, full_study, atol=1e-5, rtol=1e-6, methods=("refined",))
 
 
@@ -403,10 +403,7 @@ def test_plot_without_matplotlib(study, monkeypatch):
 @pytest.mark.slow
 def test_every_method(full_study):
     _check_fields(full_study, STUDY_METHODS, SLOW_N)
-    assert full_study.info["map_mode"] == {
-        **{m: "vmap" for m in STUDY_METHODS},
-        **{m: "map" for m in ("refined", "refined_paper")},
-    }
+    assert full_study.info["map_mode"] == {m: "vmap" for m in STUDY_METHODS}
     for metric in ("sigma_sum", "rotation_X_deg", "rotation_Z_deg"):
         values = full_study[metric]
         pooled = np.median(
@@ -437,11 +434,12 @@ _SHARDED_SCRIPT = textwrap.dedent(
     # One chunk of {trials} trials: 3 x {trials} problems, {trials} x 3 / 2 per device, the
     # same shape as the one-device study of {half} trials (its program is reused).
     kw = dict(n_poses=(3,), progress=False, methods=("kronecker", "refined"),
-              compile_threads=2)
+              compile_threads=2, map_mode="map")
     key = jax.random.key({key})
     single = run_study(key, devices=jax.devices()[:1], trials={half}, **kw)
     dispatch = run_study(key, trials={trials}, **kw)
-    spmd = run_study(key, shard_mode="spmd", trials={half}, **dict(kw, methods=("kronecker",)))
+    spmd = run_study(key, shard_mode="spmd", trials={half},
+                     **dict(kw, methods=("kronecker",), map_mode="vmap"))
     # Large vmapped batches of LAPACK-using solvers on both devices at once.
     big = run_study(jax.random.key(1), methods=("kronecker", "dual_quaternion"),
                     n_poses=(3, 30), trials=1000, pad_poses=True, progress=False,
@@ -459,8 +457,8 @@ _SHARDED_SCRIPT = textwrap.dedent(
 def test_sharded_two_cpu_devices_subprocess(tmp_path):
     """MULTI-DEVICE (subprocess, 2 CPU devices, hard timeout: a hang fails the test).
 
-    Per-device dispatch (one program compiled per device) reproduces the one-device study:
-    the lax.map-ped refinement bit for bit, the vmapped Kronecker solve to round-off; it
+    Per-device dispatch (one program compiled per device) reproduces the one-device study
+    with ``map_mode="map"``: the refinement bit for bit, the Kronecker solve to round-off; it
     finishes a large vmapped study (3000 problems per n) of two LAPACK-using solvers on both
     devices at once; SPMD sharding over a Mesh agrees with one device on a linear solver.
     """

@@ -19,9 +19,10 @@ STUDY_LINEAR_METHODS = dict(LINEAR_METHODS)
 STUDY_REFINED_METHODS = {"refined": "auto", "refined_paper": "paper"}
 #: Every method name :func:`run_study` understands.
 STUDY_METHODS = (*STUDY_LINEAR_METHODS, *STUDY_REFINED_METHODS)
-#: How each method's problems are batched when ``run_study(map_mode="auto")``: the
-#: refinements (a while loop per problem) one problem at a time, the linear solvers vmapped.
-AUTO_MAP_MODES = {m: ("map" if m in STUDY_REFINED_METHODS else "vmap") for m in STUDY_METHODS}
+#: How each method's problems are batched when ``run_study(map_mode="auto")``: every method
+#: vmapped (one batched program; the refinement's batched LM loop runs until the batch's
+#: slowest problem has converged, and is still faster on CPU than one problem at a time).
+AUTO_MAP_MODES = {m: "vmap" for m in STUDY_METHODS}
 
 
 def check_method(method: str) -> None:

@@ -135,7 +135,9 @@ def run_study(
       over `mesh`, one program); default all local devices.
     - `map_mode`: ``"vmap"`` (one batched program), ``"map"`` (:func:`jax.lax.map` in
       groups of `map_batch_size`, each group stopping when its problems converge) or
-      ``"auto"``: ``"map"`` for the refinements, ``"vmap"`` for the linear solvers.
+      ``"auto"`` (``"vmap"`` for every method).
+      ``"map"`` with ``map_batch_size=1`` makes each problem's result independent of the
+      chunking and the devices, bit for bit.
     - `callback`: called with the result so far after every chunk.
     - `checkpoint`: a path the result so far is saved to after every chunk
       (:meth:`StudyResult.save`).
