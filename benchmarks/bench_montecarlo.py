@@ -185,7 +185,10 @@ def bench_figure1(n_poses, trials, methods, pad=True):
 
 
 def bench_modes(n_poses, trials, groups=(1, 8, 32)):
-    print(f"== vmap vs lax.map for the refinements ({len(CONDITIONS)} x {trials} problems per n)")
+    print(
+        f"== vmap vs lax.map for the refinements ({len(CONDITIONS)} x {trials} problems per n, "
+        "best of 3 runs)"
+    )
     rows = []
     for method in REFINED:
         for n in n_poses:
@@ -197,7 +200,7 @@ def bench_modes(n_poses, trials, groups=(1, 8, 32)):
                     continue
                 fn = study_function(method, mode, b or 1)
                 exe, compile_s = _timed_compile(fn, args, method)
-                run_s = _time_run(exe, args, repeat=1)
+                run_s = _time_run(exe, args, repeat=3)
                 base = run_s if base is None else base
                 label = "vmap" if mode == "vmap" else f"map, groups of {b}"
                 rows.append((method, n, label, compile_s, run_s, 1e3 * run_s / L, base / run_s))
