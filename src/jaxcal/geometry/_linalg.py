@@ -102,10 +102,10 @@ def relative_ridge(dtype, base: float = RIDGE) -> float:
     return max(base, 16.0 * float(jnp.finfo(dtype).eps))
 
 
-def ridged_cholesky(N: Float[Array, "k k"], roundoff=None) -> tuple[Array, bool]:
-    """Cholesky factor (for ``cho_solve``) of ``N + delta I`` for a symmetric positive
-    semi-definite ``N``, finite also when ``N`` is singular or, by rounding, slightly
-    indefinite: the smallest ridge of a short ladder that factors.
+def ridged_cholesky(N: Float[Array, "k k"], roundoff=None, factor=None):
+    """Cholesky factor of ``N + delta I`` for a symmetric positive semi-definite ``N``,
+    finite also when ``N`` is singular or, by rounding, slightly indefinite: the smallest
+    ridge of a short ladder that factors.
 
     ``delta = min(RIDGE, 16 eps) max(diag N)`` first. Where that factorisation fails (NaN)
     it is repeated with the :func:`relative_ridge` ``max(RIDGE, 16 eps)``, then, if the
@@ -118,7 +118,16 @@ def ridged_cholesky(N: Float[Array, "k k"], roundoff=None) -> tuple[Array, bool]
     the Kronecker rounding bound, used always, gave noise-free float64 errors of 6e-5 at
     n = 3. Each factorisation depends on the previous one (two batched LAPACK kernels at once
     can deadlock XLA:CPU).
+
+    **Arguments:**
+
+    - `N`: the ``(k, k)`` matrix.
+    - `roundoff`: the caller's bound on the rounding errors of ``N``'s entries, or ``None``.
+    - `factor`: the factorisation, ``None`` for LAPACK's (``cho_factor``; the result is
+      ``cho_solve``'s ``(c, lower)``), or e.g. :func:`upper_cholesky` (the result is its
+      factor ``R``).
     """
+    factor = cho_factor if factor is None else factor
     dtype = N.dtype
     scale = jnp.max(jnp.diagonal(N))
     eye = jnp.eye(N.shape[0], dtype=dtype)
@@ -127,11 +136,12 @@ def ridged_cholesky(N: Float[Array, "k k"], roundoff=None) -> tuple[Array, bool]
     first = min(RIDGE, eps16) * scale + tiny
     robust = relative_ridge(dtype) * scale + tiny
     larger = [robust] if roundoff is None else [robust, robust + roundoff]
-    factor = cho_factor(N + first * eye)
+    out = factor(N + first * eye)
     for delta in larger:
-        failed = ~jnp.all(jnp.isfinite(factor[0]))
-        factor = cho_factor(N + jnp.where(failed, delta, first) * eye)
-    return factor
+        leaves = jax.tree_util.tree_leaves(out)
+        failed = ~jnp.all(jnp.isfinite(leaves[0]))
+        out = factor(N + jnp.where(failed, delta, first) * eye)
+    return out
 
 
 def solve_normal_equations(N: Float[Array, "k k"], b: Float[Array, " k"]) -> Float[Array, " k"]:

@@ -15,10 +15,9 @@ import jax.numpy as jnp
 import lineax as lx
 import optimistix as optx
 from jax.custom_derivatives import SymbolicZero
-from jax.scipy.linalg import cho_factor, cho_solve
 from jaxtyping import Array
 
-from ..geometry._linalg import pairwise_sum, ridged_cholesky
+from ..geometry._linalg import cholesky_solve, pairwise_sum, ridged_cholesky, upper_cholesky
 
 #: Loss changes below this many epsilons of the loss count as round-off.
 ROUNDOFF = 64.0
@@ -112,9 +111,12 @@ class RoundoffTrustRegion(optx.AbstractSearch):
 class LadderCholesky(lx.AbstractLinearSolver):
     """Cholesky solve of a positive semi-definite ``N x = b`` that, outside float64, factors
     with the smallest ridge of :func:`jaxcal.geometry._linalg.ridged_cholesky`'s ladder that
-    succeeds (float64: LAPACK's plain factorisation, as :class:`lineax.Cholesky`).
+    succeeds (float64: the plain factorisation, as :class:`lineax.Cholesky`).
 
     Its state is the upper-triangular factor ``R`` (``R^T R = N``, or ``N`` plus the ridge).
+    The factorisation and the substitutions are array operations
+    (:func:`jaxcal.geometry._linalg.upper_cholesky`, ``cholesky_solve``), not LAPACK
+    kernels: the LM loop then holds no custom call (see ``docs/design-refinement.md``).
     """
 
     def init(self, operator, options):
@@ -128,14 +130,14 @@ class LadderCholesky(lx.AbstractLinearSolver):
 
     def factor(self, N):
         """The state of :meth:`init` for the matrix ``N``."""
-        factor, lower = cho_factor(N) if N.dtype == jnp.float64 else ridged_cholesky(N)
-        assert lower is False
-        return factor
+        if N.dtype == jnp.float64:
+            return upper_cholesky(N)
+        return ridged_cholesky(N, factor=upper_cholesky)
 
     def compute(self, state, vector, options):
         del options
         flat, unflatten = jfu.ravel_pytree(vector)
-        return unflatten(cho_solve((state, False), flat)), lx.RESULTS.successful, {}
+        return unflatten(cholesky_solve(state, flat)), lx.RESULTS.successful, {}
 
     def transpose(self, state, options):
         return state, options  # N is symmetric
