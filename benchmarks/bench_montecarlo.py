@@ -16,7 +16,9 @@ Sections (``--sections``, comma-separated; default all):
 Everything runs in float64 (x64 enabled) on the default devices unless stated. Sizes:
 ``--quick`` shrinks every section to a few minutes on a small CPU. Compile settings are this
 script's choice, passed to :func:`jaxcal.run_study` as opt-ins: ``--options default``
-(XLA's defaults) or ``--options tuned`` (:data:`TUNED`: per-program XLA:CPU options), and
+(XLA's defaults) or ``--options tuned`` (:data:`TUNED`: per-program XLA:CPU options, and
+one-kernel LM loops with the refinements solved one problem at a time:
+:data:`TUNED_MAP_MODE`), and
 ``--compile-threads`` (default 2). The printed tables are also written to
 ``benchmarks/results/montecarlo.md`` (``--out``). Examples::
 
@@ -30,6 +32,7 @@ import argparse
 import contextlib
 import datetime
 import io
+import os
 import sys
 import time
 from pathlib import Path
@@ -41,6 +44,7 @@ jax.config.update("jax_enable_x64", True)
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
+from jaxcal import enable_loop_kernels  # noqa: E402
 from jaxcal.studies import (  # noqa: E402
     STUDY_METHODS,
     run_study,
@@ -64,8 +68,12 @@ TUNED = {
     **{m: dict(_OLD_FUSION) for m in ("shah", "refined", "refined_paper")},
     "simulate": {**_OLD_FUSION, "xla_backend_optimization_level": 0},
 }  # fmt: skip
+#: ``--options tuned`` also opts this process in to one-kernel LM loops
+#: (:func:`jaxcal.enable_loop_kernels`, before its first computation) and then solves the
+#: refinements one problem at a time, which those loops make the faster mode.
+TUNED_MAP_MODE = {"refined": "map", "refined_paper": "map"}
 #: The settings of this run (set by :func:`main`): keywords for ``run_study``.
-SETTINGS: dict = {"method_compiler_options": None, "compile_threads": 2}
+SETTINGS: dict = {"method_compiler_options": None, "compile_threads": 2, "map_mode": "auto"}
 
 
 def _table(headers, rows, fmts=None):
@@ -302,6 +310,9 @@ def main(argv=None):
     p.add_argument("--out", type=Path, default=RESULTS, help="markdown file for the tables")
     args = p.parse_args(argv)
     SETTINGS["method_compiler_options"] = TUNED if args.options == "tuned" else None
+    if args.options == "tuned":
+        enable_loop_kernels()
+        SETTINGS["map_mode"] = TUNED_MAP_MODE
     SETTINGS["compile_threads"] = args.compile_threads
     buffer = io.StringIO()
     with contextlib.redirect_stdout(_Tee(sys.stdout, buffer)):
@@ -338,6 +349,7 @@ def _run(args):
     sections = args.sections.split(",")
     print(f"jax {jax.__version__}, devices {jax.devices()}, float64")
     print(f"compile options: {args.options}, compile threads: {args.compile_threads}")
+    print(f"XLA_FLAGS: {os.environ.get('XLA_FLAGS', '') or '(none)'}")
     print()
     if "figure1" in sections:
         n = n_arg or ((5, 10, 30) if args.quick else FULL_N)

@@ -545,6 +545,27 @@ def test_command_line_cache_switches(tmp_path, monkeypatch):
     assert enable_compilation_cache(tmp_path / "file" / "cache") is None
 
 
+def test_enable_loop_kernels_appends_its_flags_once(monkeypatch):
+    from jaxcal import enable_loop_kernels
+
+    monkeypatch.delenv("XLA_FLAGS", raising=False)
+    added = enable_loop_kernels(1000)
+    assert added == (
+        "--xla_backend_extra_options=xla_cpu_small_while_loop_byte_threshold=1000",
+        "--xla_cpu_experimental_ynn_fusion_type=",
+    )
+    assert os.environ["XLA_FLAGS"] == " ".join(added)
+    assert enable_loop_kernels() == ()  # both options set already: left as they are
+    assert os.environ["XLA_FLAGS"] == " ".join(added)
+    monkeypatch.setenv("XLA_FLAGS", "--xla_backend_extra_options=mine=1")
+    assert enable_loop_kernels() == ("--xla_cpu_experimental_ynn_fusion_type=",)
+    assert os.environ["XLA_FLAGS"].startswith("--xla_backend_extra_options=mine=1 ")
+    with pytest.raises(ValueError, match="byte_threshold"):
+        enable_loop_kernels(0)
+    with pytest.raises(TypeError, match="byte_threshold"):
+        enable_loop_kernels(1e7)
+
+
 def test_simulate_table_and_figure(tmp_path, capsys, monkeypatch):
     table, fig = tmp_path / "table.csv", tmp_path / "fig.png"
     args = ["simulate", "--n", "6", "--trials", "3", "--methods", "shah", "--no-progress",

@@ -231,7 +231,7 @@ def test_chunking_does_not_change_refined_results(full_study):
 
 
 def test_map_and_vmap_agree_linear(study):
-    mapped = run_study(_key(), methods=("kronecker",), map_mode="map", **PADDED)
+    mapped = run_study(_key(), methods=("kronecker",), map_mode={"kronecker": "map"}, **PADDED)
     assert mapped.info["map_mode"] == {"kronecker": "map"}
     # The same program batched differently: XLA fuses (and rounds) the reductions of the
     # Kronecker solve differently for a batch and for one problem.
@@ -248,6 +248,40 @@ def test_map_and_vmap_agree_refined(full_study):
     # solver's tolerance (sigma in mm, rotations in degrees).
     _same(mapped, full_study, atol=1e-5, rtol=1e-6, methods=methods)
     _same(grouped, full_study, atol=1e-5, rtol=1e-6, methods=("refined",))
+
+
+_LOOP_KERNELS = """
+import sys
+import jax
+jax.config.update("jax_enable_x64", True)
+import jaxcal
+added = jaxcal.enable_loop_kernels()
+assert added, "XLA_FLAGS already set both options"
+study = jaxcal.run_study(
+    jax.random.key(int(sys.argv[1])), methods=("refined",), map_mode={"refined": "map"},
+    n_poses=tuple(int(n) for n in sys.argv[2].split(",")), trials=int(sys.argv[3]),
+    chunk_size=int(sys.argv[4]), progress=False,
+)
+study.save(sys.argv[5])
+"""
+
+
+@pytest.mark.slow
+def test_loop_kernels_solve_the_same_problems(full_study, tmp_path):
+    """A fresh process that opts in to one-kernel loops (``enable_loop_kernels``) and solves
+    the refinement one problem at a time gets the vmapped study's results, to the
+    solver's tolerance (as ``test_map_and_vmap_agree_refined``)."""
+    env = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"}
+    path = tmp_path / "study.npz"
+    args = [str(KEY), ",".join(map(str, SLOW_N)), str(TRIALS), str(CHUNK), str(path)]
+    proc = subprocess.run(
+        [sys.executable, "-c", _LOOP_KERNELS, *args],
+        capture_output=True, text=True, timeout=900, env=env, check=False,
+    )  # fmt: skip
+    assert proc.returncode == 0, proc.stderr[-4000:]
+    fused = StudyResult.load(path)
+    assert fused.info["map_mode"] == {"refined": "map"}
+    _same(fused, full_study, atol=1e-5, rtol=1e-6, methods=("refined",))
 
 
 def test_compile_options_are_opt_ins(study):
@@ -344,6 +378,10 @@ def test_argument_validation():
     one = dict(n_poses=(3,), trials=1, methods=("kronecker",), progress=False)
     with pytest.raises(ValueError, match="map_mode"):
         run_study(_key(), map_mode="pmap", **one)
+    with pytest.raises(ValueError, match="map_mode must be"):
+        run_study(_key(), map_mode={"kronecker": "pmap"}, **one)
+    with pytest.raises(ValueError, match=r"map_mode names methods .*\['svd'\]"):
+        run_study(_key(), map_mode={"svd": "map"}, **one)
     with pytest.raises(ValueError, match="shard_mode"):
         run_study(_key(), shard_mode="auto", **one)
     with pytest.raises(ValueError, match="compile_threads"):

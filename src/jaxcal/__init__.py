@@ -32,6 +32,7 @@ _EXPORTS = {
     "status_names": ".calibration",
     "default_cache_dir": ".cli._compile_cache",
     "enable_compilation_cache": ".cli._compile_cache",
+    "enable_loop_kernels": ".cli._loop_kernels",
     "RIGID_TOLERANCE": ".geometry",
     "check_pose_pairs": ".geometry",
     "dual_quaternion_from_se3": ".geometry",
@@ -141,6 +142,7 @@ if TYPE_CHECKING:  # the same names, for type checkers and editors
     from .calibration import status_names as status_names
     from .cli._compile_cache import default_cache_dir as default_cache_dir
     from .cli._compile_cache import enable_compilation_cache as enable_compilation_cache
+    from .cli._loop_kernels import enable_loop_kernels as enable_loop_kernels
     from .geometry import RIGID_TOLERANCE as RIGID_TOLERANCE
     from .geometry import check_pose_pairs as check_pose_pairs
     from .geometry import dual_quaternion_from_se3 as dual_quaternion_from_se3

@@ -5,6 +5,7 @@ an estimate ``(X, Z)`` of ``A_i X = Z B_i`` through jaxcal's public solvers: the
 solvers of :mod:`jaxcal.linear` and :func:`jaxcal.calibrate` (Kronecker, then LM refinement).
 """
 
+from collections.abc import Mapping
 from functools import partial
 
 import jax
@@ -31,8 +32,17 @@ def check_method(method: str) -> None:
         raise ValueError(f"methods must be among {STUDY_METHODS}, got {method!r}")
 
 
-def resolve_map_mode(map_mode: str, method: str) -> str:
-    """``"vmap"`` or ``"map"``: ``map_mode`` (``"auto"``, ``"vmap"``, ``"map"``) for ``method``."""
+def resolve_map_mode(map_mode: str | Mapping[str, str], method: str) -> str:
+    """``"vmap"`` or ``"map"``: ``map_mode`` (``"auto"``, ``"vmap"``, ``"map"``, or
+    ``{method: one of them}``, the methods not named ``"auto"``) for ``method``."""
+    if isinstance(map_mode, Mapping):
+        unknown = sorted(set(map_mode) - set(STUDY_METHODS))
+        if unknown:
+            raise ValueError(
+                f"map_mode names methods that are not study methods: {unknown} "
+                f"(study methods: {STUDY_METHODS})"
+            )
+        return resolve_map_mode(map_mode.get(method, "auto"), method)
     if map_mode == "auto":
         return AUTO_MAP_MODES[method]
     if map_mode not in ("vmap", "map"):

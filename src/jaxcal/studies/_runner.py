@@ -95,7 +95,7 @@ def run_study(
     devices: Sequence[jax.Device] | None = None,
     mesh: jax.sharding.Mesh | None = None,
     shard_mode: str = "dispatch",
-    map_mode: str = "auto",
+    map_mode: str | Mapping[str, str] = "auto",
     map_batch_size: int = 1,
     callback: Callable[[StudyResult], None] | None = None,
     checkpoint: str | Path | None = None,
@@ -135,9 +135,11 @@ def run_study(
       over `mesh`, one program); default all local devices.
     - `map_mode`: ``"vmap"`` (one batched program), ``"map"`` (:func:`jax.lax.map` in
       groups of `map_batch_size`, each group stopping when its problems converge) or
-      ``"auto"`` (``"vmap"`` for every method).
-      ``"map"`` with ``map_batch_size=1`` makes each problem's result independent of the
-      chunking and the devices, bit for bit.
+      ``"auto"`` (``"vmap"`` for every method); or ``{method: mode}``, ``"auto"`` for the
+      methods not named. ``"map"`` with ``map_batch_size=1`` makes each problem's result
+      independent of the chunking and the devices, bit for bit; after
+      :func:`jaxcal.enable_loop_kernels` it is also the faster mode for ``"refined"`` on
+      CPU (``docs/design-studies.md``).
     - `callback`: called with the result so far after every chunk.
     - `checkpoint`: a path the result so far is saved to after every chunk
       (:meth:`StudyResult.save`).
