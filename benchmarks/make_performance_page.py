@@ -45,6 +45,11 @@ TABLES = (
         "`bench_montecarlo.py`: the Monte Carlo study's sections (Figure 1, map modes, "
         "scaling, precision).",
     ),
+    (
+        "montecarlo_modes",
+        "`bench_montecarlo.py --sections modes --out benchmarks/results/montecarlo_modes.md`: "
+        "vmap against `lax.map` for the refinements.",
+    ),
 )
 
 PREAMBLE = """\
