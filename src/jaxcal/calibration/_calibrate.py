@@ -4,7 +4,6 @@ import warnings
 from functools import partial
 
 import equinox as eqx
-import jax
 import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, ArrayLike, Bool, Float, Int
@@ -18,7 +17,14 @@ from ..geometry._validate import (
 )
 from ..linear._solution import prepare_pose_pairs, translation_scale
 from ..refinement._noise import NOISE_FRAMES
-from ..refinement._refine import over_batch, pad_poses, pose_bucket, refine, shared_weights
+from ..refinement._refine import (
+    over_batch,
+    pad_poses,
+    pose_bucket,
+    primal_barrier,
+    refine,
+    shared_weights,
+)
 from ..refinement._residuals import pose_residuals
 from ._status import RESULTS
 
@@ -222,7 +228,7 @@ def _calibrate_jitted(A, B, pose_weights, method: str, **options) -> Calibration
     from ..linear import LINEAR_METHODS
 
     # Barriers: inlined into a caller's jit, the program is compiled as it is alone.
-    A, B, pose_weights = jax.lax.optimization_barrier((A, B, pose_weights))
+    A, B, pose_weights = primal_barrier((A, B, pose_weights))
     As, Bs = drop_unused_poses(A, B, pose_weights)
     X0, Z0 = LINEAR_METHODS[method](As, Bs, weights=pose_weights, check=False)
     ref = refine(As, Bs, X0, Z0, weights=pose_weights, check=False, **options)
@@ -253,7 +259,7 @@ def _calibrate_jitted(A, B, pose_weights, method: str, **options) -> Calibration
         status=status,
         method=method,
     )
-    return jax.lax.optimization_barrier(cal)
+    return primal_barrier(cal)
 
 
 class DegenerateCalibrationWarning(UserWarning):

@@ -74,6 +74,24 @@ def pad_poses(A, B, w, size: int):
     return cat(A, eye), cat(B, eye), jnp.concatenate([w, zeros], axis=-1)
 
 
+@jax.custom_jvp
+def primal_barrier(x):
+    """``jax.lax.optimization_barrier(x)`` on the values only: tangents pass through
+    unbarriered, so that a caller's derivative of some outputs drops the others' tangents.
+
+    **Arguments:** `x`: a pytree of arrays.
+
+    **Returns:** `x`.
+    """
+    return jax.lax.optimization_barrier(x)
+
+
+@primal_barrier.defjvp
+def _primal_barrier_jvp(primals, tangents):
+    (x,), (dx,) = primals, tangents
+    return primal_barrier(x), dx
+
+
 def over_batch(fn, batch_ndim: int, in_axes=0):
     """``fn`` of one problem ``jax.vmap``-ed over ``batch_ndim`` leading axes (``in_axes``
     as for ``jax.vmap``): a leading batch runs exactly what a caller's ``vmap`` runs (and
@@ -231,9 +249,7 @@ def _refine_jitted(A, B, X0, Z0, pose_weights, sigmas, **options) -> Refinement:
     pose bucket, dtype and set of ``options`` (static)."""
     # Barriers: inlined into a caller's jit, the program is compiled as it is alone (XLA
     # would otherwise fold the padding's constant poses into it and round differently).
-    A, B, X0, Z0, pose_weights, sigmas = jax.lax.optimization_barrier(
-        (A, B, X0, Z0, pose_weights, sigmas)
-    )
+    A, B, X0, Z0, pose_weights, sigmas = primal_barrier((A, B, X0, Z0, pose_weights, sigmas))
     A, B = drop_unused_poses(A, B, pose_weights)
     out = Refinement(*refine_single(A, B, X0, Z0, pose_weights, sigmas, **options))
-    return jax.lax.optimization_barrier(out)
+    return primal_barrier(out)
