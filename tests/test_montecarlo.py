@@ -269,11 +269,12 @@ study.save(sys.argv[5])
 @pytest.mark.slow
 def test_loop_kernels_solve_the_same_problems(full_study, tmp_path):
     """A fresh process that opts in to one-kernel loops (``enable_loop_kernels``) and solves
-    the refinement one problem at a time gets the vmapped study's results, to the
-    solver's tolerance (as ``test_map_and_vmap_agree_refined``)."""
+    the refinement one problem at a time gets the vmapped study's results (at the slow tier's
+    largest n), to the solver's tolerance (as ``test_map_and_vmap_agree_refined``)."""
     env = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"}
     path = tmp_path / "study.npz"
-    args = [str(KEY), ",".join(map(str, SLOW_N)), str(TRIALS), str(CHUNK), str(path)]
+    n = SLOW_N[-1]  # one n: the one-kernel program compiles for long
+    args = [str(KEY), str(n), str(TRIALS), str(CHUNK), str(path)]
     proc = subprocess.run(
         [sys.executable, "-c", _LOOP_KERNELS, *args],
         capture_output=True, text=True, timeout=900, env=env, check=False,
@@ -281,7 +282,7 @@ def test_loop_kernels_solve_the_same_problems(full_study, tmp_path):
     assert proc.returncode == 0, proc.stderr[-4000:]
     fused = StudyResult.load(path)
     assert fused.info["map_mode"] == {"refined": "map"}
-    _same(fused, full_study, atol=1e-5, rtol=1e-6, methods=("refined",))
+    _same(fused, full_study, atol=1e-5, rtol=1e-6, methods=("refined",), n=(n,))
 
 
 def test_compile_options_are_opt_ins(study):
