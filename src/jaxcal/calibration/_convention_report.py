@@ -6,6 +6,8 @@ import dataclasses
 
 import numpy as np
 
+from ._diagnosis import Finding
+
 __all__ = ["ConventionReport", "ConventionRow"]
 
 
@@ -46,7 +48,10 @@ class ConventionReport:
     other by :data:`CLEAR_MARGIN` (``margin`` is the ratio of scores). ``tie_break``: how
     the choice between the two equivalent combinations was made. ``units_hint``: a sentence
     when the camera translations look like a different unit than the robot's, else
-    ``None``. ``message``: what to do (empty when all is well).
+    ``None``. ``message``: what to do (empty when all is well). ``findings``: what
+    :mod:`jaxcal.calibration._diagnosis` found before the judgement (no motion, the same
+    list twice, the lists swapped, too few stations); ``ok`` is ``False`` with an error
+    among them.
     """
 
     setup: str
@@ -62,6 +67,17 @@ class ConventionReport:
     units_hint: str | None
     message: str
     units: str | None = None
+    findings: tuple[Finding, ...] = ()
+
+    @property
+    def errors(self) -> tuple[Finding, ...]:
+        """The findings of severity ``"error"``."""
+        return tuple(f for f in self.findings if f.severity == "error")
+
+    @property
+    def warnings(self) -> tuple[Finding, ...]:
+        """The findings of severity ``"warning"``."""
+        return tuple(f for f in self.findings if f.severity == "warning")
 
     @property
     def best_row(self) -> ConventionRow:
@@ -99,6 +115,9 @@ class ConventionReport:
             lines.append(f"  tie-break: {self.tie_break}")
         if self.units_hint and self.units_hint.lower() not in self.message.lower():
             lines.append(f"  units: {self.units_hint}")
+        for f in self.findings:
+            if f.message.lower() not in self.message.lower():
+                lines.append(f"  {f.severity}: {f.message}")
         ok = "OK: the given directions close the loop."
         lines.append("  " + (self.message or ok))
         return "\n".join(lines)
@@ -106,6 +125,7 @@ class ConventionReport:
     def to_dict(self) -> dict:
         d = dataclasses.asdict(self)
         d["rows"] = [dataclasses.asdict(r) for r in self.rows]
+        d["findings"] = [dataclasses.asdict(f) for f in self.findings]
         d["recommended"] = list(self.recommended)
         return d
 

@@ -22,6 +22,7 @@ from ..geometry._host import float64, rigid_inverse
 from ..linear import LINEAR_METHODS
 from ..refinement._residuals import pose_residuals
 from ._convention_report import ConventionReport, ConventionRow
+from ._diagnosis import input_findings, order_finding, stations_finding
 from ._setups import (
     CAMERA_DIRECTIONS,
     FRAMES,
@@ -112,6 +113,8 @@ def convention_check(
     units: str | None = None,
     robot_units: str | None = None,
     camera_units: str | None = None,
+    robot_name: str = "the robot poses",
+    camera_name: str = "the camera poses",
 ) -> ConventionReport:
     """Which directions of the two pose lists close the loop ``A_i X = Z B_i``?
 
@@ -123,8 +126,13 @@ def convention_check(
     labels the table; ``robot_units`` / ``camera_units`` (what the user declared) only
     appear in the units hint.
 
+    Before the judgement, :mod:`jaxcal.calibration._diagnosis` looks for inputs that make it
+    meaningless (no motion, the same list twice, the lists swapped, too few stations); what
+    it finds is in ``report.findings``, and an error among them is ``report.message``.
+
     **Arguments:** as :func:`pose_pairs` (the directions the user claims), and ``method``,
-    one of the linear solvers' names (:data:`jaxcal.LINEAR_METHODS`).
+    one of the linear solvers' names (:data:`jaxcal.LINEAR_METHODS`); ``robot_name``,
+    ``camera_name``: how the findings' messages name the two lists.
 
     **Returns:** a :class:`ConventionReport`; ``report.ok`` is ``False`` when the given
     directions are not the ones that close the loop, and ``report.message`` says what to
@@ -221,7 +229,15 @@ def convention_check(
             best_row.unit_translation,
             units,
         )
-    ok = best == 0 and clear
+    findings = list(input_findings(robot, camera, robot_name, camera_name))
+    if not findings:
+        swap = order_finding(
+            robot, camera, robot_name, camera_name, (best_row.t_X, best_row.t_Z), setup
+        )
+        few = stations_finding(robot.shape[0], clear, best == 0)
+        findings += [f for f in (swap, few) if f is not None]
+    errors = [f for f in findings if f.severity == "error"]
+    ok = best == 0 and clear and not errors
     message = ""
     if failed:
         message = (
@@ -242,6 +258,11 @@ def convention_check(
     if units_hint and clear:
         hint = units_hint[0].upper() + units_hint[1:] + "."
         message = f"{message} Also: {hint}" if message else hint
+    few = [f for f in findings if f.kind == "too_few_stations"]
+    if errors:
+        message = errors[0].message[0].upper() + errors[0].message[1:] + "."
+    elif few:
+        message = few[0].message[0].upper() + few[0].message[1:] + "."
     return ConventionReport(
         setup=setup,
         method=method,
@@ -256,6 +277,7 @@ def convention_check(
         units_hint=units_hint,
         message=message,
         units=units,
+        findings=tuple(findings),
     )
 
 

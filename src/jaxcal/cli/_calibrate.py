@@ -166,6 +166,7 @@ def _calibrate_poses(
     import numpy as np
 
     from ..calibration._conventions import FRAMES, convention_check, pose_pairs
+    from ..calibration._diagnosis import input_findings
     from ..calibration._report import format_report, outliers, status_message
     from ..geometry._host import float64
     from ..geometry._validate import check_pose_pairs
@@ -175,26 +176,40 @@ def _calibrate_poses(
     if n < 3:
         raise ValueError(f"need at least 3 stations to calibrate, got {n}")
     rd, cd = args.robot_direction, args.camera_direction
-    check = convention_check(
-        robot_poses,
-        camera_poses,
-        args.setup,
-        rd,
-        cd,
-        units=units,
-        robot_units=args.robot_units,
-        camera_units=args.camera_units,
-    )
-    note = None
+    names = (f"ROBOT_FILE {args.robot_file}", f"CAMERA_FILE {args.camera_file}")
+    problems = input_findings(robot_poses, camera_poses, *names)
+    if problems:
+        return fail("calibrate", problems[0].message)
+    if getattr(args, "skip_convention_check", False):
+        check, note = None, "Note: convention check skipped (--skip-convention-check)."
+    else:
+        check = convention_check(
+            robot_poses,
+            camera_poses,
+            args.setup,
+            rd,
+            cd,
+            units=units,
+            robot_units=args.robot_units,
+            camera_units=args.camera_units,
+            robot_name=names[0],
+            camera_name=names[1],
+        )
+        note = None
+        for w in check.warnings:
+            print(f"jaxcal calibrate: warning: {w.message}")
     # Inconclusive, but the given directions fit best: go on, the report shows the table.
-    inconclusive_ok = not check.clear and check.best == 0 and check.units_hint is None
+    inconclusive_ok = check is not None and not check.errors and not check.clear
+    inconclusive_ok = inconclusive_ok and check.best == 0 and check.units_hint is None
     if inconclusive_ok:
         note = (
             "Warning: the convention check is inconclusive (no interpretation closes the loop "
             "clearly); the given directions fit best. See the table at the end."
         )
-    if not check.ok and not inconclusive_ok and args.convention_mismatch != "warn":
+    stop = check is not None and not check.ok and not inconclusive_ok
+    if stop and args.convention_mismatch != "warn":
         fixable = check.clear and check.units_hint is None and check.best != 0
+        fixable = fixable and not check.errors
         if args.convention_mismatch == "fix" and fixable:
             rd, cd = check.recommended
             note = (
@@ -286,7 +301,7 @@ def _calibrate_poses(
             outliers=sorted(
                 int(used[i]) for i in outliers(rot[used], tr[used], np.asarray(cal.weights)[used])
             ),
-            convention_check=check.to_dict(),
+            convention_check=check.to_dict() if check is not None else None,
         )
     return EXIT_OK if name == "successful" else EXIT_NOT_CONVERGED
 

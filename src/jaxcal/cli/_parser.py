@@ -93,7 +93,10 @@ frames (T_a<-b maps coordinates in frame b to frame a):
 The two files pair line by line: pose i of ROBOT_FILE and of CAMERA_FILE must be taken at the
 same station. Before calibrating, every combination of inverting the two lists (and mixed
 m/mm units) is tried with a linear fit; if the given directions do not close the loop, the
-command stops and says which options to pass (see --convention-mismatch).
+command stops and says which options to pass (see --convention-mismatch). It also stops
+for poses that do not move, the same file passed twice, files that look swapped (the board
+seen near the optical axis in ROBOT_FILE, not in CAMERA_FILE) and fewer than 4 stations
+(--skip-convention-check calibrates anyway).
 
 file formats: .txt (4x4 blocks or 16/12 numbers per line), .csv (columns x,y,z with qw,qx,qy,qz
 or rx,ry,rz or r11..r33), .json, .yaml, .npy, .npz; see jaxcal.io.load_poses.
@@ -185,6 +188,13 @@ def build_parser() -> argparse.ArgumentParser:
         help="when the check finds other directions close the loop: stop with exit code 2 "
         "(error), use the directions that close it (fix), or go on as given (warn) "
         "(default: %(default)s)",
+    )
+    g.add_argument(
+        "--skip-convention-check",
+        action="store_true",
+        help="calibrate with the directions as given, without judging them (needed below 4 "
+        "stations, where every direction closes the loop); the checks for poses that do "
+        "not move or a file passed twice still run",
     )
     g = p.add_argument_group("units and formats")
     g.add_argument(
