@@ -215,6 +215,19 @@ def test_wrong_direction_is_detected(files, tmp_path, capsys, scene):
     assert io.load_result(out)["robot_direction"] == "flange<-base"
 
 
+def test_skip_convention_check(files, tmp_path, capsys):
+    """--skip-convention-check calibrates with the directions as given, and says so."""
+    robot, camera = files
+    out = tmp_path / "result.json"
+    code = main(["calibrate", str(robot), str(camera), *UNITS, "--skip-convention-check",
+                 "-o", str(out)])  # fmt: skip
+    captured = capsys.readouterr()
+    assert code == 0, captured.err
+    assert "convention check skipped" in captured.out
+    assert "Convention check (" not in captured.out
+    assert io.load_result(out)["convention_check"] is None
+
+
 def test_units_mismatch_is_detected(files, tmp_path, capsys):
     robot, camera = files  # camera file is in metres; claim mm
     out = tmp_path / "result.json"
