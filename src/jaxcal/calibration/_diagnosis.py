@@ -256,9 +256,10 @@ def order_finding(
 def stations_finding(n: int, clear: bool, given_best: bool) -> Finding | None:
     """Are there enough stations for the direction check?
 
-    With 3 stations every reading closes the loop exactly (the only data that do not depend
-    on ``X`` and ``Z`` are the angles and pitches of the 3 relative motions, and inverting a
-    list keeps them), so the check needs :data:`MIN_CHECK_STATIONS`. Below
+    With 3 stations every reading closes the loop exactly when there is no noise (the only
+    data that do not depend on ``X`` and ``Z`` are the rotation angles and pitches of the 3
+    relative motions ``A_i^-1 A_j``, and inverting a list keeps them), so the check needs
+    :data:`MIN_CHECK_STATIONS`. Below
     :data:`RELIABLE_CHECK_STATIONS` an unclear verdict is put down to the number of stations.
 
     **Arguments:** ``n``, the number of stations; ``clear``: the check's verdict is clear;
@@ -272,8 +273,9 @@ def stations_finding(n: int, clear: bool, given_best: bool) -> Finding | None:
         return Finding(
             "too_few_stations",
             "error",
-            f"{n} stations are too few for the convention check: with 3 or fewer, every "
-            "direction of the two files closes the loop exactly; record at least "
+            f"{n} stations are too few for the convention check: with 3 or fewer, any "
+            "direction of either file closes the loop, so the directions cannot be judged; "
+            "record at least "
             f"{MIN_CHECK_STATIONS} ({RELIABLE_CHECK_STATIONS} or more for a clear verdict), "
             f"{_SKIP}",
         )
