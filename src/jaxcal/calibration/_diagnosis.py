@@ -159,8 +159,8 @@ def input_findings(
                     "error",
                     f"{name}: all {T.shape[0]} poses are the same (rotations within "
                     f"{rot:.2g} deg, translations within {100 * move:.2g}% of their length): "
-                    "the robot did not move between stations, or one pose was repeated; record "
-                    "a new pose at every station",
+                    "nothing moved between stations, or one pose was written for all of them; "
+                    "record a new pose at every station",
                 )
             )
         elif rot < MOTION_ROTATION_DEG:
@@ -231,8 +231,8 @@ def order_finding(
             "swapped",
             "error",
             f"{robot_name} and {camera_name} look swapped: the first holds camera poses and the "
-            f"second robot poses ({angles}); pass the robot's poses first and the camera's "
-            f"second, {_SKIP}",
+            f"second robot poses ({angles}); swap the two files (the robot's poses first, the "
+            f"camera's second), {_SKIP}",
         )
     which = "both lists look" if rob_in and cam_in else "neither list clearly looks"
     extra = ""
