@@ -69,7 +69,9 @@ _EXPORTS = {
     "load_tabb_ds1": ".io",
     "to_opencv": ".io",
     "LINEAR_METHODS": ".linear",
+    "Consensus": ".linear",
     "LinearSolution": ".linear",
+    "consensus": ".linear",
     "dual_quaternion": ".linear",
     "kronecker": ".linear",
     "shah": ".linear",
@@ -179,7 +181,9 @@ if TYPE_CHECKING:  # the same names, for type checkers and editors
     from .io import load_tabb_ds1 as load_tabb_ds1
     from .io import to_opencv as to_opencv
     from .linear import LINEAR_METHODS as LINEAR_METHODS
+    from .linear import Consensus as Consensus
     from .linear import LinearSolution as LinearSolution
+    from .linear import consensus as consensus
     from .linear import dual_quaternion as dual_quaternion
     from .linear import kronecker as kronecker
     from .linear import shah as shah
