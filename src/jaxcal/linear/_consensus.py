@@ -26,14 +26,14 @@ _SOLVERS = {
 }
 
 #: Default number of random subsets (hypotheses) per problem.
-DEFAULT_SUBSETS = 256
+DEFAULT_SUBSETS = 128
 #: Default quantile of the per-pose residuals that scores a hypothesis.
 DEFAULT_QUANTILE = 0.4
 #: A pose is an inlier if its squared normalised residual is below the chi-square quantile
 #: of 6 degrees of freedom at this level (see :func:`consensus`).
-INLIER_LEVEL = 0.999
+INLIER_LEVEL = 0.9999
 #: Refits on the inliers after the best hypothesis (each re-estimates scales and inliers).
-REFITS = 2
+REFITS = 3
 #: A subset is degenerate if its rotation spread is below this fraction of the median
 #: spread of all subsets drawn for the problem.
 DEGENERATE_FRACTION = 0.05
@@ -101,8 +101,8 @@ def _loop_residuals(A, B, X, Z):
 
 def _order_statistic(x, valid, p):
     """The ``ceil(p m)``-th smallest of the entries of ``x`` (last axis) where ``valid``
-    (``m`` of them); ``x`` itself where there are none."""
-    m = jnp.sum(valid, axis=-1)
+    (``m`` of them); 0 where there are none."""
+    m = jnp.sum(valid, axis=-1).astype(x.dtype)
     k = jnp.clip(jnp.ceil(p * m).astype(jnp.int32) - 1, 0, x.shape[-1] - 1)
     s = jnp.sort(jnp.where(valid, x, jnp.inf), axis=-1)
     q = jnp.take_along_axis(s, k[..., None], axis=-1)[..., 0]
@@ -128,11 +128,13 @@ def _rotation_spread(R):
 
 
 def _flags(r, d, s_r, s_t, valid, kappa2):
+    """Inliers ``e_i^2 <= kappa2`` among ``valid`` and ``e_i = |(r_i / s_r, d_i / s_t)|``."""
     e = jnp.sqrt((r / s_r) ** 2 + (d / s_t) ** 2)
     return valid & (e * e <= kappa2), e
 
 
 def _consensus_single(A, B, w, key, subsets, size, method, quantile):
+    """:func:`consensus` of one problem ``(n, 4, 4), (n, 4, 4), (n,)`` (weight-0 poses finite)."""
     solver, dt = _SOLVERS[method], A.dtype
     valid = w > 0
     eps = jnp.finfo(dt).eps
@@ -160,11 +162,11 @@ def _consensus_single(A, B, w, key, subsets, size, method, quantile):
 
     def refit(_, carry):
         inliers = carry[0]
-        w_in = w * inliers
+        w_in = jnp.where(inliers, w, jnp.zeros_like(w))
         X, Z = solver(*drop_unused_poses(A, B, w_in), w_in)
         r, d = _loop_residuals(A, B, X, Z)
         m = pairwise_sum(inliers.astype(dt))
-        shrink = jnp.sqrt(m / jnp.maximum(m - 2.0, 1.0))  # 12 parameters fit to 6 m values
+        shrink = jnp.sqrt(m / jnp.maximum(m - 2.0, 1.0))
         s_r = jnp.maximum(shrink * _order_statistic(r, inliers, 0.5) / c_half, floor_r)
         s_t = jnp.maximum(shrink * _order_statistic(d, inliers, 0.5) / c_half, floor_t)
         new, e = _flags(r, d, s_r, s_t, valid, kappa2)
