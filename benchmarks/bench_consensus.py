@@ -1,6 +1,6 @@
 """The consensus start against gross outliers, simulated (table to benchmarks/results/consensus.md).
 
-    python benchmarks/bench_consensus.py [--trials 200] [--n 20 30] [--subsets 256]
+    python benchmarks/bench_consensus.py [--trials 200] [--n 20 30] [--subsets 128]
         [--subset-size 3] [--quantile 0.4] [--output benchmarks/results/consensus.md]
 
 Problems: :func:`jaxcal.simulate_batch` (the paper's noise on A and B, millimetres, float64).
@@ -18,11 +18,16 @@ drawn at random per problem) is corrupted in one of two ways:
   mirrored about the viewing ray: ``R' = exp(2 theta a) R``, ``t' = t``, with
   ``theta = angle(u, v)`` and ``a = u x v / |u x v|``; ``B_i = T'^-1``. (For a weak-
   perspective camera both boards project alike; the tilt ``theta`` is mirrored.)
+  ``simulate_problem``'s cameras do not face the board, so these flips are large (median
+  120 degrees, 1% below 15).
+* ``flip10``: the same flip, its angle ``2 theta`` capped at 10 degrees (a board seen nearly
+  face-on): small outliers, the harder case for the flags.
 
 Per cell: the median over the problems of the rotation (deg) and translation (mm) errors
 of ``X`` and ``Z`` of :func:`jaxcal.consensus` on the corrupted data, as ratios to the
 medians of :func:`jaxcal.kronecker` on the clean data (the same problems before
-corruption); and the outlier flags (``~inliers``): recall (corrupted stations flagged)
+corruption), in parentheses the same ratio for the oracle, :func:`jaxcal.kronecker` on the
+uncorrupted stations only; and the outlier flags (``~inliers``): recall (corrupted stations flagged)
 and precision (flagged stations corrupted), pooled over the problems. The 0% rows compare
 the consensus with the all-pose Kronecker fit on the same (clean) data; ``dX``, ``dZ``:
 median distance between the two (rotation deg / translation mm).
@@ -42,7 +47,9 @@ jax.config.update("jax_enable_x64", True)
 import jaxcal  # noqa: E402
 
 FRACTIONS = (0.0, 0.05, 0.10, 0.20, 0.30, 0.40, 0.50)
-KINDS = ("pairing", "flip")
+KINDS = ("pairing", "flip", "flip10")
+#: The flip of ``flip10``, degrees (a board seen nearly face-on).
+SMALL_FLIP = 10.0
 
 
 def chosen_stations(key, trials, n, m):
@@ -60,8 +67,9 @@ def corrupt_pairing(B, chosen):
     return B
 
 
-def flip_board(B):
-    """The planar-ambiguity flip of poses ``B = T_board<-cam`` (see the module docstring)."""
+def flip_board(B, max_degrees=None):
+    """The planar-ambiguity flip of poses ``B = T_board<-cam`` (see the module docstring),
+    its angle ``2 theta`` at most ``max_degrees`` if given."""
     T = jaxcal.se3_inverse(B)
     R, t = T[..., :3, :3], T[..., :3, 3]
     v = -t / jnp.linalg.norm(t, axis=-1, keepdims=True)
@@ -70,14 +78,17 @@ def flip_board(B):
     axis = jnp.cross(u, v)
     s = jnp.linalg.norm(axis, axis=-1, keepdims=True)
     theta = jnp.arctan2(s, jnp.sum(u * v, -1, keepdims=True))
-    omega = 2.0 * theta * axis / jnp.where(s > 0, s, 1.0)
+    angle = (
+        2.0 * theta if max_degrees is None else jnp.minimum(2.0 * theta, np.radians(max_degrees))
+    )
+    omega = angle * axis / jnp.where(s > 0, s, 1.0)
     return jaxcal.se3_inverse(jaxcal.make_pose(jaxcal.so3_exp(omega) @ R, t))
 
 
-def corrupt_flip(B, chosen):
+def corrupt_flip(B, chosen, max_degrees=None):
     B = np.array(B)
     rows = np.arange(B.shape[0])[:, None]
-    B[rows, chosen] = np.asarray(flip_board(jnp.asarray(B[rows, chosen])))
+    B[rows, chosen] = np.asarray(flip_board(jnp.asarray(B[rows, chosen]), max_degrees))
     return B
 
 
@@ -107,11 +118,11 @@ def run(args):
             check=False,
         )
     )
-    kron = jax.jit(lambda A, B: jaxcal.kronecker(A, B, check=False))
+    kron = jax.jit(lambda A, B, w: jaxcal.kronecker(A, B, weights=w, check=False))
     rows = []
     for n in args.n:
         prob = jaxcal.simulate_batch(jax.random.key(args.seed), args.trials, n, dtype=jnp.float64)
-        ref = kron(prob.A, prob.B)
+        ref = kron(prob.A, prob.B, jnp.ones((args.trials, n)))
         clean = medians(ref.X, ref.Z, prob.X, prob.Z)
         for kind in KINDS:
             for frac in FRACTIONS:
@@ -120,18 +131,22 @@ def run(args):
                 m = int(round(frac * n))
                 chosen = chosen_stations(jax.random.key(args.seed + 1 + m), args.trials, n, m)
                 B = prob.B
-                if m:
-                    B = (corrupt_pairing if kind == "pairing" else corrupt_flip)(prob.B, chosen)
+                if m and kind == "pairing":
+                    B = corrupt_pairing(prob.B, chosen)
+                elif m:
+                    B = corrupt_flip(prob.B, chosen, SMALL_FLIP if kind == "flip10" else None)
                 t0 = time.perf_counter()
                 res = jax.block_until_ready(solve(prob.A, jnp.asarray(B)))
                 seconds = time.perf_counter() - t0
                 ratio = medians(res.X, res.Z, prob.X, prob.Z) / clean
                 corrupted = np.zeros((args.trials, n), bool)
                 corrupted[np.arange(args.trials)[:, None], chosen] = True
+                oracle = kron(prob.A, prob.B, jnp.asarray(~corrupted, jnp.float64))
+                ratio = np.stack([ratio, medians(oracle.X, oracle.Z, prob.X, prob.Z) / clean])
                 flagged = ~np.asarray(res.inliers)
                 hit = np.sum(flagged & corrupted)
                 recall = hit / corrupted.sum() if m else float("nan")
-                precision = hit / flagged.sum() if flagged.sum() else float("nan")
+                precision = hit / flagged.sum() if m and flagged.sum() else float("nan")
                 extra = ""
                 if m == 0:
                     (dxr, dxt), (dzr, dzt) = errors(res.X, ref.X), errors(res.Z, ref.Z)
@@ -149,7 +164,8 @@ def run(args):
 
 HEADER = (
     "|  n |    kind | outliers | clean R_X deg | clean t_X mm | clean R_Z deg | clean t_Z mm "
-    "| R_X ratio | t_X ratio | R_Z ratio | t_Z ratio | recall | precision | note |"
+    "| R_X ratio (oracle) | t_X ratio (oracle) | R_Z ratio (oracle) | t_Z ratio (oracle) "
+    "| recall | precision | note |"
 )
 RULE = "|" + "|".join("-" * (len(c) - 1) + ":" for c in HEADER.split("|")[1:-1]) + "|"
 
@@ -157,8 +173,8 @@ RULE = "|" + "|".join("-" * (len(c) - 1) + ":" for c in HEADER.split("|")[1:-1])
 def format_row(row):
     n, kind, m, clean, ratio, recall, precision, extra = row
     cells = [f"{n:>2}", f"{kind:>7}", f"{m:>2}/{n} ({100 * m / n:.0f}%)"]
-    cells += [f"{v:.4f}" for v in clean]
-    cells += [f"{v:.2f}" for v in ratio]
+    cells += [f"{v:.3f}" for v in clean]
+    cells += [f"{v:.2f} ({o:.2f})" for v, o in zip(*ratio, strict=True)]
     cells += [f"{recall:.3f}", f"{precision:.3f}", extra]
     return "| " + " | ".join(cells) + " |"
 
@@ -167,7 +183,7 @@ def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--trials", type=int, default=200)
     ap.add_argument("--n", type=int, nargs="+", default=[20, 30])
-    ap.add_argument("--subsets", type=int, default=256)
+    ap.add_argument("--subsets", type=int, default=128)
     ap.add_argument("--subset-size", type=int, default=3)
     ap.add_argument("--quantile", type=float, default=0.4)
     ap.add_argument("--seed", type=int, default=0)
@@ -187,7 +203,8 @@ def main():
         f"- machine: {platform.platform()}, python {platform.python_version()}, "
         f"jax {jax.__version__}; {total:.0f} s in all",
         "- problems: `simulate_batch` (paper's noise, mm, float64); ratios: median error of "
-        "`consensus` on the corrupted data / median error of `kronecker` on the clean data; "
+        "`consensus` on the corrupted data / median error of `kronecker` on the clean data "
+        "(oracle: `kronecker` on the uncorrupted stations only, same ratio); "
         "recall, precision: of the outlier flags (`~inliers`), pooled over the problems",
         "",
         HEADER,
