@@ -53,6 +53,12 @@ with warnings.catch_warnings():
         not_rigid_poses = (
             "not_rigid_poses: Some pose is not a rigid transform (rotation block not orthonormal)."
         )
+        poorly_determined = (
+            "poorly_determined: The poses determine X and Z only poorly: the one-sigma error "
+            "of some rotation or translation direction exceeds its bound (rotations nearly "
+            "about one axis, small rotations or few poses); collect stations tilted about "
+            "other axes."
+        )
 
 
 #: The names of the members of :class:`RESULTS`, in the order they are declared.
@@ -72,6 +78,7 @@ STATUS_NAMES = (
     "degenerate",
     "nonfinite_poses",
     "not_rigid_poses",
+    "poorly_determined",
 )
 
 
