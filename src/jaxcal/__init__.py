@@ -27,6 +27,8 @@ _EXPORTS = {
     "DegenerateCalibrationWarning": ".calibration",
     "calibrate": ".calibration",
     "convention_check": ".calibration",
+    "Determination": ".calibration",
+    "determination": ".calibration",
     "format_report": ".calibration",
     "pose_pairs": ".calibration",
     "status_names": ".calibration",
@@ -135,8 +137,10 @@ if TYPE_CHECKING:  # the same names, for type checkers and editors
     from .calibration import Calibration as Calibration
     from .calibration import ConventionReport as ConventionReport
     from .calibration import DegenerateCalibrationWarning as DegenerateCalibrationWarning
+    from .calibration import Determination as Determination
     from .calibration import calibrate as calibrate
     from .calibration import convention_check as convention_check
+    from .calibration import determination as determination
     from .calibration import format_report as format_report
     from .calibration import pose_pairs as pose_pairs
     from .calibration import status_names as status_names

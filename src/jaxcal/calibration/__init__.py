@@ -15,3 +15,9 @@ from ._setups import SETUPS as SETUPS
 from ._setups import pose_pairs as pose_pairs
 from ._status import RESULTS as RESULTS
 from ._status import status_names as status_names
+from ._verdict import Determination as Determination
+from ._verdict import determination as determination
+from ._verdict import pose_translation_scale as pose_translation_scale
+from ._verdict import verdict as verdict
+from ._verdict import weak_coordinate_names as weak_coordinate_names
+from ._verdict import weak_directions as weak_directions

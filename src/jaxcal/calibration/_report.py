@@ -11,6 +11,7 @@ from ..geometry import quaternion_from_matrix
 from ..geometry._host import float64
 from ._status import status_message as status_message
 from ._status import status_names
+from ._verdict import verdict
 
 __all__ = ["format_report", "outliers", "status_message", "status_name"]
 
@@ -158,14 +159,19 @@ def format_report(
     weight_threshold: float = WEIGHT_THRESHOLD,
     max_rows: int | None = None,
     excluded=(),
+    **bounds,
 ) -> str:
     """The text report of an (unbatched) :class:`jaxcal.Calibration`.
 
-    Sections: set-up, method and noise model (scales, frame), ``X`` and ``Z`` (matrix,
-    translation with its standard deviation, quaternion ``wxyz``, rotation standard
-    deviation), the fit (``E``, residual
-    summary, per-pose table with outliers flagged: residual above ``outlier_factor`` times
-    the median, or robust weight below ``weight_threshold``), the status, the degeneracy
+    The first line is the verdict (:func:`jaxcal.calibration.verdict`): ``Verdict: good``,
+    ``poorly determined (<weak directions>)``, ``outliers (<poses>)`` or ``degenerate
+    (<unobservable coordinates>)``; ``bounds`` (``max_rotation_std_deg``,
+    ``max_translation_std``, ``max_relative_translation_std``) are passed to
+    :func:`jaxcal.calibration.determination`. Sections: set-up, method and noise model
+    (scales, frame), ``X`` and ``Z`` (matrix, translation with its standard deviation,
+    quaternion ``wxyz``, rotation standard deviation), the fit (``E``, residual summary,
+    per-pose table with outliers flagged: residual above ``outlier_factor`` times the
+    median, or robust weight below ``weight_threshold``), the status, the degeneracy
     verdict (unobservable coordinates), and the convention check (``convention``, a
     :class:`jaxcal.ConventionReport`) when given. ``units`` labels lengths;
     ``setup`` names the frames of ``X`` and ``Z``; ``pose_labels`` names the rows (default
@@ -193,7 +199,17 @@ def format_report(
         refined = steps is not None and int(np.asarray(steps)) > 0
     status = getattr(cal, "status", None)
 
-    L: list[str] = ["jaxcal calibration report", "=" * 25]
+    verdict_text = verdict(
+        cal,
+        A=A,
+        B=B,
+        units=units,
+        weight_threshold=weight_threshold,
+        pose_labels=pose_labels,
+        excluded=excluded,
+        **bounds,
+    )
+    L: list[str] = [f"Verdict: {verdict_text}", "", "jaxcal calibration report", "=" * 25]
     if setup:
         L.append(f"Set-up:   {setup}  (A_i = {frames['A']}, B_i = {frames['B']}; A_i X = Z B_i)")
     how = f"{method} (linear)"
