@@ -183,6 +183,15 @@ DEGENERATE = [
 WELL_POSED = [("paper", (3, 4, 5, 6, 8, 10, 15, 20, 30)), ("haar", (20,))]
 
 
+def _group(kind: str, n: int) -> str:
+    """The summary line a row counts towards."""
+    if kind in ("near_planar_3", "few_small"):
+        return "nearly degenerate (near_planar_3, few_small)"
+    if kind in ("paper", "haar"):
+        return "well-posed, n >= 8" if n >= 8 else "well-posed, n = 3 to 6"
+    return "degenerate (one_axis, parallel_axes, pure_translation, two_orientations, near_planar_1)"
+
+
 def main():
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--trials", type=int, default=200)
@@ -210,13 +219,13 @@ def main():
                 key, sub = jax.random.split(key)
                 full = kind if kind not in ("few_small", "paper", "haar") else f"{kind}_"
                 r = evaluate(*problems(sub, full, n, trials))
-                summary.setdefault(title, []).append(r["flagged"])
+                summary.setdefault(_group(kind, n), []).append(r["flagged"])
                 lines.append(row(kind, n, r))
                 print(lines[-1], flush=True)
         lines.append("")
-    for title, flags in summary.items():
+    for group, flags in summary.items():
         f = np.concatenate(flags)
-        lines.append(f"{title}: {100 * f.mean():.2f}% of {f.size} sets flagged.")
+        lines.append(f"* {group}: {100 * f.mean():.2f}% of {f.size} sets flagged.")
     lines.append("")
     lines.append(f"({time.perf_counter() - t0:.0f} s on {jax.devices()[0].platform})")
     text = "\n".join(lines) + "\n"
