@@ -56,7 +56,7 @@ def _det(cals, i, **bounds):
 def test_one_axis_set_is_poorly_determined_along_its_axis(cals):
     det = _det(cals, 0)
     assert bool(det.poorly_determined)
-    assert jaxcal.status_names(cals.cal.status)[0] == "successful"  # what it was before
+    assert jaxcal.status_names(cals.cal.status)[0] == "poorly_determined"
     # t_X: along the flange z axis (the parent frame of X); R_X: about R_X^T z (body frame).
     assert bool(det.principal_weak[0, 0]) and bool(det.principal_weak[1, 0])
     axis_t = np.asarray(det.principal_axes[0, 0])
@@ -158,11 +158,11 @@ def test_report_first_line_is_the_verdict(cals):
     first = lambda text: text.splitlines()[0]  # noqa: E731
     report = jaxcal.format_report(one_axis, A=cals.A[0], B=cals.B[0], units="mm")
     assert first(report).startswith("Verdict: poorly determined (t_X along (0.00, 0.00, 1.00) 1σ")
-    assert "jaxcal calibration report" in report and "Status:   successful" in report
+    assert "jaxcal calibration report" in report and "Status:   poorly_determined" in report
     assert first(jaxcal.format_report(good, A=cals.A[1], B=cals.B[1])) == "Verdict: good"
-    # Without the poses (no translation scale), rotations alone are judged.
+    # Without the poses: the translation scale is the calibration's own.
     assert first(jaxcal.format_report(good)) == "Verdict: good"
-    assert first(jaxcal.format_report(one_axis)).startswith("Verdict: poorly determined (R_X")
+    assert first(jaxcal.format_report(one_axis)).startswith("Verdict: poorly determined (t_X")
     loose = dict(max_rotation_std_deg=90.0, max_translation_std=1e9)
     assert first(jaxcal.format_report(one_axis, **loose)) == "Verdict: good"
     # Outliers: robust weights below 0.5, by label, excluded poses left out.

@@ -27,6 +27,7 @@ from ..refinement._refine import (
 )
 from ..refinement._residuals import pose_residuals
 from ._status import RESULTS
+from ._verdict import MAX_RELATIVE_TRANSLATION_STD, MAX_ROTATION_STD_DEG, determination
 
 #: Names of the 12 tangent coordinates of ``(X, Z)``: ``X_true = X exp(dx)``, body frame.
 TANGENT_NAMES = (
@@ -50,7 +51,10 @@ class Calibration(eqx.Module):
     ``X_translation_std`` / ``Z_translation_std`` (components of ``t``, input units).
     Conditioning: ``information_eigenvalues`` (ascending, of the information matrix in
     normalised units) and ``unobservable`` (12 bools: the coordinates that dominate the
-    unobservable directions). Solver: ``num_steps`` and ``status`` (a :class:`RESULTS`).
+    unobservable directions); ``poorly_determined_directions`` (12 bools: the coordinates
+    of the directions whose one-sigma error exceeds the bounds of :func:`calibrate`, see
+    :func:`jaxcal.determination`) and ``translation_scale`` (the RMS pose translation the
+    relative bound uses). Solver: ``num_steps`` and ``status`` (a :class:`RESULTS`).
     Noise model: ``noise_std`` (translation in input units, rotation in radians, per
     coordinate), ``noise_frame`` (index into :data:`jaxcal.NOISE_FRAMES`, ``-1`` for the
     paper's weighting) and ``frame_held_out`` (per frame, the leave-one-out rotation (deg) and
@@ -74,6 +78,8 @@ class Calibration(eqx.Module):
     frame_held_out: Float[Array, "*batch 4 2"]
     information_eigenvalues: Float[Array, "*batch 12"]
     unobservable: Bool[Array, "*batch 12"]
+    poorly_determined_directions: Bool[Array, "*batch 12"]
+    translation_scale: Float[Array, "*batch"]
     num_steps: Int[Array, "*batch"]
     status: RESULTS
     method: str = eqx.field(static=True)
@@ -131,8 +137,16 @@ def _unobservable(information, s):
     return rel, mask, jnp.any(null, axis=-1)
 
 
-def _combine_status(result, degenerate, pstatus):
+def _combine_status(result, degenerate, pstatus, poor):
     status = RESULTS.promote(result)
+    # An answer the covariance cannot pin down is the verdict, also where the LM ran out of
+    # steps in its flat directions.
+    stopped = (
+        (status == RESULTS.successful)
+        | (status == RESULTS.max_steps_reached)
+        | (status == RESULTS.nonlinear_max_steps_reached)
+    )
+    status = RESULTS.where(poor & stopped, RESULTS.poorly_determined, status)
     status = RESULTS.where(degenerate, RESULTS.degenerate, status)
     status = RESULTS.where(pstatus == POSES_NOT_RIGID, RESULTS.not_rigid_poses, status)
     return RESULTS.where(pstatus == POSES_NONFINITE, RESULTS.nonfinite_poses, status)
@@ -155,6 +169,9 @@ def calibrate(
     weights: Float[ArrayLike, "..."] | None = None,
     check: bool = True,
     warn: bool = True,
+    max_rotation_std_deg: float = MAX_ROTATION_STD_DEG,
+    max_translation_std: float | None = None,
+    max_relative_translation_std: float = MAX_RELATIVE_TRANSLATION_STD,
 ) -> Calibration:
     """Solve ``A_i X = Z B_i``: a linear ``method``, then (by default) LM refinement.
 
@@ -172,6 +189,11 @@ def calibrate(
     - `warn`: warn (:class:`DegenerateCalibrationWarning`, naming the unobservable
       coordinates) when the poses do not determine ``X`` and ``Z``; inside ``jit`` read
       ``status``.
+    - `max_rotation_std_deg`, `max_translation_std`, `max_relative_translation_std`: the
+      bounds of :func:`jaxcal.determination` on the one-sigma errors of ``X`` and ``Z``
+      (rotation in degrees; translation in input units, default a fraction of the data's
+      translation scale); a fit beyond them has status ``poorly_determined`` and
+      ``poorly_determined_directions`` says which coordinates (see ``docs/verdict.md``).
 
     **Returns:**
 
@@ -202,8 +224,15 @@ def calibrate(
     pose_weights = shared_weights(pose_weights, weights, batch)
     A, B, pose_weights = pad_poses(A, B, pose_weights, pose_bucket(n))
     solve = partial(_calibrate_jitted, method=method, **options)
-    in_axes = (0, 0, None if pose_weights.ndim == 1 else 0)
-    cal = over_batch(solve, len(batch), in_axes)(A, B, pose_weights)
+    bounds = dict(
+        max_rotation_std_deg=jnp.asarray(max_rotation_std_deg, A.dtype),
+        max_translation_std=None
+        if max_translation_std is None
+        else jnp.asarray(max_translation_std, A.dtype),
+        max_relative_translation_std=jnp.asarray(max_relative_translation_std, A.dtype),
+    )
+    in_axes = (0, 0, None if pose_weights.ndim == 1 else 0, None)
+    cal = over_batch(solve, len(batch), in_axes)(A, B, pose_weights, bounds)
     per_pose = lambda c: (c.rotation_residuals_deg, c.translation_residuals, c.weights)  # noqa: E731
     cal = eqx.tree_at(per_pose, cal, tuple(x[..., :n] for x in per_pose(cal)))
     if warn and not is_traced(A, B, cal.X) and bool(jnp.any(cal.status == RESULTS.degenerate)):
@@ -222,7 +251,7 @@ def calibrate(
 
 
 @eqx.filter_jit
-def _calibrate_jitted(A, B, pose_weights, method: str, **options) -> Calibration:
+def _calibrate_jitted(A, B, pose_weights, bounds, method: str, **options) -> Calibration:
     """:func:`calibrate` of one problem after validation and padding (one jitted program
     per pose bucket, dtype, method and options)."""
     from ..linear import LINEAR_METHODS
@@ -237,7 +266,8 @@ def _calibrate_jitted(A, B, pose_weights, method: str, **options) -> Calibration
     rel, mask, degenerate = _unobservable(ref.information, s)
     rX, tX, rZ, tZ = _std_from_cov(ref.covariance, ref.X, ref.Z)
     pstatus = pose_pairs_status(A, B, weights=pose_weights)
-    status = _combine_status(ref.result, degenerate, pstatus)
+    det = determination(ref.covariance, ref.X, ref.Z, s, **bounds)
+    status = _combine_status(ref.result, degenerate, pstatus, det.poorly_determined)
     cal = Calibration(
         X=ref.X,
         Z=ref.Z,
@@ -255,6 +285,8 @@ def _calibrate_jitted(A, B, pose_weights, method: str, **options) -> Calibration
         frame_held_out=ref.frame_held_out,
         information_eigenvalues=rel,
         unobservable=mask,
+        poorly_determined_directions=det.weak,
+        translation_scale=s,
         num_steps=ref.num_steps,
         status=status,
         method=method,

@@ -294,7 +294,7 @@ def verdict(
     poor = det is not None and bool(det.poorly_determined)
     if poor:
         parts.append(f"poorly determined ({weak_directions(det, units)})")
-    elif name == "poorly_determined":
+    elif det is None and name == "poorly_determined":
         mask = getattr(cal, "poorly_determined_directions", None)
         names = [] if mask is None else weak_coordinate_names(mask)
         parts.append(f"poorly determined ({', '.join(names) or 'see the standard deviations'})")
