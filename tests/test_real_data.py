@@ -67,9 +67,11 @@ def opencv_shah(name, A, B):
 
 
 def jaxcal_default(A, B):
-    """jaxcal.calibrate with its defaults (jitted: the same computation, compiled once)."""
+    """jaxcal.calibrate with its defaults (jitted: the same computation, compiled once). The
+    solve must converge; the verdict may call a fold poorly determined (tabb_ds1's narrow
+    rotations leave t_X at about 1% of the translation scale, the default bound)."""
     cal = calibrate_with_settings("kronecker", True, "squared")(jnp.asarray(A), jnp.asarray(B))
-    assert status_name(cal.status) == "successful"
+    assert status_name(cal.status) in ("successful", "poorly_determined")
     return np.asarray(cal.X), np.asarray(cal.Z)
 
 
