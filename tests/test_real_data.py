@@ -14,8 +14,8 @@ import numpy as np
 import pytest
 
 import jaxcal
+from jaxcal.calibration import status_name
 from jaxcal.calibration._conventions import convention_check
-from jaxcal.calibration._report import status_name
 from jaxcal.cli._solve import calibrate_with_settings
 from jaxcal.geometry._host import rigid_inverse as _inv
 from jaxcal.io._opencv import opencv_solve

@@ -15,7 +15,7 @@ from jaxcal.calibration import (
     weak_coordinate_names,
     weak_directions,
 )
-from jaxcal.calibration._verdict import COORDINATE_NAMES
+from jaxcal.calibration._verdict import TANGENT_NAMES
 
 N = 8
 
@@ -137,7 +137,9 @@ def test_singular_huge_zero_and_nonfinite_covariances(dtype):
 
 
 def test_names_match_tangent_names():
-    assert COORDINATE_NAMES == jaxcal.TANGENT_NAMES
+    assert TANGENT_NAMES is jaxcal.TANGENT_NAMES
+    assert TANGENT_NAMES[:4] == ("t_X.x", "t_X.y", "t_X.z", "R_X.x")
+    assert TANGENT_NAMES[6] == "t_Z.x" and TANGENT_NAMES[-1] == "R_Z.z"
     assert weak_coordinate_names(np.arange(12) % 6 == 5) == ["R_X.z", "R_Z.z"]
     with pytest.raises(ValueError, match="12 bools"):
         weak_coordinate_names([True])

@@ -1,6 +1,5 @@
 """``calibrate``: validation, a linear start, the refinement, status and report."""
 
-from ._calibrate import TANGENT_NAMES as TANGENT_NAMES
 from ._calibrate import Calibration as Calibration
 from ._calibrate import DegenerateCalibrationWarning as DegenerateCalibrationWarning
 from ._calibrate import calibrate as calibrate
@@ -14,7 +13,9 @@ from ._setups import ROBOT_DIRECTIONS as ROBOT_DIRECTIONS
 from ._setups import SETUPS as SETUPS
 from ._setups import pose_pairs as pose_pairs
 from ._status import RESULTS as RESULTS
+from ._status import status_name as status_name
 from ._status import status_names as status_names
+from ._verdict import TANGENT_NAMES as TANGENT_NAMES
 from ._verdict import Determination as Determination
 from ._verdict import determination as determination
 from ._verdict import pose_translation_scale as pose_translation_scale

@@ -27,13 +27,12 @@ from ..refinement._refine import (
 )
 from ..refinement._residuals import pose_residuals
 from ._status import RESULTS
-from ._verdict import MAX_RELATIVE_TRANSLATION_STD, MAX_ROTATION_STD_DEG, determination
-
-#: Names of the 12 tangent coordinates of ``(X, Z)``: ``X_true = X exp(dx)``, body frame.
-TANGENT_NAMES = (
-    "t_X.x", "t_X.y", "t_X.z", "R_X.x", "R_X.y", "R_X.z",
-    "t_Z.x", "t_Z.y", "t_Z.z", "R_Z.x", "R_Z.y", "R_Z.z",
-)  # fmt: skip
+from ._verdict import (
+    MAX_RELATIVE_TRANSLATION_STD,
+    MAX_ROTATION_STD_DEG,
+    determination,
+    weak_coordinate_names,
+)
 
 #: An information eigenvalue below this fraction of the largest marks an unobservable
 #: direction (translations normalised by the data's RMS translation, rotations in radians).
@@ -86,10 +85,9 @@ class Calibration(eqx.Module):
 
     def unobservable_names(self) -> list[str]:
         """Names of the unobservable tangent coordinates (unbatched results only)."""
-        mask = np.asarray(self.unobservable)
-        if mask.ndim != 1:
+        if np.ndim(self.unobservable) != 1:
             raise ValueError("unobservable_names() needs an unbatched Calibration")
-        return [name for name, bad in zip(TANGENT_NAMES, mask, strict=True) if bad]
+        return weak_coordinate_names(self.unobservable)
 
     def noise_frame_name(self) -> str | None:
         """The :data:`jaxcal.NOISE_FRAMES` entry used (``None`` for the paper's weighting;

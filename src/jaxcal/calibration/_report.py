@@ -10,8 +10,8 @@ import numpy as np
 from ..geometry import quaternion_from_matrix
 from ..geometry._host import float64
 from ._status import status_message as status_message
-from ._status import status_names
-from ._verdict import verdict
+from ._status import status_name as status_name
+from ._verdict import TANGENT_NAMES, verdict
 
 __all__ = ["format_report", "outliers", "status_message", "status_name"]
 
@@ -23,15 +23,6 @@ WEIGHT_THRESHOLD = 0.5
 #: A coordinate is "weakly determined" when its standard deviation exceeds this multiple of
 #: the median standard deviation of the coordinates of its kind (translation or rotation).
 WEAK_FACTOR = 10.0
-
-
-def status_name(status) -> str:
-    """Name of a single (unbatched) status, e.g. ``"successful"`` or ``"degenerate"``
-    (:func:`jaxcal.calibration.status_names` for a batch)."""
-    names = status_names(status)
-    if names.shape != ():
-        raise ValueError(f"status_name takes one status, got a batch of shape {names.shape}")
-    return str(names.item())
 
 
 @functools.cache
@@ -331,8 +322,6 @@ def format_report(
 
 def _weak_coordinates(cal, factor: float = WEAK_FACTOR) -> list[str]:
     """Coordinates whose standard deviation is ``> factor x`` the median of their kind."""
-    from ._calibrate import TANGENT_NAMES
-
     parts = [
         _get(cal, f)
         for f in (

@@ -123,6 +123,15 @@ def status_names(status) -> np.ndarray:
     return names
 
 
+def status_name(status) -> str:
+    """The name of a single (unbatched) status, e.g. ``"successful"`` or ``"degenerate"``
+    (:func:`status_names` for a batch)."""
+    names = status_names(status)
+    if names.shape != ():
+        raise ValueError(f"status_name takes one status, got a batch of shape {names.shape}")
+    return str(names.item())
+
+
 def status_message(status) -> str:
     """The message of a single (unbatched) status, which starts with its name:
     ``"successful"``, or ``"degenerate: the poses do not determine X and Z: ..."``.

@@ -16,11 +16,12 @@ import numpy as np
 from jaxtyping import Array, ArrayLike, Bool, Float
 
 from ..linear._solution import translation_scale
+from ._status import status_name
 
 #: The four blocks of the tangent ``(rho_X, omega_X, rho_Z, omega_Z)``, in order.
 BLOCK_NAMES = ("t_X", "R_X", "t_Z", "R_Z")
-#: The 12 coordinate names, equal to :data:`jaxcal.TANGENT_NAMES`.
-COORDINATE_NAMES = tuple(f"{b}.{c}" for b in BLOCK_NAMES for c in "xyz")
+#: Names of the 12 tangent coordinates of ``(X, Z)``: ``X_true = X exp(dx)``, body frame.
+TANGENT_NAMES = tuple(f"{b}.{c}" for b in BLOCK_NAMES for c in "xyz")
 
 #: Default bound on the one-sigma rotation error of ``X`` and ``Z``, about any axis (degrees).
 MAX_ROTATION_STD_DEG = 1.0
@@ -176,14 +177,15 @@ def pose_translation_scale(
 def weak_coordinate_names(weak: ArrayLike | Sequence[bool]) -> list[str]:
     """The names (:data:`jaxcal.TANGENT_NAMES`) of the coordinates marked in `weak`.
 
-    **Arguments:** `weak`, 12 bools (``Determination.weak``), unbatched.
+    **Arguments:** `weak`, 12 bools (``Determination.weak``, ``Calibration.unobservable``),
+    unbatched.
 
     **Returns:** a list such as ``["t_X.z", "t_Z.z"]``.
     """
     mask = np.asarray(weak, dtype=bool)
     if mask.shape != (12,):
         raise ValueError(f"weak_coordinate_names takes 12 bools, got shape {mask.shape}")
-    return [name for name, bad in zip(COORDINATE_NAMES, mask, strict=True) if bad]
+    return [name for name, bad in zip(TANGENT_NAMES, mask, strict=True) if bad]
 
 
 def weak_directions(det: Determination, units: str | None = None) -> str:
@@ -223,13 +225,14 @@ def weak_directions(det: Determination, units: str | None = None) -> str:
 
 
 def _status_name(cal) -> str | None:
-    from ._status import status_names
-
+    """The status name of an unbatched calibration, ``None`` without a status or batched."""
     status = getattr(cal, "status", None)
     if status is None:
         return None
-    names = status_names(status)
-    return str(names.item()) if names.shape == () else None
+    try:
+        return status_name(status)
+    except ValueError:  # a batch of statuses
+        return None
 
 
 def _determination_of(cal, A, B, bounds) -> Determination | None:
