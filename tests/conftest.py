@@ -99,3 +99,14 @@ def _free_compiled_programs():
     session (no message; memory pressure is the suspect)."""
     yield
     jax.clear_caches()
+
+
+@pytest.fixture(scope="module")
+def fast_compile():
+    """Compile as the ``jaxcal`` command does (XLA's fast-compile options), restored after
+    the module (``pytestmark = pytest.mark.usefixtures("fast_compile")``; test_cli checks
+    that ``main([...])`` itself sets nothing)."""
+    before = jax.config.read("jax_disable_most_optimizations")
+    jax.config.update("jax_disable_most_optimizations", True)
+    yield
+    jax.config.update("jax_disable_most_optimizations", before)

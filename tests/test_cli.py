@@ -21,16 +21,7 @@ from test_io import _damaged_numpy_files
 N = 20
 
 
-@pytest.fixture(scope="module", autouse=True)
-def fast_compile():
-    """Compile as the ``jaxcal`` command does (XLA's fast-compile options), restored after
-    the module; a test below checks that ``main([...])`` itself sets nothing."""
-    import jax
-
-    before = jax.config.read("jax_disable_most_optimizations")
-    jax.config.update("jax_disable_most_optimizations", True)
-    yield
-    jax.config.update("jax_disable_most_optimizations", before)
+pytestmark = pytest.mark.usefixtures("fast_compile")
 
 
 @pytest.fixture(scope="module")

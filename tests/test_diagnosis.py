@@ -32,15 +32,7 @@ needs_data = pytest.mark.skipif(
 )
 
 
-@pytest.fixture(scope="module", autouse=True)
-def fast_compile():
-    """Compile as the ``jaxcal`` command does (XLA's fast-compile options), restored after."""
-    import jax
-
-    before = jax.config.read("jax_disable_most_optimizations")
-    jax.config.update("jax_disable_most_optimizations", True)
-    yield
-    jax.config.update("jax_disable_most_optimizations", before)
+pytestmark = pytest.mark.usefixtures("fast_compile")
 
 
 @pytest.fixture(scope="module")
