@@ -527,10 +527,14 @@ def test_float32_refinement_converges(loss):
     )
     assert steps32.max() <= steps64.max() + 10
     # The same estimate to float32 round-off (amplified by the conditioning): far below
-    # the estimation error itself (~0.1 deg, ~0.5 mm).
+    # the estimation error itself (~0.1 deg, ~0.5 mm). Cauchy starts from the consensus,
+    # whose inlier bound a borderline pose can fall on either side of in float32: that moves
+    # the noise scale and the optimum (measured: 1.5e-3 deg in 1 of 32 problems).
+    tol_rot, tol_trans = (1e-3, 0.02) if loss == "squared" else (5e-3, 0.05)
     for T32, T64 in ((c32.X, c64.X), (c32.Z, c64.Z)):
         rot, trans = _errors(np.asarray(T32, np.float64), T64)
-        assert np.max(rot) < 1e-3 and np.max(trans) < 0.02
+        print(f"float32 vs float64 ({loss}): max {np.max(rot):.1e} deg, {np.max(trans):.1e} mm")
+        assert np.max(rot) < tol_rot and np.max(trans) < tol_trans
 
 
 @pytest.mark.slow

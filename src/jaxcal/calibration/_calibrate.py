@@ -15,6 +15,7 @@ from ..geometry._validate import (
     is_traced,
     pose_pairs_status,
 )
+from ..linear._consensus import consensus_single
 from ..linear._solution import prepare_pose_pairs, translation_scale
 from ..refinement._noise import NOISE_FRAMES
 from ..refinement._refine import (
@@ -177,7 +178,11 @@ def calibrate(
 
     - `A`, `B`: ``(..., n, 4, 4)`` poses ``A_i``, ``B_i`` of ``A_i X = Z B_i`` (frames: see
       the README); leading axes are a batch.
-    - `method`: ``"kronecker"``, ``"dual_quaternion"``, ``"zhuang"`` or ``"shah"``.
+    - `method`: ``"kronecker"``, ``"dual_quaternion"``, ``"zhuang"`` or ``"shah"``: the
+      start of the refinement with the squared `loss`, and the solution without
+      `refine_solution`. A robust `loss` (``"huber"``, ``"cauchy"``) starts from
+      :func:`jaxcal.consensus` instead, its noise scales from the consensus inliers'
+      median residual (``docs/robustness.md``).
     - `refine_solution`: run :func:`jaxcal.refine` (with `weighting`, `loss` and the other
       keywords, see there); without it the covariance is that of the problem linearised at
       the linear solution.
@@ -257,8 +262,13 @@ def _calibrate_jitted(A, B, pose_weights, bounds, method: str, **options) -> Cal
     # Barriers: inlined into a caller's jit, the program is compiled as it is alone.
     A, B, pose_weights = primal_barrier((A, B, pose_weights))
     As, Bs = drop_unused_poses(A, B, pose_weights)
-    X0, Z0 = LINEAR_METHODS[method](As, Bs, weights=pose_weights, check=False)
-    ref = refine(As, Bs, X0, Z0, weights=pose_weights, check=False, **options)
+    if options["loss"] != "squared" and options["max_steps"] > 0:
+        start = consensus_single(As, Bs, pose_weights)
+        X0, Z0, inliers = start.X, start.Z, start.inliers
+    else:
+        X0, Z0 = LINEAR_METHODS[method](As, Bs, weights=pose_weights, check=False)
+        inliers = None
+    ref = refine(As, Bs, X0, Z0, weights=pose_weights, inliers=inliers, check=False, **options)
     res = pose_residuals(A, B, ref.X, ref.Z)
     s = translation_scale(As, Bs, pose_weights)
     rel, mask, degenerate = _unobservable(ref.information, s)

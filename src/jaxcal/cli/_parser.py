@@ -33,7 +33,7 @@ ROBOT_DIRECTIONS = ("base<-flange", "flange<-base")
 CAMERA_DIRECTIONS = ("cam<-board", "board<-cam")
 #: ``jaxcal.io.FORMATS``.
 FORMATS = ("npy", "npz", "txt", "csv", "json", "yaml")
-LOSSES = ("squared", "huber", "cauchy")
+LOSSES = ("squared", "huber", "cauchy", "trimmed")
 WEIGHTINGS = ("auto", "given", "paper")
 
 
@@ -275,8 +275,9 @@ def build_parser() -> argparse.ArgumentParser:
         "--loss",
         choices=LOSSES,
         default="squared",
-        help="loss of the refinement; huber/cauchy down-weight outlier poses "
-        "(default: %(default)s)",
+        help="loss of the refinement; huber/cauchy down-weight outlier poses, trimmed "
+        "drops them (the robust ones start from a consensus of 3-pose fits; "
+        "default: %(default)s)",
     )
     g.add_argument(
         "--weighting",

@@ -268,6 +268,14 @@ def consensus(
     return _consensus_jitted(A, B, w, key, subsets, subset_size, method, float(quantile))
 
 
+def consensus_single(A, B, w) -> Consensus:
+    """:func:`consensus` of one validated problem (poses of weight 0 already replaced by
+    identities) with the default options: the start of :func:`jaxcal.calibrate`'s robust
+    losses."""
+    key = jax.random.key(0)
+    return _consensus_single(A, B, w, key, DEFAULT_SUBSETS, 3, "kronecker", DEFAULT_QUANTILE)
+
+
 @eqx.filter_jit
 def _consensus_jitted(A, B, w, key, subsets, size, method, quantile) -> Consensus:
     finite = jnp.isfinite(A).all(axis=(-2, -1)) & jnp.isfinite(B).all(axis=(-2, -1))

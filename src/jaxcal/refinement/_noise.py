@@ -7,11 +7,15 @@ import jax.numpy as jnp
 from jaxtyping import Array, Float
 
 Weighting = Literal["auto", "given", "paper"]
-Loss = Literal["squared", "huber", "cauchy"]
+Loss = Literal["squared", "huber", "cauchy", "trimmed"]
+
+#: The 99.9% quantile of the chi-squared distribution with 6 degrees of freedom.
+CHI2_6_999 = 22.457744
 
 #: Default robust-loss thresholds on the whitened 6-D residual norm (``sqrt(chi^2_6)`` has
-#: mean ~2.35; about 95% of inliers are below 3.5).
-LOSS_SCALES = {"huber": 3.5, "cauchy": 3.0, "squared": 1.0}
+#: mean ~2.35; about 95% of inliers are below 3.5; ``"trimmed"`` keeps the poses below the
+#: 99.9% quantile).
+LOSS_SCALES = {"huber": 3.5, "cauchy": 3.0, "trimmed": CHI2_6_999**0.5, "squared": 1.0}
 
 #: Frames that given noise can live in: ``G_i = I, X, Z B_i, B_i`` for ``"X.source"`` (noise
 #: right-multiplied on ``B``), ``"X.target"`` (right on ``A``), ``"Z.target"`` (left on ``A``),
@@ -23,8 +27,13 @@ CHI2_3_MEDIAN = 2.365974
 
 
 def robust_weights(u, loss: Loss, c):
+    """Per-pose weights ``psi(u) / u`` of the whitened residual norms ``u``: 1 (squared),
+    ``min(1, c / u)`` (Huber), ``1 / (1 + (u / c)^2)`` (Cauchy), ``[u <= c]`` (trimmed: the
+    squared loss on the poses within ``c``)."""
     if loss == "squared":
         return jnp.ones_like(u)
+    if loss == "trimmed":
+        return (u <= c).astype(u.dtype)
     if loss == "huber":
         return jnp.where(u > c, c / jnp.where(u > c, u, 1.0), 1.0)
     return 1.0 / (1.0 + (u / c) ** 2)

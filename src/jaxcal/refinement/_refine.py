@@ -16,7 +16,9 @@ loop error ``E_i = (Z B_i)^-1 A_i X``; ``||A_i X - Z B_i||_F = ||E_i - I||_F`` e
   smallest translation error) is kept.
 
 Robust losses reweight poses each round by ``w_i = psi(u_i) / u_i`` (``u_i`` the whitened
-residual norm; Huber or Cauchy). The covariance is ``H^-1`` of the whitened problem
+residual norm; Huber or Cauchy), with the noise scales from the median residual of the poses
+``inliers`` marks (default all; :func:`jaxcal.calibrate` passes :func:`jaxcal.consensus`'s
+inliers). The covariance is ``H^-1`` of the whitened problem
 (``"given"``, ``"auto"``) or the sandwich ``H^-1 M H^-1`` (``"paper"``). Design reasons:
 ``docs/design-refinement.md``.
 """
@@ -27,7 +29,7 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 import optimistix as optx
-from jaxtyping import Array, ArrayLike, Float, Int
+from jaxtyping import Array, ArrayLike, Bool, Float, Int
 
 from ..geometry._validate import drop_unused_poses
 from ..linear._solution import prepare_pose_pairs
@@ -69,9 +71,14 @@ def pad_poses(A, B, w, size: int):
     if pad == 0:
         return A, B, w
     eye = jnp.broadcast_to(jnp.eye(4, dtype=A.dtype), (*A.shape[:-3], pad, 4, 4))
-    zeros = jnp.zeros((*w.shape[:-1], pad), w.dtype)
     cat = lambda a, b: jnp.concatenate([a, b], axis=-3)  # noqa: E731
-    return cat(A, eye), cat(B, eye), jnp.concatenate([w, zeros], axis=-1)
+    return cat(A, eye), cat(B, eye), pad_weights(w, size)
+
+
+def pad_weights(w, size: int):
+    """Per-pose values ``w`` (``(..., n)``) padded with zeros to ``size`` poses."""
+    zeros = jnp.zeros((*w.shape[:-1], size - w.shape[-1]), w.dtype)
+    return jnp.concatenate([w, zeros], axis=-1)
 
 
 @jax.custom_jvp
@@ -165,6 +172,7 @@ def refine(
     rounds: int = 4,
     max_steps: int = 100,
     weights: Float[ArrayLike, "..."] | None = None,
+    inliers: Bool[ArrayLike, "..."] | None = None,
     check: bool = True,
 ) -> Refinement:
     """Refine ``(X0, Z0)`` by Levenberg--Marquardt on SE(3) (see the module docstring).
@@ -186,6 +194,8 @@ def refine(
     - `weights`: ``(..., n)`` relative pose weights (default all 1); weight 0 leaves a pose
       out of the fit (the noise scales, covariance and leave-one-out count the poses of
       positive weight).
+    - `inliers`: ``(..., n)`` bools, the poses whose median residual gives a robust loss's
+      noise scales (default all; e.g. :func:`jaxcal.consensus`'s ``inliers``).
     - `check`: validate the poses and weights (``ValueError`` naming the pose; skipped for
       traced values).
 
@@ -223,7 +233,9 @@ def refine(
     sigmas = jnp.asarray([translation_sigma or 1.0, rotation_sigma or 1.0], dtype=A.dtype)
     n, batch = A.shape[-3], A.shape[:-3]
     pose_weights = shared_weights(pose_weights, weights, batch)
+    inlier_weights = shared_weights(inlier_mask(inliers, A, check), inliers, batch)
     A, B, pose_weights = pad_poses(A, B, pose_weights, pose_bucket(n))
+    inlier_weights = pad_weights(inlier_weights, pose_bucket(n))
     (X0, x_axis), (Z0, z_axis), w_axis = (
         shared_or_batched(X0, 2, batch),
         shared_or_batched(Z0, 2, batch),
@@ -238,18 +250,30 @@ def refine(
         max_steps=int(max_steps),
         frame=None if noise_frame is None else NOISE_FRAMES.index(noise_frame),
     )
-    in_axes = (0, 0, x_axis, z_axis, w_axis, None)
-    out = over_batch(solve, len(batch), in_axes)(A, B, X0, Z0, pose_weights, sigmas)
+    i_axis = None if inlier_weights.ndim == 1 else 0
+    in_axes = (0, 0, x_axis, z_axis, w_axis, i_axis, None)
+    out = over_batch(solve, len(batch), in_axes)(A, B, X0, Z0, pose_weights, inlier_weights, sigmas)
     return eqx.tree_at(lambda r: r.weights, out, out.weights[..., :n])
 
 
+def inlier_mask(inliers, A, check: bool):
+    """``inliers`` as 0/1 pose weights in ``A``'s dtype (all 1 when ``None``)."""
+    if inliers is None:
+        return jnp.ones(A.shape[:-2], A.dtype)
+    inliers = jnp.asarray(inliers)
+    if check and inliers.shape[-1:] != A.shape[-3:-2]:
+        raise ValueError(f"inliers must have shape (..., {A.shape[-3]}), got {inliers.shape}")
+    return jnp.broadcast_to(inliers, A.shape[:-2]).astype(A.dtype)
+
+
 @eqx.filter_jit
-def _refine_jitted(A, B, X0, Z0, pose_weights, sigmas, **options) -> Refinement:
+def _refine_jitted(A, B, X0, Z0, pose_weights, inliers, sigmas, **options) -> Refinement:
     """:func:`refine` of one problem after validation and padding: one jitted program per
     pose bucket, dtype and set of ``options`` (static)."""
     # Barriers: inlined into a caller's jit, the program is compiled as it is alone (XLA
     # would otherwise fold the padding's constant poses into it and round differently).
-    A, B, X0, Z0, pose_weights, sigmas = primal_barrier((A, B, X0, Z0, pose_weights, sigmas))
+    args = primal_barrier((A, B, X0, Z0, pose_weights, inliers, sigmas))
+    A, B, X0, Z0, pose_weights, inliers, sigmas = args
     A, B = drop_unused_poses(A, B, pose_weights)
-    out = Refinement(*refine_single(A, B, X0, Z0, pose_weights, sigmas, **options))
+    out = Refinement(*refine_single(A, B, X0, Z0, pose_weights, inliers, sigmas, **options))
     return primal_barrier(out)

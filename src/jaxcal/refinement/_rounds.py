@@ -37,6 +37,7 @@ def refine_single(
     X0,
     Z0,
     pose_weights,
+    inliers,
     sigmas,
     *,
     weighting: Weighting,
@@ -51,8 +52,9 @@ def refine_single(
     **Arguments:**
 
     - `A`, `B`: ``(n, 4, 4)`` poses; `X0`, `Z0`: the start; `pose_weights`: ``(n,)``, 0
-      for a pose left out; `sigmas`: ``(translation, rotation)`` noise scales for
-      ``weighting="given"``.
+      for a pose left out; `inliers`: ``(n,)`` 0/1, the poses whose residuals give a robust
+      loss's noise scales (all 0: the poses in use); `sigmas`: ``(translation, rotation)``
+      noise scales for ``weighting="given"``.
     - the keywords: :func:`jaxcal.refine`'s options (``frame`` an index into
       :data:`jaxcal.NOISE_FRAMES` or ``None`` to choose it; ``rounds``, ``max_steps``
       ints, ``loss_scale`` a float).
@@ -68,6 +70,8 @@ def refine_single(
     n_eff = jnp.sum(used.astype(dtype))
     total = jnp.sum(pose_weights)
     p = pose_weights * (n_eff / jnp.where(total > 0, total, 1.0))
+    q = p * inliers  # the poses of a robust loss's noise scales
+    q = jnp.where(jnp.sum(q) > 0, q, p)
     s = translation_scale(A, B, p)
     An, Bn = A.at[:, :3, 3].divide(s), B.at[:, :3, 3].divide(s)
     if weighting != "paper":  # log(E_i) and its closed-form Jacobian need rigid E_i
@@ -90,11 +94,13 @@ def refine_single(
 
         Squared loss: ``sum_i w_i sq_i / (3 (sum_i w_i - 2))`` (the 12 parameters take 2 of
         the degrees of freedom of each coordinate). Robust losses: ``median(sq) / 2.366``
-        (the median of chi^2_3), which gross outliers cannot inflate.
+        (the median of chi^2_3) over the poses `inliers` marks, which gross outliers among
+        them cannot inflate. The trimmed loss: the squared loss's over the poses it keeps
+        (at the first round, those `inliers` marks).
         """
-        if loss == "squared":
+        if loss in ("squared", "trimmed"):
             return pairwise_sum(w * sq) / (3.0 * jnp.maximum(pairwise_sum(w) - 2.0, 1.0)) + floor
-        return weighted_median(sq, p) / CHI2_3_MEDIAN + floor
+        return weighted_median(sq, q) / CHI2_3_MEDIAN + floor
 
     def paper_whitening(X, Z, w):
         """Entry weights of ``E_i - I``; robust norms from the pooled per-coordinate scales
@@ -168,12 +174,25 @@ def refine_single(
             rho_sq = pairwise_sum(held_out[:, :3] ** 2)
             if loss == "squared":  # loo is 0 for poses of weight 0
                 held_out_errors = jnp.stack([pairwise_sum(omega_sq), pairwise_sum(rho_sq)])
+            elif loss == "trimmed":
+                # Over the same poses in every frame, the `inliers`: a pose the fit dropped
+                # is held out already, its error is its loop error.
+                plain = se3_log(loop_errors(An, Bn, X, Z))
+                kept = (p * robust > 0)[:, None]
+                held_out = jnp.where(kept, held_out, plain)
+                pooled = [
+                    trimmed_mean(pairwise_sum(held_out[:, block] ** 2), (q > 0).astype(dtype))
+                    for block in (slice(3, 6), slice(0, 3))
+                ]
+                held_out_errors = jnp.stack(pooled)
             else:
                 pooled = [trimmed_mean(e, used.astype(dtype)) for e in (omega_sq, rho_sq)]
                 held_out_errors = jnp.stack(pooled)
         return (X, Z, robust, steps, result, *stats, jnp.stack([vt, vr])), held_out_errors
 
-    init = (X0n, Z0n, jnp.ones(n, dtype), jnp.zeros((), jnp.int32))
+    # The trimmed loss starts from the poses `inliers` marks; the others from all poses.
+    start_weights = q / jnp.where(p > 0, p, 1.0) if loss == "trimmed" else jnp.ones(n, dtype)
+    init = (X0n, Z0n, start_weights, jnp.zeros((), jnp.int32))
     if choose_frame:
         # The first round in all four frames, one after the other, cut to
         # FRAME_CHOICE_STEPS LM steps when more rounds follow; keep the frame whose fit
@@ -185,7 +204,7 @@ def refine_single(
         # StepLimit): stages 0 .. 4 per_frame - 1 run the first rounds frame after frame
         # (each frame from the start), the stages after them the chosen frame's other
         # rounds. See docs/design-refinement.md.
-        first = min(n_rounds, 1) if loss == "squared" else n_rounds
+        first = min(n_rounds, 1) if loss in ("squared", "trimmed") else n_rounds
         after = n_rounds - first
         per_frame = max(first, 1)  # no refinement (n_rounds = 0): one stage per frame, no LM
         n_stages = 4 * per_frame + after
