@@ -1,24 +1,24 @@
 """Robust losses against gross outliers, simulated (printed table).
 
-    python benchmarks/bench_outliers.py [--batch 128] [--seeds 21 22 23] [--n 20]
+    python benchmarks/bench_outliers.py [--batch 64] [--n 20] [--seed 21] [--fractions ...]
 
-Problems as in ``tests/test_refine.py``'s outlier test: X within 100 mm, Z within 1000 mm,
-robot poses within 300 mm, Gaussian tangent noise (0.003 rad, 0.3 mm) right-multiplied on
-``A`` and on ``B``. Then 10%, 15% or 20% of the pairs are made gross outliers, either
+Problems: X within 100 mm, Z within 1000 mm, robot poses within 300 mm, Gaussian tangent noise
+(0.003 rad, 0.3 mm) right-multiplied on ``A`` and on ``B``. Then 0 to 50% of the pairs are made
+gross outliers, either
 
 * ``pairing``: ``B_i`` taken from another pose (a wrong pose pairing), or
-* ``flip``: ``B_i`` turned 180 degrees about the board's x axis (``B_i diag(1, -1, -1, 1)``,
-  a flipped board detection).
+* ``flip``: the planar-ambiguity flip of the board pose (``bench_consensus.flip_board``).
 
-For each case: the median over the batch of the translation error of ``Z`` and the rotation
-error of ``X`` of ``calibrate`` with the squared loss on the clean data (the reference), and
-on the corrupted data with the squared, Huber and Cauchy losses (``rounds=6``, the frame
-chosen by ``calibrate``), as ratios to the reference; the issue's target is 1.5x for the
-robust estimate. ``rej``: the fraction of outliers the robust loss down-weighted below 0.5.
+For each case and loss (``calibrate``'s squared default, Huber, Cauchy; the robust ones start
+from ``jaxcal.consensus``): the median X and Z errors over the batch as ratios to the
+squared-loss fit of the clean data, and the recall and precision of the outlier flags (robust
+weight below 0.5). Targets (issue 31): within 2x, recall and precision >= 95%.
 """
 
 import argparse
+import sys
 import time
+from pathlib import Path
 
 import jax
 import jax.numpy as jnp
@@ -27,6 +27,9 @@ import numpy as np
 jax.config.update("jax_enable_x64", True)
 
 import jaxcal  # noqa: E402
+
+sys.path.insert(0, str(Path(__file__).parent))
+from bench_consensus import flip_board  # noqa: E402
 
 
 def _noisy(key, T, rotation_sigma, translation_sigma):
@@ -50,8 +53,7 @@ def problems(key, batch, n):
 def corrupt(B, n_out, kind):
     if kind == "pairing":
         return B.at[:, :n_out].set(jnp.roll(B, 7, axis=1)[:, :n_out])
-    flip = jnp.diag(jnp.array([1.0, -1.0, -1.0, 1.0]))
-    return B.at[:, :n_out].set(B[:, :n_out] @ flip)
+    return B.at[:, :n_out].set(flip_board(B[:, :n_out]))
 
 
 def errors(T_est, T_true):
@@ -64,47 +66,50 @@ def errors(T_est, T_true):
 
 def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--batch", type=int, default=128)
+    ap.add_argument("--batch", type=int, default=64)
     ap.add_argument("--n", type=int, default=20)
-    ap.add_argument("--seeds", type=int, nargs="+", default=[21, 22, 23])
+    ap.add_argument("--seed", type=int, default=21)
+    ap.add_argument(
+        "--fractions", type=float, nargs="+", default=[0, 0.05, 0.1, 0.2, 0.3, 0.4, 0.5]
+    )
     a = ap.parse_args()
     n = a.n
-    fractions = (0.10, 0.15, 0.20)
-    print(f"jax {jax.__version__}, n = {n}, {a.batch} problems per seed, seeds {a.seeds}")
+    print(f"jax {jax.__version__}, n = {n}, {a.batch} problems, seed {a.seed}")
     print(
-        "median t_Z error / clean fit's, median R_X error / clean fit's; rej: outliers "
-        "down-weighted below 0.5"
+        "median errors of X and Z / the clean squared-loss fit's (rot X, trans X, rot Z, trans Z);"
+        " recall, precision: outliers flagged by a robust weight below 0.5"
     )
-    head = f"{'seed':>4} {'outliers':>12} {'clean tZ':>9} {'squared tZ rX':>13}"
-    head += f" {'huber tZ rX rej':>19} {'cauchy tZ rX rej':>19}"
-    print(head)
-    worst = {"huber": 0.0, "cauchy": 0.0}
+    head = f"{'outliers':>14} {'loss':>8} {'R_X':>6} {'t_X':>6} {'R_Z':>6} {'t_Z':>6}"
+    print(head + f" {'recall':>7} {'precision':>9} {'within 2x':>9}")
     t0 = time.perf_counter()
-    for seed in a.seeds:
-        A, B, X, Z = problems(jax.random.key(seed), a.batch, n)
-        clean = jaxcal.calibrate(A, B)
-        rX0, tZ0 = np.median(errors(clean.X, X)[0]), np.median(errors(clean.Z, Z)[1])
-        for kind in ("pairing", "flip"):
-            for frac in fractions:
-                n_out = int(round(frac * n))
-                Bo = corrupt(B, n_out, kind)
-                cells = []
-                for loss in ("squared", "huber", "cauchy"):
-                    kw = {} if loss == "squared" else dict(loss=loss, rounds=6)
-                    cal = jaxcal.calibrate(A, Bo, warn=False, **kw)
-                    rX, tZ = np.median(errors(cal.X, X)[0]), np.median(errors(cal.Z, Z)[1])
-                    cell = f"{tZ / tZ0:6.2f} {rX / rX0:6.2f}"
-                    if loss != "squared":
-                        w = np.asarray(cal.weights)[:, :n_out]
-                        cell += f" {np.mean(w < 0.5):5.2f}"
-                        worst[loss] = max(worst[loss], tZ / tZ0, rX / rX0)
-                    cells.append(cell)
+    A, B, X, Z = problems(jax.random.key(a.seed), a.batch, n)
+    clean = jaxcal.calibrate(A, B)
+    ref = np.array([np.median(e) for T, T0 in ((clean.X, X), (clean.Z, Z)) for e in errors(T, T0)])
+    for kind in ("pairing", "flip"):
+        for frac in a.fractions:
+            n_out = int(round(frac * n))
+            if frac > 0 and n_out == 0:
+                continue
+            Bo = corrupt(B, n_out, kind) if n_out else B
+            for loss in ("squared", "huber", "cauchy", "trimmed"):
+                cal = jaxcal.calibrate(A, Bo, warn=False, loss=loss)
+                got = np.array(
+                    [np.median(e) for T, T0 in ((cal.X, X), (cal.Z, Z)) for e in errors(T, T0)]
+                )
+                ratio = got / ref
+                flagged = np.asarray(cal.weights) < 0.5
+                truth = np.zeros_like(flagged)
+                truth[:, :n_out] = True
+                tp = np.sum(flagged & truth)
+                recall = tp / max(truth.sum(), 1) if n_out else float("nan")
+                precision = tp / max(flagged.sum(), 1) if flagged.sum() else float("nan")
+                ok = "yes" if np.all(ratio <= 2.0) else "no"
+                cells = " ".join(f"{r:6.2f}" for r in ratio)
                 label = f"{kind} {n_out}/{n}"
-                row = f"{seed:>4} {label:>12} {tZ0:9.3f} {cells[0]:>13}"
-                print(row + f" {cells[1]:>19} {cells[2]:>19}")
+                print(f"{label:>14} {loss:>8} {cells} {recall:>7.3f} {precision:>9.3f} {ok:>9}")
     print(
-        f"worst ratio over the table: huber {worst['huber']:.2f}, cauchy {worst['cauchy']:.2f}"
-        f" (target 1.5); {time.perf_counter() - t0:.0f} s"
+        f"clean medians: R_X {ref[0]:.3g} deg, t_X {ref[1]:.3g} mm, R_Z {ref[2]:.3g} deg, "
+        f"t_Z {ref[3]:.3g} mm; {time.perf_counter() - t0:.0f} s"
     )
 
 
