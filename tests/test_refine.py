@@ -302,9 +302,9 @@ def test_robust_loss_resists_gross_outliers(loss):
     A, B, X, Z = _problems(jax.random.key(21), batch, n, 0.003, 0.3, side="AB")
     n_out = 3
     Bo = B.at[:, :n_out].set(jnp.roll(B, 7, axis=1)[:, :n_out])  # mismatched pairings
-    clean = jaxcal.calibrate(A, B)
+    clean = jaxcal.calibrate(A, B, loss="squared")
     robust = jaxcal.calibrate(A, Bo, loss=loss, rounds=6)
-    plain = jaxcal.calibrate(A, Bo)
+    plain = jaxcal.calibrate(A, Bo, loss="squared")
     e_clean = np.median(_errors(clean.Z, Z)[1])
     e_rob = np.median(_errors(robust.Z, Z)[1])
     e_plain = np.median(_errors(plain.Z, Z)[1])
@@ -390,7 +390,7 @@ def test_degenerate_pure_translations_is_reported(dtype):
         # has 3e-7, so float32 cannot tell them apart.
         with warnings.catch_warnings(record=True) as caught:
             warnings.simplefilter("always", jaxcal.DegenerateCalibrationWarning)
-            cal = jaxcal.calibrate(A.astype(dtype), B.astype(dtype), method=method)
+            cal = jaxcal.calibrate(A.astype(dtype), B.astype(dtype), method=method, loss="squared")
         _assert_all_finite(cal)
         if dtype == jnp.float32:
             continue

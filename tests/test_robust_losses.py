@@ -39,7 +39,7 @@ def test_trimmed_loss_drops_the_flipped_boards(flipped):
     w = np.asarray(cal.weights)
     assert np.all(w[:, :N_OUT] == 0.0)
     assert np.all(w[:, N_OUT:] == 1.0)
-    alone = jaxcal.calibrate(A[:, N_OUT:], B[:, N_OUT:], warn=False)
+    alone = jaxcal.calibrate(A[:, N_OUT:], B[:, N_OUT:], loss="squared", warn=False)
     for T, T0 in ((cal.X, alone.X), (cal.Z, alone.Z)):
         np.testing.assert_allclose(np.asarray(T), np.asarray(T0), atol=1e-7)
     err = solution_errors(np.asarray(cal.X), np.asarray(cal.Z), prob.X, prob.Z)
@@ -49,7 +49,7 @@ def test_trimmed_loss_drops_the_flipped_boards(flipped):
 def test_trimmed_loss_without_outliers_keeps_every_pose(flipped):
     A, B, _, _ = flipped
     cal = jaxcal.calibrate(A, B, loss="trimmed", warn=False)
-    plain = jaxcal.calibrate(A, B, warn=False)
+    plain = jaxcal.calibrate(A, B, loss="squared", warn=False)
     w = np.asarray(cal.weights)
     assert set(np.unique(w)) <= {0.0, 1.0} and w.mean() >= 0.95
     kept_all = w.min(axis=1) == 1.0  # there the trimmed loss is the squared loss
@@ -65,6 +65,17 @@ def test_refine_inliers_bad_shape(flipped):
     X0, Z0 = jaxcal.kronecker(A[0], B[0])
     with pytest.raises(ValueError, match="inliers must have shape"):
         jaxcal.refine(A[0], B[0], X0, Z0, loss="cauchy", inliers=np.ones(N - 1, bool))
+
+
+def test_few_poses_keep_every_pose(flipped):
+    """Below MIN_ROBUST_POSES the default (trimmed) is the squared loss from the linear start:
+    too few poses to tell an outlier."""
+    A, B, _, _ = flipped
+    n = jaxcal.refinement._noise.MIN_ROBUST_POSES - 1
+    cal = jaxcal.calibrate(A[0, :n], B[0, :n], warn=False)
+    plain = jaxcal.calibrate(A[0, :n], B[0, :n], loss="squared", warn=False)
+    assert np.all(np.asarray(cal.weights) == 1.0)
+    np.testing.assert_allclose(np.asarray(cal.X), np.asarray(plain.X), atol=1e-9)
 
 
 def test_loss_names_are_checked(flipped):

@@ -17,7 +17,7 @@ from ..geometry._validate import (
 )
 from ..linear._consensus import consensus_single
 from ..linear._solution import prepare_pose_pairs, translation_scale
-from ..refinement._noise import NOISE_FRAMES
+from ..refinement._noise import MIN_ROBUST_POSES, NOISE_FRAMES
 from ..refinement._refine import (
     over_batch,
     pad_poses,
@@ -160,7 +160,7 @@ def calibrate(
     weighting: str = "auto",
     rotation_sigma: float | None = None,
     translation_sigma: float | None = None,
-    loss: str = "squared",
+    loss: str = "trimmed",
     loss_scale: float | None = None,
     rounds: int = 4,
     max_steps: int = 100,
@@ -179,13 +179,19 @@ def calibrate(
     - `A`, `B`: ``(..., n, 4, 4)`` poses ``A_i``, ``B_i`` of ``A_i X = Z B_i`` (frames: see
       the README); leading axes are a batch.
     - `method`: ``"kronecker"``, ``"dual_quaternion"``, ``"zhuang"`` or ``"shah"``: the
-      start of the refinement with the squared `loss`, and the solution without
-      `refine_solution`. A robust `loss` (``"huber"``, ``"cauchy"``) starts from
-      :func:`jaxcal.consensus` instead, its noise scales from the consensus inliers'
-      median residual (``docs/robustness.md``).
+      solution without `refine_solution`, and the start of the refinement with
+      ``loss="squared"``.
     - `refine_solution`: run :func:`jaxcal.refine` (with `weighting`, `loss` and the other
       keywords, see there); without it the covariance is that of the problem linearised at
       the linear solution.
+    - `loss`: ``"trimmed"`` (default): start from :func:`jaxcal.consensus`, then each
+      round fit the poses whose whitened loop error is within `loss_scale` (default 5.75,
+      the 99.999% quantile of ``chi_6``) by the squared loss and drop the others (weight
+      0); ``"huber"``,
+      ``"cauchy"``: the same start, noise scales from the consensus inliers' median
+      residual, reweighted poses. Below 8 poses the robust losses start from `method`'s
+      solution and ``"trimmed"`` is the squared loss; ``"squared"``: every pose, from
+      `method`'s solution (``docs/robustness.md``).
     - `weights`: ``(..., n)`` relative pose weights for the linear solver and the
       refinement; a pose of weight 0 is left out of the fit but still gets its residuals.
     - `check`: validate the poses outside ``jit`` (``ValueError`` naming the pose).
@@ -262,12 +268,13 @@ def _calibrate_jitted(A, B, pose_weights, bounds, method: str, **options) -> Cal
     # Barriers: inlined into a caller's jit, the program is compiled as it is alone.
     A, B, pose_weights = primal_barrier((A, B, pose_weights))
     As, Bs = drop_unused_poses(A, B, pose_weights)
+    X0, Z0 = LINEAR_METHODS[method](As, Bs, weights=pose_weights, check=False)
+    inliers = None
     if options["loss"] != "squared" and options["max_steps"] > 0:
         start = consensus_single(As, Bs, pose_weights)
-        X0, Z0, inliers = start.X, start.Z, start.inliers
-    else:
-        X0, Z0 = LINEAR_METHODS[method](As, Bs, weights=pose_weights, check=False)
-        inliers = None
+        enough = jnp.sum(pose_weights > 0) >= MIN_ROBUST_POSES
+        X0, Z0 = jnp.where(enough, start.X, X0), jnp.where(enough, start.Z, Z0)
+        inliers = start.inliers | ~enough
     ref = refine(As, Bs, X0, Z0, weights=pose_weights, inliers=inliers, check=False, **options)
     res = pose_residuals(A, B, ref.X, ref.Z)
     s = translation_scale(As, Bs, pose_weights)

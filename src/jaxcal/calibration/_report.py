@@ -304,7 +304,7 @@ def format_report(
                 f"{', '.join(labels[i] for i in flagged)} (residual > {outlier_factor:g}x the "
                 f"median, or robust weight < {weight_threshold:g}). Check those stations (board "
                 "detection, robot pose recorded at the moment of the image), remove them, or "
-                "use a robust loss (--loss trimmed: from a consensus start, it drops them)."
+                "fit with a robust loss (--loss trimmed, the default, leaves them out of the fit)."
             )
         else:
             L.append(

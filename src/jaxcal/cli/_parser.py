@@ -274,7 +274,7 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument(
         "--loss",
         choices=LOSSES,
-        default="squared",
+        default="trimmed",
         help="loss of the refinement; huber/cauchy down-weight outlier poses, trimmed "
         "drops them (the robust ones start from a consensus of 3-pose fits; "
         "default: %(default)s)",

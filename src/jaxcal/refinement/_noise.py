@@ -9,13 +9,18 @@ from jaxtyping import Array, Float
 Weighting = Literal["auto", "given", "paper"]
 Loss = Literal["squared", "huber", "cauchy", "trimmed"]
 
-#: The 99.9% quantile of the chi-squared distribution with 6 degrees of freedom.
-CHI2_6_999 = 22.457744
+#: Fewer poses of positive weight than this: the robust losses start from the linear
+#: solution and the trimmed loss keeps every pose (a consensus of 3-pose fits, and a scale
+#: from the poses kept, cannot tell an outlier among so few).
+MIN_ROBUST_POSES = 8
+
+#: The 99.999% quantile of the chi-squared distribution with 6 degrees of freedom.
+CHI2_6_99999 = 33.107057
 
 #: Default robust-loss thresholds on the whitened 6-D residual norm (``sqrt(chi^2_6)`` has
 #: mean ~2.35; about 95% of inliers are below 3.5; ``"trimmed"`` keeps the poses below the
-#: 99.9% quantile).
-LOSS_SCALES = {"huber": 3.5, "cauchy": 3.0, "trimmed": CHI2_6_999**0.5, "squared": 1.0}
+#: 99.999% quantile, 5.75: docs/robustness.md).
+LOSS_SCALES = {"huber": 3.5, "cauchy": 3.0, "trimmed": CHI2_6_99999**0.5, "squared": 1.0}
 
 #: Frames that given noise can live in: ``G_i = I, X, Z B_i, B_i`` for ``"X.source"`` (noise
 #: right-multiplied on ``B``), ``"X.target"`` (right on ``A``), ``"Z.target"`` (left on ``A``),

@@ -19,7 +19,15 @@ from ._loop import (
     noise_frame_poses,
     orthonormal_rotations,
 )
-from ._noise import CHI2_3_MEDIAN, Loss, Weighting, robust_weights, trimmed_mean, weighted_median
+from ._noise import (
+    CHI2_3_MEDIAN,
+    MIN_ROBUST_POSES,
+    Loss,
+    Weighting,
+    robust_weights,
+    trimmed_mean,
+    weighted_median,
+)
 from ._solve import no_solve, select, solve_round
 from ._statistics import linearised_statistics
 
@@ -134,7 +142,14 @@ def refine_single(
         X, Z, robust, steps = carry  # robust: the robust loss's weights (1: squared)
         W, u, _ = whitening(onehot, X, Z, p * robust)
         if loss != "squared":
-            robust = robust_weights(u, loss, loss_scale)
+            if loss == "trimmed":
+                # At least half of the poses stay: a bound below the median norm says that the
+                # scales (e.g. given ones) are too small, not that most poses are outliers.
+                bound = jnp.maximum(loss_scale, weighted_median(u, p))
+                robust = robust_weights(u, loss, bound)
+                robust = jnp.where(n_eff >= MIN_ROBUST_POSES, robust, jnp.ones_like(robust))
+            else:
+                robust = robust_weights(u, loss, loss_scale)
         w = p * robust
         X, Z, num, result = solve_round(An, Bn, X, Z, W, jnp.sqrt(w), max_steps, limit)
         return (X, Z, robust, steps + num), result
@@ -191,7 +206,10 @@ def refine_single(
         return (X, Z, robust, steps, result, *stats, jnp.stack([vt, vr])), held_out_errors
 
     # The trimmed loss starts from the poses `inliers` marks; the others from all poses.
-    start_weights = q / jnp.where(p > 0, p, 1.0) if loss == "trimmed" else jnp.ones(n, dtype)
+    start_weights = jnp.ones(n, dtype)
+    if loss == "trimmed":
+        kept = q / jnp.where(p > 0, p, 1.0)
+        start_weights = jnp.where(n_eff >= MIN_ROBUST_POSES, kept, start_weights)
     init = (X0n, Z0n, start_weights, jnp.zeros((), jnp.int32))
     if choose_frame:
         # The first round in all four frames, one after the other, cut to

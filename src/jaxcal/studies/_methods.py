@@ -58,6 +58,7 @@ def solve(method: str, A, B, w):
             B,
             method="kronecker",
             weighting=STUDY_REFINED_METHODS[method],
+            loss="squared",
             weights=w,
             check=False,
             warn=False,
