@@ -29,7 +29,7 @@ REFINED = {
     "calibrate (default)": dict(),
     "calibrate (paper E)": dict(weighting="paper"),
     "calibrate (cauchy)": dict(loss="cauchy"),
-    "calibrate (trimmed)": dict(loss="trimmed"),
+    "calibrate (squared)": dict(loss="squared"),
 }
 INITIALISER = "kronecker"
 

@@ -9,8 +9,8 @@ gross outliers, either
 * ``pairing``: ``B_i`` taken from another pose (a wrong pose pairing), or
 * ``flip``: the planar-ambiguity flip of the board pose (``bench_consensus.flip_board``).
 
-For each case and loss (``calibrate``'s squared default, Huber, Cauchy; the robust ones start
-from ``jaxcal.consensus``): the median X and Z errors over the batch as ratios to the
+For each case and loss (squared, Huber, Cauchy and ``calibrate``'s trimmed default; the robust
+ones start from ``jaxcal.consensus``): the median X and Z errors over the batch as ratios to the
 squared-loss fit of the clean data, and the recall and precision of the outlier flags (robust
 weight below 0.5). Targets (issue 31): within 2x, recall and precision >= 95%.
 """
@@ -83,7 +83,7 @@ def main():
     print(head + f" {'recall':>7} {'precision':>9} {'within 2x':>9}")
     t0 = time.perf_counter()
     A, B, X, Z = problems(jax.random.key(a.seed), a.batch, n)
-    clean = jaxcal.calibrate(A, B)
+    clean = jaxcal.calibrate(A, B, loss="squared")
     ref = np.array([np.median(e) for T, T0 in ((clean.X, X), (clean.Z, Z)) for e in errors(T, T0)])
     for kind in ("pairing", "flip"):
         for frac in a.fractions:
