@@ -80,6 +80,7 @@ def refine_single(
     p = pose_weights * (n_eff / jnp.where(total > 0, total, 1.0))
     q = p * inliers  # the poses of a robust loss's noise scales
     q = jnp.where(jnp.sum(q) > 0, q, p)
+    in_scales = (q > 0).astype(dtype)
     s = translation_scale(A, B, p)
     An, Bn = A.at[:, :3, 3].divide(s), B.at[:, :3, 3].divide(s)
     if weighting != "paper":  # log(E_i) and its closed-form Jacobian need rigid E_i
@@ -196,7 +197,7 @@ def refine_single(
                 kept = (p * robust > 0)[:, None]
                 held_out = jnp.where(kept, held_out, plain)
                 pooled = [
-                    trimmed_mean(pairwise_sum(held_out[:, block] ** 2), (q > 0).astype(dtype))
+                    trimmed_mean(pairwise_sum(held_out[:, block] ** 2), in_scales)
                     for block in (slice(3, 6), slice(0, 3))
                 ]
                 held_out_errors = jnp.stack(pooled)
@@ -208,8 +209,7 @@ def refine_single(
     # The trimmed loss starts from the poses `inliers` marks; the others from all poses.
     start_weights = jnp.ones(n, dtype)
     if loss == "trimmed":
-        kept = q / jnp.where(p > 0, p, 1.0)
-        start_weights = jnp.where(n_eff >= MIN_ROBUST_POSES, kept, start_weights)
+        start_weights = jnp.where(n_eff >= MIN_ROBUST_POSES, in_scales, start_weights)
     init = (X0n, Z0n, start_weights, jnp.zeros((), jnp.int32))
     if choose_frame:
         # The first round in all four frames, one after the other, cut to
