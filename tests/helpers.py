@@ -25,6 +25,14 @@ total_error = jax.jit(jaxcal.total_error)
 loop_difference = jax.jit(jaxcal.loop_difference)
 
 
+@jax.jit
+def jit_calibrate(A, B):
+    """``calibrate(A, B, check=False, warn=False)`` inside a caller's ``jax.jit``: one
+    function for every test module, so the tests that call it with the catalogue's shape
+    share one compiled program."""
+    return jaxcal.calibrate(A, B, check=False, warn=False)
+
+
 class Problem(NamedTuple):
     """A noise-free (or perturbed) problem as NumPy float64 arrays."""
 

@@ -51,7 +51,7 @@ def test_calibrate_plain_jit_vmap_and_batch_agree():
     batched = jaxcal.calibrate(p.A, p.B)
     vmapped = jax.vmap(cal)(p.A, p.B)
     plain = _stack([jaxcal.calibrate(p.A[i], p.B[i]) for i in range(k)])
-    jitted = _stack([jax.jit(cal)(p.A[i], p.B[i]) for i in range(k)])
+    jitted = _stack([helpers.jit_calibrate(p.A[i], p.B[i]) for i in range(k)])
     _agree(batched, vmapped, plain, jitted, fields=("X", "Z", "E"))
     assert np.all(np.asarray(batched.num_steps) > 0)
     assert batched.weights.shape == p.A.shape[:-2]

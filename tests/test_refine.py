@@ -353,7 +353,8 @@ def test_degenerate_single_rotation_axis_is_reported(dtype):
     ridge of 1e-12 was lost to round-off and the Kronecker start was NaN, and the status read
     as lineax's non-finite input); the flag itself is not reliable there (the null
     information eigenvalues lie at float32's round-off of the largest, see below)."""
-    A, B = (T.astype(dtype) for T in _single_axis_problem(jax.random.key(31)))
+    n = helpers.CATALOGUE_N  # the catalogue's shape: its compiled programs are shared
+    A, B = (T.astype(dtype) for T in _single_axis_problem(jax.random.key(31), n))
     if dtype == jnp.float32:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", jaxcal.DegenerateCalibrationWarning)
@@ -370,34 +371,35 @@ def test_degenerate_single_rotation_axis_is_reported(dtype):
     # Under jit: no warning, but the status says it.
     with warnings.catch_warnings():
         warnings.simplefilter("error")
-        jcal = jax.jit(lambda A, B: jaxcal.calibrate(A, B, check=False))(A, B)
+        jcal = helpers.jit_calibrate(A, B)
     assert jcal.status == jaxcal.RESULTS.degenerate
 
 
 @pytest.mark.parametrize("dtype", [jnp.float64, pytest.param(jnp.float32, marks=pytest.mark.slow)])
-def test_degenerate_pure_translations_is_reported(dtype):
+@pytest.mark.parametrize("method", ["shah", pytest.param("kronecker", marks=pytest.mark.slow)])
+def test_degenerate_pure_translations_is_reported(method, dtype):
+    """float32: finite values (it gave NaN); the flag is not relied on there: the null
+    information eigenvalues read 3e-9 to 9e-8 of the largest from the Kronecker start, above
+    the threshold of 1e-9, and a well-posed problem with the paper's weighting has 3e-7, so
+    float32 cannot tell them apart."""
+    n = helpers.CATALOGUE_N
     k1, k2, k3 = jax.random.split(jax.random.key(32), 3)
     X = jaxcal.random_pose(k1, (), 100.0, jnp.float64)
     Z = jaxcal.random_pose(k2, (), 1000.0, jnp.float64)
     R0 = jaxcal.random_rotation(k3, (), jnp.float64)
-    t = 300.0 * jax.random.normal(k3, (10, 3), jnp.float64)
-    A = jaxcal.make_pose(jnp.broadcast_to(R0, (10, 3, 3)), t)
+    t = 300.0 * jax.random.normal(k3, (n, 3), jnp.float64)
+    A = jaxcal.make_pose(jnp.broadcast_to(R0, (n, 3, 3)), t)
     B = jaxcal.se3_inverse(Z) @ A @ X
-    for method in ("shah", "kronecker"):
-        # float32: finite values (it gave NaN); the flag is not relied on there: the null
-        # information eigenvalues read 3e-9 to 9e-8 of the largest from the Kronecker start,
-        # above the threshold of 1e-9, and a well-posed problem with the paper's weighting
-        # has 3e-7, so float32 cannot tell them apart.
-        with warnings.catch_warnings(record=True) as caught:
-            warnings.simplefilter("always", jaxcal.DegenerateCalibrationWarning)
-            cal = jaxcal.calibrate(A.astype(dtype), B.astype(dtype), method=method, loss="squared")
-        _assert_all_finite(cal)
-        if dtype == jnp.float32:
-            continue
-        assert cal.status == jaxcal.RESULTS.degenerate, method
-        assert any(issubclass(w.category, jaxcal.DegenerateCalibrationWarning) for w in caught)
-        if method == "shah":
-            assert any(name.startswith("R_") for name in cal.unobservable_names())
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always", jaxcal.DegenerateCalibrationWarning)
+        cal = jaxcal.calibrate(A.astype(dtype), B.astype(dtype), method=method, loss="squared")
+    _assert_all_finite(cal)
+    if dtype == jnp.float32:
+        return
+    assert cal.status == jaxcal.RESULTS.degenerate, method
+    assert any(issubclass(w.category, jaxcal.DegenerateCalibrationWarning) for w in caught)
+    if method == "shah":
+        assert any(name.startswith("R_") for name in cal.unobservable_names())
 
 
 @pytest.mark.slow
@@ -412,16 +414,17 @@ def test_well_posed_is_not_degenerate():
 
 
 def test_calibrate_validates_input_outside_jit():
-    A, B, _, _ = _problems(jax.random.key(41), 1, 6, 0.0, 0.0)
-    bad = A[0].at[2, 0, 0].set(jnp.nan)
+    p = helpers.catalogue_problem()
+    A, B = jnp.asarray(p.A), jnp.asarray(p.B)
+    bad = A.at[2, 0, 0].set(jnp.nan)
     with pytest.raises(ValueError, match=r"A\[2\].*non-finite"):
-        jaxcal.calibrate(bad, B[0])
+        jaxcal.calibrate(bad, B)
     with pytest.raises(ValueError, match="method must be one of"):
-        jaxcal.calibrate(A[0], B[0], method="tsai")
+        jaxcal.calibrate(A, B, method="tsai")
     with pytest.raises(ValueError, match="rotation_sigma"):
-        jaxcal.calibrate(A[0], B[0], weighting="given")
+        jaxcal.calibrate(A, B, weighting="given")
     # Under jit the status reports it instead.
-    cal = jax.jit(lambda A, B: jaxcal.calibrate(A, B, check=False))(bad, B[0])
+    cal = helpers.jit_calibrate(bad, B)
     assert cal.status == jaxcal.RESULTS.nonfinite_poses
 
 
@@ -486,7 +489,8 @@ def test_noise_frame_choice_is_reported_with_its_leave_one_out_errors():
         batch.noise_frame_name()
 
 
-@pytest.mark.parametrize("weighting", ["auto", pytest.param("paper", marks=pytest.mark.slow)])
+@pytest.mark.slow
+@pytest.mark.parametrize("weighting", ["auto", "paper"])
 def test_float32_calibrate_matches_float64(weighting):
     """float32 in, float32 out, with x64 enabled and strict dtype promotion (conftest): the
     LM's step size used to be float64 there (optimistix starts it as ``jnp.array(1.0)``) and

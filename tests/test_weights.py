@@ -127,18 +127,23 @@ CALIBRATE_CASES = {
 }
 
 
+SLOW_CASES = ("huber", "auto, one frame", "paper")
+
+
 @pytest.mark.parametrize(
     "case",
     [
-        pytest.param(case, marks=pytest.mark.slow) if case in ("huber", "auto, one frame") else case
+        pytest.param(case, marks=pytest.mark.slow) if case in SLOW_CASES else case
         for case in sorted(CALIBRATE_CASES)
     ],
 )
 def test_calibrate_with_zero_weights_is_calibrate_of_the_subset(case):
     kw = CALIBRATE_CASES[case]
     A, B = _noisy(17)
-    keep = np.array([0, 2, 3, 5, 6, 8, 11])
-    w = np.zeros(N)
+    n = 8  # the full and the kept problem both in the pose bucket of 8
+    A, B = A[:n], B[:n]
+    keep = np.array([0, 2, 3, 5, 6])
+    w = np.zeros(n)
     w[keep] = 1.0
     sub = jaxcal.calibrate(A[keep], B[keep], **kw)
     full = jaxcal.calibrate(A, B, weights=jnp.asarray(2.5 * w), **kw)
@@ -159,7 +164,7 @@ def test_calibrate_with_zero_weights_is_calibrate_of_the_subset(case):
     _close(sub.weights, full.weights[keep], 1.0, t)
     assert full.status == sub.status
     # the left-out poses still get their residuals
-    out = np.setdiff1d(np.arange(N), keep)
+    out = np.setdiff1d(np.arange(n), keep)
     assert np.all(np.isfinite(full.translation_residuals[out]))
 
 
