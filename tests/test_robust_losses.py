@@ -3,19 +3,21 @@ the board poses flipped by a constant 180-degree turn (which the flipped poses a
 exactly with ``X F``: at half of them the two solutions tie, so the tests take a third;
 ``benchmarks/bench_outliers.py`` sweeps 0-50% of pose-dependent flips and wrong pairings).
 
-One shape (a batch of ``BATCH`` problems of ``N`` poses) and one robust loss compiled.
+One shape (a batch of ``BATCH`` problems of ``N`` poses) and two losses (trimmed, squared)
+compiled: fewer poses are given as poses of weight 0, which ``calibrate`` treats as absent.
 """
 
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
+import helpers
 import jaxcal
 from helpers import perturb, random_problem, solution_errors
 
-N = 12
-BATCH = 4
-N_OUT = 4  # a third of the board poses flipped
+N = 16
+BATCH = helpers.CATALOGUE_BATCH
+N_OUT = 5  # about a third of the board poses flipped
 FLIP = np.diag([1.0, -1.0, -1.0, 1.0])  # the board turned 180 degrees about its x axis
 
 
@@ -39,7 +41,9 @@ def test_trimmed_loss_drops_the_flipped_boards(flipped):
     w = np.asarray(cal.weights)
     assert np.all(w[:, :N_OUT] == 0.0)
     assert np.all(w[:, N_OUT:] == 1.0)
-    alone = jaxcal.calibrate(A[:, N_OUT:], B[:, N_OUT:], loss="squared", warn=False)
+    clean = np.ones(N)
+    clean[:N_OUT] = 0.0
+    alone = jaxcal.calibrate(A, B, weights=jnp.asarray(clean), loss="squared", warn=False)
     for T, T0 in ((cal.X, alone.X), (cal.Z, alone.Z)):
         np.testing.assert_allclose(np.asarray(T), np.asarray(T0), atol=1e-7)
     err = solution_errors(np.asarray(cal.X), np.asarray(cal.Z), prob.X, prob.Z)
@@ -68,17 +72,21 @@ def test_refine_inliers_bad_shape(flipped):
 
 
 def test_few_poses_keep_every_pose(flipped):
-    """Below MIN_ROBUST_POSES the default (trimmed) is the squared loss from the linear start:
-    too few poses to tell an outlier."""
-    A, B, _, _ = flipped
-    n = jaxcal.refinement._noise.MIN_ROBUST_POSES - 1
-    cal = jaxcal.calibrate(A[0, :n], B[0, :n], warn=False)
-    plain = jaxcal.calibrate(A[0, :n], B[0, :n], loss="squared", warn=False)
-    assert np.all(np.asarray(cal.weights) == 1.0)
+    """Below MIN_ROBUST_POSES poses of positive weight, the trimmed loss is the squared loss
+    from the linear start, flipped boards included: too few poses to tell an outlier."""
+    A, _, Bo, _ = flipped
+    n = jaxcal.refinement.MIN_ROBUST_POSES - 1
+    few = jnp.asarray(np.arange(N) < n, A.dtype)
+    cal = jaxcal.calibrate(A, Bo, weights=few, loss="trimmed", warn=False)
+    plain = jaxcal.calibrate(A, Bo, weights=few, loss="squared", warn=False)
+    assert np.all(np.asarray(cal.weights)[:, :n] == 1.0)  # the flipped boards too
     np.testing.assert_allclose(np.asarray(cal.X), np.asarray(plain.X), atol=1e-9)
+    np.testing.assert_allclose(np.asarray(cal.Z), np.asarray(plain.Z), atol=1e-7)
+    np.testing.assert_array_equal(cal.noise_frame, plain.noise_frame)
+    np.testing.assert_allclose(cal.frame_held_out, plain.frame_held_out, rtol=1e-9)
 
 
 def test_loss_names_are_checked(flipped):
     A, B, _, _ = flipped
     with pytest.raises(ValueError, match="loss must be one of"):
-        jaxcal.calibrate(A[0], B[0], loss="tukey")
+        jaxcal.calibrate(A, B, loss="tukey")

@@ -188,9 +188,10 @@ def calibrate(
       round fit the poses whose whitened loop error is within `loss_scale` (default 5.75,
       the 99.999% quantile of ``chi_6``) by the squared loss and drop the others (weight
       0); ``"huber"``, ``"cauchy"``: the same start, noise scales from the consensus
-      inliers' median residual, reweighted poses. Below 8 poses the robust losses start
-      from `method`'s solution and ``"trimmed"`` is the squared loss; ``"squared"``: every
-      pose, from `method`'s solution (``docs/robustness.md``).
+      inliers' median residual, reweighted poses. Below
+      :data:`jaxcal.refinement.MIN_ROBUST_POSES` (14) poses the robust losses start from
+      `method`'s solution and ``"trimmed"`` is the squared loss; ``"squared"``: every pose,
+      from `method`'s solution (``docs/robustness.md``).
     - `weights`: ``(..., n)`` relative pose weights for the linear solver and the
       refinement; a pose of weight 0 is left out of the fit but still gets its residuals.
     - `check`: validate the poses outside ``jit`` (``ValueError`` naming the pose).

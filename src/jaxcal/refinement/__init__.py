@@ -1,5 +1,7 @@
 """Levenberg--Marquardt refinement of ``A_i X = Z B_i`` on SE(3), residuals and statistics."""
 
+from ._noise import LOSS_SCALES as LOSS_SCALES
+from ._noise import MIN_ROBUST_POSES as MIN_ROBUST_POSES
 from ._refine import NOISE_FRAMES as NOISE_FRAMES
 from ._refine import POSE_BUCKETS as POSE_BUCKETS
 from ._refine import Refinement as Refinement

@@ -10,9 +10,10 @@ Weighting = Literal["auto", "given", "paper"]
 Loss = Literal["squared", "huber", "cauchy", "trimmed"]
 
 #: Fewer poses of positive weight than this: the robust losses start from the linear
-#: solution and the trimmed loss keeps every pose (a consensus of 3-pose fits, and a scale
-#: from the poses kept, cannot tell an outlier among so few).
-MIN_ROBUST_POSES = 8
+#: solution and the trimmed loss keeps every pose, which makes it the squared loss (a
+#: consensus of 3-pose fits, and a scale from the poses kept, cannot tell an outlier among
+#: so few: docs/robustness.md).
+MIN_ROBUST_POSES = 14
 
 #: The 99.999% quantile of the chi-squared distribution with 6 degrees of freedom.
 CHI2_6_99999 = 33.107057

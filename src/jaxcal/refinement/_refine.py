@@ -139,7 +139,8 @@ class Refinement(eqx.Module):
     :data:`NOISE_FRAMES` of the frame whose whitening was used (``-1`` for ``"paper"``).
     ``frame_held_out``: ``(4, 2)``, per frame, the leave-one-out loop error that chose it
     (rotation in degrees, translation in input units; RMS over the poses after the first
-    round for the squared loss, trimmed mean after all rounds for the robust ones); zeros unless
+    round for the squared loss and for the trimmed one below ``MIN_ROBUST_POSES`` poses,
+    trimmed mean after all rounds for the robust ones); zeros unless
     the frame was chosen (``"auto"`` with ``noise_frame=None``).
     """
 

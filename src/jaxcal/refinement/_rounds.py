@@ -188,8 +188,9 @@ def refine_single(
             held_out = matvec(adjoint(G_inv), loo * block_std[None, :])
             omega_sq = pairwise_sum(held_out[:, 3:] ** 2)
             rho_sq = pairwise_sum(held_out[:, :3] ** 2)
+            summed = jnp.stack([pairwise_sum(omega_sq), pairwise_sum(rho_sq)])
             if loss == "squared":  # loo is 0 for poses of weight 0
-                held_out_errors = jnp.stack([pairwise_sum(omega_sq), pairwise_sum(rho_sq)])
+                held_out_errors = summed
             elif loss == "trimmed":
                 # Over the same poses in every frame, the `inliers`: a pose the fit dropped
                 # is held out already, its error is its loop error.
@@ -200,7 +201,8 @@ def refine_single(
                     trimmed_mean(pairwise_sum(held_out[:, block] ** 2), in_scales)
                     for block in (slice(3, 6), slice(0, 3))
                 ]
-                held_out_errors = jnp.stack(pooled)
+                # Below MIN_ROBUST_POSES the trimmed loss is the squared loss.
+                held_out_errors = jnp.where(n_eff >= MIN_ROBUST_POSES, jnp.stack(pooled), summed)
             else:
                 pooled = [trimmed_mean(e, used.astype(dtype)) for e in (omega_sq, rho_sq)]
                 held_out_errors = jnp.stack(pooled)
@@ -281,9 +283,13 @@ def refine_single(
         outs = jax.tree_util.tree_map(lambda x: x[4 if after > 0 else k], fits)
         outs = (*outs[:3], carry[3], *outs[4:])
         frame_index = k.astype(jnp.int32)
-        # Reported as RMS (squared loss: sums over the poses in use; robust: trimmed means),
-        # in degrees and input length units: the order of the statistics that chose it.
-        mean = held_out_errors / (jnp.maximum(n_eff, 1.0) if loss == "squared" else 1.0)
+        # Reported as RMS (squared loss, and trimmed below MIN_ROBUST_POSES: sums over the
+        # poses in use; robust: trimmed means), in degrees and input length units: the order
+        # of the statistics that chose it.
+        summed = jnp.asarray(loss == "squared")
+        if loss == "trimmed":
+            summed = n_eff < MIN_ROBUST_POSES
+        mean = held_out_errors / jnp.where(summed, jnp.maximum(n_eff, 1.0), 1.0)
         to_user = jnp.stack([jnp.degrees(jnp.ones((), dtype)), s])
         frame_held_out = jnp.sqrt(jnp.maximum(mean, jnp.finfo(dtype).tiny)) * to_user[None, :]
     else:
