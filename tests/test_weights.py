@@ -151,7 +151,9 @@ def test_calibrate_with_zero_weights_is_calibrate_of_the_subset(case):
     # tolerance). The Huber case (reweighting rounds, whose last LM starts close and stops
     # early) differed by 2e-7 mm in X and 4e-9 relative in E, 1.0e-8 once jitted: E is not
     # the objective it minimises, so E moves to first order with X, to the LM's tolerance.
-    t = 1e-9 if case != "huber" else 3e-8
+    # With one frame ("X.source") the LM stopped as early: 1.3e-6 mm in t_X (translations of
+    # ~800 mm), 1.3e-8 relative in E.
+    t = 3e-8 if case in ("huber", "auto, one frame") else 1e-9
     _close(sub.X, full.X, 1e3, t)
     _close(sub.Z, full.Z, 1e3, t)
     _close(full.E, 2.5 * sub.E, float(sub.E), t)  # E carries the weights as given
