@@ -33,6 +33,7 @@ import numpy as np
 jax.config.update("jax_enable_x64", True)
 
 import jaxcal  # noqa: E402
+from _tables import write_table  # noqa: E402
 from jaxcal.studies import PAPER_NOISE, NoiseModel, perturb_poses  # noqa: E402
 
 GAUSSIAN = NoiseModel(kind="gaussian_tangent", rotation=0.3, translation=0.5)
@@ -117,9 +118,7 @@ def main():
             paper = nees(jaxcal.calibrate(A, B, weighting="paper", warn=False), X, Z)
             lines.append(f"| {noise} | {side} | {n} | {_cells(default)} | {_cells(paper)} |")
             print(lines[-1], flush=True)
-    lines += ["", f"Total {time.perf_counter() - t0:.0f} s."]
-    Path(args.output).write_text("\n".join(lines) + "\n")
-    print(f"wrote {args.output}")
+    write_table(lines, args.output, t0)
 
 
 if __name__ == "__main__":

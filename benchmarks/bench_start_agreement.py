@@ -27,6 +27,7 @@ import numpy as np
 jax.config.update("jax_enable_x64", True)
 
 import jaxcal  # noqa: E402
+from _tables import write_table  # noqa: E402
 from jaxcal.refinement._noise import MIN_ROBUST_POSES  # noqa: E402
 
 METHODS = ("dual_quaternion", "kronecker", "zhuang", "shah")
@@ -137,9 +138,7 @@ def main():
         r = measure(jax.random.fold_in(jax.random.key(args.seed), i), args.trials, n)
         lines.append(row(n, r))
         print(lines[-1], flush=True)
-    lines += ["", f"Total {time.perf_counter() - t0:.0f} s."]
-    Path(args.output).write_text("\n".join(lines) + "\n")
-    print(f"wrote {args.output}")
+    write_table(lines, args.output, t0)
 
 
 if __name__ == "__main__":
