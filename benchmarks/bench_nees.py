@@ -1,6 +1,6 @@
 """Covariance honesty: NEES of ``calibrate``'s covariance by noise condition.
 
-    python benchmarks/bench_nees.py [--trials 500] [--seed 0] [--output PATH]
+    python benchmarks/bench_nees.py [--trials 500] [--seed 0] [--output PATH] [--frames]
 
 For each noise condition and ``n``, ``trials`` problems from :func:`jaxcal.simulate_problem`
 (the paper's geometry) are calibrated, and the normalised estimation error squared
@@ -20,6 +20,10 @@ Conditions (noise on A, on B, on both):
 * ``anisotropic camera``: ``B_i exp(xi)``, ``xi = (rho, omega)`` in the camera frame with
   ``rho ~ N(0, diag(0.5, 0.5, 2.0)^2)`` mm (PnP is weakest along the optical axis ``z``)
   and ``omega ~ N(0, 0.3 deg)``; on both: the robot side as ``gaussian``.
+
+``--frames`` instead splits the default's excess (``gaussian`` noise on ``B``, whose frame is
+``"X.source"``): the default, the frame given (``noise_frame="X.source"``), and the true
+noise scales given as well (``weighting="given"``), into ``results/nees_frames.md``.
 """
 
 import argparse
@@ -93,12 +97,57 @@ HEADER = (
 )
 
 
+FRAME_ROWS = {
+    "default (frame chosen)": dict(),
+    'noise_frame="X.source" (the noise\'s frame)': dict(noise_frame="X.source"),
+    'weighting="given", the true scales, "X.source"': dict(
+        weighting="given",
+        rotation_sigma=float(np.radians(0.3)),
+        translation_sigma=0.5,
+        noise_frame="X.source",
+    ),
+}
+
+
+def frames(trials: int, seed: int):
+    """The ``--frames`` table's rows."""
+    rows = []
+    for j, n in enumerate(NS):
+        key = jax.random.fold_in(jax.random.key(seed), 1000 + j)
+        A, B, X, Z = problems(key, trials, n, "gaussian", "B")
+        for name, kw in FRAME_ROWS.items():
+            v = nees(jaxcal.calibrate(A, B, warn=False, **kw), X, Z)
+            rows.append(f"| {name} | {n} | {_cells(v)} |")
+            print(rows[-1], flush=True)
+    return rows
+
+
 def main():
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--trials", type=int, default=500)
     parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--output", default=str(Path(__file__).parent / "results" / "nees.md"))
+    parser.add_argument("--output", default=None, help="default: results/nees.md (nees_frames.md)")
+    parser.add_argument("--frames", action="store_true", help="the frame-choice table instead")
     args = parser.parse_args()
+    name = "nees_frames.md" if args.frames else "nees.md"
+    output = args.output or str(Path(__file__).parent / "results" / name)
+    if args.frames:
+        lines = [
+            "# NEES of calibrate's covariance: frame choice and estimated scales",
+            "",
+            f"`python benchmarks/bench_nees.py --frames --trials {args.trials} --seed {args.seed}` "
+            f"(jax {jax.__version__}, {jax.devices()[0].platform}). Gaussian noise on B "
+            "(0.3 deg, 0.5 mm, right-multiplied: the X.source frame). chi^2_12: mean 12, "
+            "median 11.34, 95% interval [4.40, 23.34].",
+            "",
+            "| calibrate | n | mean | median | in 95% interval |",
+            "|---|---|---|---|---|",
+        ]
+        print("\n".join(lines), flush=True)
+        t0 = time.perf_counter()
+        lines += frames(args.trials, args.seed)
+        write_table(lines, output, t0)
+        return
     lines = [
         "# NEES of calibrate's covariance by noise condition",
         "",
@@ -118,7 +167,7 @@ def main():
             paper = nees(jaxcal.calibrate(A, B, weighting="paper", warn=False), X, Z)
             lines.append(f"| {noise} | {side} | {n} | {_cells(default)} | {_cells(paper)} |")
             print(lines[-1], flush=True)
-    write_table(lines, args.output, t0)
+    write_table(lines, output, t0)
 
 
 if __name__ == "__main__":
