@@ -81,6 +81,9 @@ def refine_single(
     q = p * inliers  # the poses of a robust loss's noise scales
     q = jnp.where(jnp.sum(q) > 0, q, p)
     in_scales = (q > 0).astype(dtype)
+    # The trimmed loss drops poses only from MIN_ROBUST_POSES poses on; below, it is the
+    # squared loss (start weights, robust weights, frame choice and its report).
+    trims = (loss == "trimmed") & (n_eff >= MIN_ROBUST_POSES)
     s = translation_scale(A, B, p)
     An, Bn = A.at[:, :3, 3].divide(s), B.at[:, :3, 3].divide(s)
     if weighting != "paper":  # log(E_i) and its closed-form Jacobian need rigid E_i
@@ -148,7 +151,7 @@ def refine_single(
                 # scales (e.g. given ones) are too small, not that most poses are outliers.
                 bound = jnp.maximum(loss_scale, weighted_median(u, p))
                 robust = robust_weights(u, loss, bound)
-                robust = jnp.where(n_eff >= MIN_ROBUST_POSES, robust, jnp.ones_like(robust))
+                robust = jnp.where(trims, robust, jnp.ones_like(robust))
             else:
                 robust = robust_weights(u, loss, loss_scale)
         w = p * robust
@@ -188,9 +191,9 @@ def refine_single(
             held_out = matvec(adjoint(G_inv), loo * block_std[None, :])
             omega_sq = pairwise_sum(held_out[:, 3:] ** 2)
             rho_sq = pairwise_sum(held_out[:, :3] ** 2)
-            summed = jnp.stack([pairwise_sum(omega_sq), pairwise_sum(rho_sq)])
+            sums = jnp.stack([pairwise_sum(omega_sq), pairwise_sum(rho_sq)])
             if loss == "squared":  # loo is 0 for poses of weight 0
-                held_out_errors = summed
+                held_out_errors = sums
             elif loss == "trimmed":
                 # Over the same poses in every frame, the `inliers`: a pose the fit dropped
                 # is held out already, its error is its loop error.
@@ -201,8 +204,7 @@ def refine_single(
                     trimmed_mean(pairwise_sum(held_out[:, block] ** 2), in_scales)
                     for block in (slice(3, 6), slice(0, 3))
                 ]
-                # Below MIN_ROBUST_POSES the trimmed loss is the squared loss.
-                held_out_errors = jnp.where(n_eff >= MIN_ROBUST_POSES, jnp.stack(pooled), summed)
+                held_out_errors = jnp.where(trims, jnp.stack(pooled), sums)
             else:
                 pooled = [trimmed_mean(e, used.astype(dtype)) for e in (omega_sq, rho_sq)]
                 held_out_errors = jnp.stack(pooled)
@@ -211,7 +213,7 @@ def refine_single(
     # The trimmed loss starts from the poses `inliers` marks; the others from all poses.
     start_weights = jnp.ones(n, dtype)
     if loss == "trimmed":
-        start_weights = jnp.where(n_eff >= MIN_ROBUST_POSES, in_scales, start_weights)
+        start_weights = jnp.where(trims, in_scales, start_weights)
     init = (X0n, Z0n, start_weights, jnp.zeros((), jnp.int32))
     if choose_frame:
         # The first round in all four frames, one after the other, cut to
@@ -286,9 +288,7 @@ def refine_single(
         # Reported as RMS (squared loss, and trimmed below MIN_ROBUST_POSES: sums over the
         # poses in use; robust: trimmed means), in degrees and input length units: the order
         # of the statistics that chose it.
-        summed = jnp.asarray(loss == "squared")
-        if loss == "trimmed":
-            summed = n_eff < MIN_ROBUST_POSES
+        summed = (loss == "squared") | ((loss == "trimmed") & ~trims)
         mean = held_out_errors / jnp.where(summed, jnp.maximum(n_eff, 1.0), 1.0)
         to_user = jnp.stack([jnp.degrees(jnp.ones((), dtype)), s])
         frame_held_out = jnp.sqrt(jnp.maximum(mean, jnp.finfo(dtype).tiny)) * to_user[None, :]
