@@ -796,15 +796,22 @@ def _nearest_vs_svd(M):
 def test_nearest_rotation_derivative_against_svd():
     """The polar-decomposition derivative of ``nearest_rotation`` equals the derivative of
     the SVD construction (``jnp.linalg.svd``) where the singular values are distinct, and
-    is finite at a scaled rotation (the noise-free case), where the SVD's is not."""
+    equals central differences at a scaled rotation (the noise-free case: three equal
+    singular values), where the SVD's is not (non-finite, or finite and wrong, depending on
+    the machine's LAPACK)."""
     generic = np.random.default_rng(6).normal(size=(3, 3))
     r = jax.tree.map(np.asarray, _nearest_vs_svd(generic))
     np.testing.assert_allclose(r["jac"], r["jac_svd"], atol=1e-10)
     np.testing.assert_allclose(r["grad"], r["grad_svd"], atol=1e-10)
-    scaled = 2.5 * ROT180["123"]
+    scaled = 2.5 * np.asarray(ROT180["123"])
     r = jax.tree.map(np.asarray, _nearest_vs_svd(scaled))
-    assert not np.isfinite(r["grad_svd"]).all()  # the defect the kernel fixes
-    assert np.isfinite(r["grad"]).all() and np.isfinite(r["jac"]).all()
+    loss = jax.jit(lambda M: jnp.sum(jaxcal.nearest_rotation(M) ** 3))
+    h, basis = 1e-6, np.eye(9).reshape(9, 3, 3)
+    fd = np.array([(loss(scaled + h * E) - loss(scaled - h * E)) / (2 * h) for E in basis])
+    np.testing.assert_allclose(r["grad"].reshape(9), fd, atol=1e-7)
+    assert np.isfinite(r["jac"]).all()
+    svd_right = np.isfinite(r["grad_svd"]).all() and np.allclose(r["grad_svd"].reshape(9), fd)
+    assert not svd_right  # the defect the kernel fixes
 
 
 # ------------------------------------------------------------------------- vmap, bad input
