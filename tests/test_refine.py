@@ -276,6 +276,22 @@ def test_nees_given_noise_scales():
     assert abs(mean - 12.0) < 0.2 * 12.0
 
 
+def test_nees_estimated_scales_in_the_noise_frame():
+    """Estimated noise scales, their frame given, n = 8 (catalogue bucket): the mean NEES over
+    256 problems is within 10% of 12. The covariance is the Student-t one of scales with
+    ``nu_g`` degrees of freedom (``docs/design-refinement.md``, "Covariance"): 11.26; with
+    the plain ``H^-1`` of the scales ``RSS_g / (3 (n - 2))`` it was 14.19."""
+    A, B, X, Z = _problems(jax.random.key(13), 256, 8, 0.004, 0.4, side="B")
+    fn = jax.jit(
+        lambda A, B: jaxcal.calibrate(
+            A, B, loss="squared", noise_frame="X.source", check=False, warn=False
+        )
+    )
+    mean = _mean_nees(fn(A, B), X, Z)
+    print(f"NEES mean (estimated scales, frame given, n = 8, 256 trials): {mean:.2f}")
+    assert abs(mean - 12.0) < 0.1 * 12.0
+
+
 @pytest.mark.slow
 def test_nees_auto_noise_scales():
     """Covariance honesty of the default (noise scales estimated, frame chosen; noise on A and B).

@@ -18,8 +18,10 @@ loop error ``E_i = (Z B_i)^-1 A_i X``; ``||A_i X - Z B_i||_F = ||E_i - I||_F`` e
 Robust losses reweight poses each round by ``w_i = psi(u_i) / u_i`` (``u_i`` the whitened
 residual norm; Huber or Cauchy), with the noise scales from the median residual of the poses
 ``inliers`` marks (default all; :func:`jaxcal.calibrate` passes :func:`jaxcal.consensus`'s
-inliers). The covariance is ``H^-1`` of the whitened problem
-(``"given"``, ``"auto"``) or the sandwich ``H^-1 M H^-1`` (``"paper"``). Design reasons:
+inliers). The covariance is ``H^-1`` of the whitened problem (``"given"``, ``"auto"``;
+with the squared and trimmed losses, ``"auto"`` whitens it by the Student-t scales
+``RSS_g / (nu_g - 2)``, ``nu_g`` the degrees of freedom of each scale's residuals after the
+hat matrix's share) or the sandwich ``H^-1 M H^-1`` (``"paper"``). Design reasons:
 ``docs/design-refinement.md``.
 """
 
@@ -132,8 +134,9 @@ class Refinement(eqx.Module):
     minimised weighted sum of squares. ``weights``: final robust weight of each pose (1 for
     the squared loss; computed for poses of pose weight 0 too, which the fit ignores).
     ``noise_std``: (translation, rotation) noise scales of the loop error per coordinate
-    (input length units, radians): estimated (``"auto"``), given (``"given"``), or the RMS
-    of the residuals (``"paper"``). ``information``: ``J^T J`` of the whitened problem,
+    (input length units, radians): estimated (``"auto"``; ``sqrt(RSS_g / nu_g)`` for the
+    squared and trimmed losses), given (``"given"``), or the RMS of the residuals
+    (``"paper"``). ``information``: ``J^T J`` of the whitened problem,
     12 x 12 over ``(dx, dz)`` with translations in input units. ``num_steps``: LM steps over
     all rounds. ``result``: optimistix status of the last solve. ``noise_frame``: index into
     :data:`NOISE_FRAMES` of the frame whose whitening was used (``-1`` for ``"paper"``).

@@ -170,7 +170,7 @@ def refine_single(
         its held-out errors (zeros where the flag is false)."""
         X, Z, robust, steps = carry
         W, _, (vt, vr) = whitening(onehot, X, Z, p * robust)
-        *stats, loo = linearised_statistics(
+        *stats, loo, ratios = linearised_statistics(
             An,
             Bn,
             X,
@@ -180,6 +180,7 @@ def refine_single(
             model_is_exact=weighting != "paper",
             leave_one_out=leave_one_out,
             n_eff=n_eff,
+            estimated_scales=weighting == "auto" and loss in ("squared", "trimmed"),
         )
         held_out_errors = None
         if leave_one_out is not False:
@@ -208,7 +209,8 @@ def refine_single(
             else:
                 pooled = [trimmed_mean(e, used.astype(dtype)) for e in (omega_sq, rho_sq)]
                 held_out_errors = jnp.stack(pooled)
-        return (X, Z, robust, steps, result, *stats, jnp.stack([vt, vr])), held_out_errors
+        variances = jnp.stack([vt, vr]) * ratios
+        return (X, Z, robust, steps, result, *stats, variances), held_out_errors
 
     # The trimmed loss starts from the poses `inliers` marks; the others from all poses.
     start_weights = jnp.ones(n, dtype)

@@ -12,10 +12,33 @@ from ._loop import log_residuals_and_jacobian_at_start, residuals
 from ._paper import paper_jacobian
 
 
+def ridged_inverse(H):
+    """``(H + ridge I)^-1`` of a symmetric positive semi-definite 12 x 12 ``H``, the ridge
+    ``1e-12`` of its largest diagonal entry (at least 16 eps: :func:`relative_ridge`), by
+    Cholesky in array operations: no LAPACK kernel that could run beside another batched one
+    (docs/design-refinement.md)."""
+    dtype = H.dtype
+    Hs = 0.5 * (H + H.T)
+    ridge = relative_ridge(dtype, base=1e-12) * jnp.max(jnp.diagonal(Hs)) + jnp.finfo(dtype).tiny
+    eye = jnp.eye(H.shape[-1], dtype=dtype)
+    R_H = upper_cholesky(Hs + ridge * eye)
+    return jax.vmap(partial(cholesky_solve, R_H))(eye)  # rows = columns: symmetric
+
+
 def linearised_statistics(
-    A, B, X, Z, W, w, model_is_exact: bool, leave_one_out: bool | Array = False, n_eff=None
+    A,
+    B,
+    X,
+    Z,
+    W,
+    w,
+    model_is_exact: bool,
+    leave_one_out: bool | Array = False,
+    n_eff=None,
+    estimated_scales: bool = False,
 ):
-    """``(H, Cov, objective, loo)`` of the whitened, weighted problem linearised at ``(X, Z)``.
+    """``(H, Cov, objective, loo, ratios)`` of the whitened, weighted problem linearised at
+    ``(X, Z)``.
 
     ``H = sum_i J_i^T J_i`` over the per-pose residual Jacobians with respect to the
     right-multiplied tangent ``(dx, dz)``. ``Cov = H^-1 M H^-1`` with
@@ -49,22 +72,31 @@ def linearised_statistics(
             n_used - 12.0 / k, 1.0
         )
         M = pairwise_sum(matmul(Jt, matmul(S, J)), 0)
-    # Inverse by Cholesky with a ridge of 1e-12 of the largest diagonal entry (at least 16
-    # eps: relative_ridge), in array operations: no LAPACK kernel that could run beside
-    # another batched one (docs/design-refinement.md).
-    Hs = 0.5 * (H + H.T)
-    relative = relative_ridge(dtype, base=1e-12)
-    ridge = relative * jnp.max(jnp.diagonal(Hs)) + jnp.finfo(dtype).tiny
-    eye = jnp.eye(12, dtype=dtype)
-    R_H = upper_cholesky(Hs + ridge * eye)
-    H_inv = jax.vmap(partial(cholesky_solve, R_H))(eye)  # rows = columns: H_inv is symmetric
+    H_inv = ridged_inverse(H)
     cov = matmul(matmul(H_inv, M), H_inv)
+    ratios = jnp.ones(2, dtype)
+    H_fit_inv = H_inv
+    if estimated_scales:
+        groups = (slice(0, 3), slice(3, 6))
+        lev_diag = jnp.sum(matmul(J, H_inv) * J, axis=-1)  # (n, 6): diag(J_i H^-1 J_i^T)
+        dims = 3.0 * pairwise_sum(w)
+        nu = jnp.stack([dims - pairwise_sum(pairwise_sum(lev_diag[:, g], 0)) for g in groups])
+        chi = jnp.stack([pairwise_sum(pairwise_sum(resid[:, g] ** 2, 0)) for g in groups])
+        chi = jnp.maximum(chi, jnp.finfo(dtype).tiny)
+        factors = jnp.maximum(nu - 2.0, 1.0) / chi
+        H = sum(
+            f * pairwise_sum(matmul(Jt[:, :, g], J[:, g, :]), 0)
+            for f, g in zip(factors, groups, strict=True)
+        )
+        H_inv = ridged_inverse(H)
+        cov = H_inv
+        ratios = chi / jnp.maximum(nu, 1.0)
 
     def held_out():
         # (I - J_i H^-1 J_i^T) is positive semi-definite (leverages in [0, 1]): Cholesky
         # in array operations, pivots floored at eps (a pose of leverage 1 gets a huge,
         # finite error).
-        lev = matmul(matmul(J, H_inv), Jt)
+        lev = matmul(matmul(J, H_fit_inv), Jt)
         eps = jnp.finfo(dtype).eps
         R = jax.vmap(partial(upper_cholesky, floor=eps))(jnp.eye(k, dtype=dtype)[None] - lev)
         loo = jax.vmap(cholesky_solve)(R, resid)
@@ -76,4 +108,4 @@ def linearised_statistics(
         loo = held_out()
     elif leave_one_out is not False:
         loo = jax.lax.cond(leave_one_out, held_out, lambda: jnp.zeros_like(resid))
-    return H, 0.5 * (cov + cov.T), pairwise_sum(resid**2, None), loo
+    return H, 0.5 * (cov + cov.T), pairwise_sum(resid**2, None), loo, ratios
