@@ -6,8 +6,9 @@ Paper-protocol problems (:func:`jaxcal.simulate_batch`, the paper's noise on ``A
 for ``n`` = 3 to 30. Each problem is refined with ``calibrate``'s default options (automatic
 noise scales, the frame chosen, the trimmed loss with the consensus inliers where ``n >=
 MIN_ROBUST_POSES``) by :func:`jaxcal.refine` from six starts: the four linear solutions
-(dual quaternion, Kronecker, Zhuang, Shah), the consensus and the truth. Two fits *agree*
-when each of ``R_X``, ``t_X``, ``R_Z``, ``t_Z`` differs by less than ``TOLERANCE`` of its
+(dual quaternion, Kronecker, Zhuang, Shah), the consensus and the truth (the consensus and
+its inliers of the problem padded as ``calibrate`` pads it: ``calibrate``'s). Two fits
+*agree* when each of ``R_X``, ``t_X``, ``R_Z``, ``t_Z`` differs by less than ``TOLERANCE`` of its
 one-sigma error (``calibrate``'s covariance). Printed per ``n``: the fraction of problems
 where every start agrees with the start from the truth, the fraction where
 ``calibrate(A, B)`` (the library's answer) agrees with it, how often a start chose another
@@ -56,6 +57,20 @@ def _sigmas(fit, ref, cal):
     return np.max(np.stack(d), axis=0)
 
 
+def _padded_consensus(A, B):
+    """:func:`jaxcal.consensus` of the problem as ``calibrate`` pads it (identity poses of
+    weight 0 up to :func:`jaxcal.refinement.pose_bucket`; the subsets drawn depend on the
+    padded size), cut back to ``n``: the start and inliers of ``calibrate``'s trimmed loss."""
+    n = A.shape[-3]
+    pad = jaxcal.refinement.pose_bucket(n) - n
+    eye = jnp.broadcast_to(jnp.eye(4, dtype=A.dtype), (*A.shape[:-3], pad, 4, 4))
+    w = jnp.concatenate([jnp.ones(A.shape[:-2]), jnp.zeros(eye.shape[:-2])], axis=-1)
+    cons = jaxcal.consensus(
+        jnp.concatenate([A, eye], axis=-3), jnp.concatenate([B, eye], axis=-3), weights=w
+    )
+    return cons.X, cons.Z, cons.inliers[..., :n]
+
+
 def measure(key, trials: int, n: int):
     p = jaxcal.simulate_batch(key, trials, n)
     A, B = p.A, p.B
@@ -64,8 +79,8 @@ def measure(key, trials: int, n: int):
     t_err = lambda c: np.linalg.norm(np.asarray(c.X[..., :3, 3] - p.X[..., :3, 3]), axis=-1)  # noqa: E731
     starts = {m: jaxcal.LINEAR_METHODS[m](A, B) for m in METHODS}
     if n >= MIN_ROBUST_POSES:
-        cons = jaxcal.consensus(A, B)
-        starts["consensus"], inliers = (cons.X, cons.Z), cons.inliers
+        X_c, Z_c, inliers = _padded_consensus(A, B)
+        starts["consensus"] = (X_c, Z_c)
     else:
         inliers = jnp.ones(A.shape[:-2], bool)
     starts["truth"] = (p.X, p.Z)

@@ -79,6 +79,26 @@ def test_noise_free_refinement_is_exact_and_finite(weighting):
             assert jnp.all(jnp.isfinite(leaf))
 
 
+def test_default_refinement_reaches_one_optimum_from_every_start():
+    """calibrate's default refinement (trimmed loss, scales estimated, frame chosen) of 24
+    paper-protocol problems of 5 poses reaches the same noise frame and the same X, Z from
+    the four linear starts and from the truth: the frame is chosen from fits that start at
+    the Kronecker solution, and the chosen frame's second round takes its whitening from
+    there (before, from some start every one of the 24 ended more than 1e-8 deg or 1e-7 mm
+    from the fit from the truth)."""
+    p = jaxcal.simulate_batch(jax.random.key(21), 24, 5)
+    fn = jax.jit(lambda A, B, X0, Z0: jaxcal.refine(A, B, X0, Z0, loss="trimmed", check=False))
+    starts = [jaxcal.LINEAR_METHODS[m](p.A, p.B) for m in helpers.METHOD_NAMES]
+    truth = fn(p.A, p.B, p.X, p.Z)
+    for (X0, Z0), name in zip(starts, helpers.METHOD_NAMES, strict=True):
+        r = fn(p.A, p.B, X0, Z0)
+        np.testing.assert_array_equal(r.noise_frame, truth.noise_frame, err_msg=name)
+        for T, T_truth in ((r.X, truth.X), (r.Z, truth.Z)):
+            rot_deg, trans = _errors(T, T_truth)
+            print(f"{name}: largest difference {rot_deg.max():.1e} deg, {trans.max():.1e} mm")
+            assert rot_deg.max() < 1e-8 and trans.max() < 1e-7, name
+
+
 @pytest.mark.slow
 def test_same_minimum_from_linear_and_from_truth(noisy_batch):
     """The paper's E reaches the same minimum from every linear start and from the truth."""

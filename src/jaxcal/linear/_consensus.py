@@ -12,7 +12,7 @@ from ..geometry._linalg import matmul, matvec, pairwise_sum
 from ..geometry._so3 import safe_norm, so3_log
 from ..geometry._validate import drop_unused_poses, is_traced
 from ._dual_quaternion import _dual_quaternion_single
-from ._kronecker import _kronecker_single, check_robot_translations
+from ._kronecker import check_robot_translations, kronecker_single
 from ._shah import _shah_single
 from ._solution import prepare_pose_pairs, translation_scale
 from ._zhuang import _zhuang_single
@@ -20,7 +20,7 @@ from ._zhuang import _zhuang_single
 #: The single-problem solvers ``(A, B, w) -> (X, Z)`` behind :data:`jaxcal.LINEAR_METHODS`.
 _SOLVERS = {
     "dual_quaternion": _dual_quaternion_single,
-    "kronecker": _kronecker_single,
+    "kronecker": kronecker_single,
     "zhuang": _zhuang_single,
     "shah": _shah_single,
 }

@@ -156,7 +156,9 @@ def _unprojected_solution(A, B, w):
     return x, z, t * s, moments
 
 
-def _kronecker_single(A, B, w):
+def kronecker_single(A, B, w):
+    """:func:`kronecker` of one problem ``(n, 4, 4), (n, 4, 4), (n,)`` (poses of weight 0
+    finite), unvalidated: ``(X, Z)``."""
     x, z, _, moments = _unprojected_solution(A, B, w)
     R_X, R_Z = project_to_so3(jnp.stack([_unvec(x), _unvec(z)]))  # array operations only
     t_X, t_Z = translations_given_rotation(A, B, R_Z, w, moments)
@@ -212,7 +214,7 @@ def kronecker(
     if check:
         A, B, w = prepare_pose_pairs(A, B, True, weights)
         check_robot_translations(A, B, w)
-    return solve_batched(_kronecker_single, A, B, False, weights)
+    return solve_batched(kronecker_single, A, B, False, weights)
 
 
 #: :func:`kronecker` refuses poses whose ``A`` translations have an RMS length below this

@@ -13,7 +13,11 @@ loop error ``E_i = (Z B_i)^-1 A_i X``; ``||A_i X - Z B_i||_F = ||E_i - I||_F`` e
 - ``weighting="auto"``: the same whitening with the two scales estimated from the residuals,
   re-estimated for ``rounds`` rounds; with ``noise_frame=None`` the frame whose first-round
   fit has the smallest leave-one-out rotation error (ties within :data:`FRAME_TIE`: the
-  smallest translation error) is kept.
+  smallest translation error) is kept. With the squared and trimmed losses the first
+  rounds start at the Kronecker solution of the poses they fit, not at ``(X0, Z0)``, and
+  the chosen frame's second round takes its scales and weights from its first round's
+  fit and solves from ``(X0, Z0)``: frame, scales and optimum are the same from every start
+  that reaches the basin.
 
 Robust losses reweight poses each round by ``w_i = psi(u_i) / u_i`` (``u_i`` the whitened
 residual norm; Huber or Cauchy), with the noise scales from the median residual of the poses

@@ -8,6 +8,7 @@ import jax.numpy as jnp
 
 from ..geometry._linalg import matmul, matvec, pairwise_sum
 from ..geometry._se3 import se3_inverse, se3_log
+from ..linear._kronecker import kronecker_single
 from ..linear._solution import translation_scale
 from ._loop import (
     TRANSLATION_ENTRY,
@@ -140,9 +141,10 @@ def refine_single(
         u = jnp.sqrt(pairwise_sum(r**2 / block[None, :]) + floor)
         return jax.lax.rsqrt(block)[None, :, None] * AdG, u, (vt, vr)
 
-    def one_round(onehot, carry, limit=None):
-        """Scales re-estimated at ``carry``, then one LM solve (``limit``: a traced step
-        limit below ``max_steps``, see :func:`solve_round`)."""
+    def one_round(onehot, carry, limit=None, start=None):
+        """Scales (and robust weights) re-estimated at ``carry``, then one LM solve from
+        ``start`` (``(X, Z)``, default ``carry``'s; ``limit``: a traced step limit below
+        ``max_steps``, see :func:`solve_round`)."""
         X, Z, robust, steps = carry  # robust: the robust loss's weights (1: squared)
         W, u, _ = whitening(onehot, X, Z, p * robust)
         if loss != "squared":
@@ -155,6 +157,7 @@ def refine_single(
             else:
                 robust = robust_weights(u, loss, loss_scale)
         w = p * robust
+        X, Z = (X, Z) if start is None else start
         X, Z, num, result = solve_round(An, Bn, X, Z, W, jnp.sqrt(w), max_steps, limit)
         return (X, Z, robust, steps + num), result
 
@@ -222,19 +225,31 @@ def refine_single(
         # FRAME_CHOICE_STEPS LM steps when more rounds follow; keep the frame whose fit
         # predicts held-out rotations best (leave-one-out rotation loop errors, the same
         # quantity in every frame); among fits within FRAME_TIE of the best, the one with the
-        # smallest held-out translation error. With the squared loss the other rounds run in
-        # that frame only; a robust loss runs all rounds in every frame before choosing.
+        # smallest held-out translation error. With the squared and trimmed losses the first
+        # rounds start at the Kronecker solution of the poses of the first round, not at
+        # (X0, Z0), and the other rounds run in the chosen frame only, the first of them with
+        # the scales and weights of the chosen frame's first fit, solved from (X0, Z0):
+        # every start then meets the same sequence of whitenings, and the same optimum. A
+        # robust loss runs all rounds in every frame from (X0, Z0) before choosing.
         # All of it is one scan over stages (one compiled LM loop; the step limit is traced,
-        # StepLimit): stages 0 .. 4 per_frame - 1 run the first rounds frame after frame
-        # (each frame from the start), the stages after them the chosen frame's other
-        # rounds. See docs/design-refinement.md.
+        # StepLimit): stages 0 .. 4 per_frame - 1 run the first rounds frame after frame,
+        # the stages after them the chosen frame's other rounds. See
+        # docs/design-refinement.md.
+        canonical = loss in ("squared", "trimmed") and n_rounds > 0
         first = min(n_rounds, 1) if loss in ("squared", "trimmed") else n_rounds
-        after = n_rounds - first
+        after = max(n_rounds - 1, 1) if canonical else n_rounds - first  # rounds=1: one
         per_frame = max(first, 1)  # no refinement (n_rounds = 0): one stage per frame, no LM
         n_stages = 4 * per_frame + after
         # A first round followed by others need not converge: FRAME_CHOICE_STEPS LM steps.
         choice_steps = min(max_steps, FRAME_CHOICE_STEPS) if after > 0 else max_steps
         eye = jnp.eye(4, dtype=dtype)
+        choice_start = init[:3]
+        if canonical:
+            # After the start exists (a barrier): the linear solvers' LAPACK kernels run one
+            # after the other (docs/design-refinement.md). No derivative: the choice is discrete.
+            Ac, Bc, _ = jax.lax.optimization_barrier((An, Bn, (X0n, Z0n)))
+            Xc, Zc = kronecker_single(*jax.lax.stop_gradient((Ac, Bc, p * start_weights)))
+            choice_start = (orthonormal_rotations(Xc), orthonormal_rotations(Zc), start_weights)
 
         def choose(held_out_errors):  # frames not fitted yet hold inf
             rot, trans = held_out_errors[:, 0], held_out_errors[:, 1]
@@ -245,12 +260,15 @@ def refine_single(
             current, fits, held_out_errors = state
             choosing = i < 4 * per_frame
             f = jnp.where(choosing, i // per_frame, choose(held_out_errors))
-            fresh = choosing & (i % per_frame == 0)  # a frame's first round starts at init
-            start = select(fresh, init[:3], current[:3])
+            fresh = choosing & (i % per_frame == 0)  # a frame's first round
+            start = select(fresh, choice_start, current[:3])
             carry, result = (*start, current[3]), no_solve()  # steps: summed over stages
             if n_rounds > 0:
                 limit = jnp.where(choosing, choice_steps, max_steps)
-                carry, result = one_round(eye[f], carry, limit)
+                # The chosen frame's first round: scales and weights of its first round's
+                # fit, the solve from (X0, Z0).
+                start = select(i == 4 * per_frame, init[:2], carry[:2]) if canonical else None
+                carry, result = one_round(eye[f], carry, limit, start)
             # The fit's outputs after a frame's first rounds (slot f) and after the last
             # stage (slot 4); the held-out errors of the former choose the frame.
             ends_frame = choosing & (i % per_frame == per_frame - 1)
