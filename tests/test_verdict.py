@@ -37,13 +37,16 @@ def _one_axis_problem(key):
 
 @pytest.fixture(scope="module")
 def cals():
-    """One batch (one compile): a one-axis set, a well-posed set, a noise-free one."""
+    """One batch (one compile): a one-axis set, a well-posed set, a noise-free one, and three
+    stations of a well-posed set (the other poses of weight 0)."""
     A1, B1, X1 = _one_axis_problem(jax.random.key(1))
     good = jaxcal.simulate_problem(jax.random.key(2), N)
     exact = jaxcal.simulate_problem(jax.random.key(3), N, noise=jaxcal.NO_NOISE)
-    A = jnp.stack([A1, good.A, exact.A])
-    B = jnp.stack([B1, good.B, exact.B])
-    cal = jaxcal.calibrate(A, B, warn=False)
+    few = jaxcal.simulate_problem(jax.random.key(4), N)
+    A = jnp.stack([A1, good.A, exact.A, few.A])
+    B = jnp.stack([B1, good.B, exact.B, few.B])
+    weights = jnp.ones((4, N)).at[3, 3:].set(0.0)
+    cal = jaxcal.calibrate(A, B, weights=weights, warn=False)
     scale = pose_translation_scale(A, B)
     return SimpleNamespace(cal=cal, scale=scale, A=A, B=B, X_true=X1)
 
@@ -84,6 +87,19 @@ def test_well_posed_and_noise_free_sets_are_not_flagged(cals):
     assert float(np.max(_det(cals, 2).principal_std)) < 1e-3  # ~0 covariance
 
 
+def test_three_stations_leave_the_translation_noise_unknown(cals):
+    """With three stations the fit reproduces the translations exactly (their scale has no
+    degrees of freedom left), so the estimated scales say nothing about the translation
+    error: the covariance is finite but huge there, the set poorly determined, not degenerate
+    (before, the collapsed scale gave 1σ of nanometres; docs/design-refinement.md)."""
+    det = _det(cals, 3)
+    assert bool(det.poorly_determined)
+    assert jaxcal.status_names(cals.cal.status)[3] == "poorly_determined"
+    assert {"t_X.x", "t_X.y", "t_X.z"} <= set(weak_coordinate_names(det.weak))
+    assert np.isfinite(np.asarray(cals.cal.covariance[3])).all()
+    assert float(np.min(np.asarray(cals.cal.X_translation_std[3]))) > 1e3  # mm
+
+
 def test_bounds_are_settable(cals):
     assert bool(_det(cals, 1, max_translation_std=1e-6).poorly_determined)
     assert bool(_det(cals, 1, max_rotation_std_deg=1e-6).poorly_determined)
@@ -101,11 +117,11 @@ def test_jit_and_vmap_agree(cals):
     c = cals.cal
     batch = determination(c.covariance, c.X, c.Z, cals.scale)
     vmapped = jax.vmap(determination)(c.covariance, c.X, c.Z, cals.scale)
-    bound = jnp.asarray([1.0, 2.0, 3.0])
+    bound = jnp.asarray([1.0, 2.0, 3.0, 4.0])
     jitted = jax.jit(
         jax.vmap(lambda C, X, Z, s, b: determination(C, X, Z, s, max_rotation_std_deg=b))
     )(c.covariance, c.X, c.Z, cals.scale, bound)
-    for i in range(3):
+    for i in range(4):
         one = _det(cals, i, max_rotation_std_deg=float(bound[i]))
         for a, b in ((batch, _det(cals, i)), (vmapped, _det(cals, i)), (jitted, one)):
             for f in ("poorly_determined", "weak", "principal_weak"):

@@ -51,6 +51,18 @@ def linearised_statistics(
     ``(I - J_i H^-1 J_i^T)^-1 r_i``, divided by the square root of the pose weight (0 for a
     pose of weight 0); ``leave_one_out`` may be a traced flag (``lax.cond``: zeros where it is
     false).
+
+    ``estimated_scales`` (log residuals whose translation rows ``0:3`` and rotation rows
+    ``3:6`` were whitened by scales estimated from these residuals): each group ``g`` of
+    rows gets ``nu_g = 3 sum_i w_i - sum_i tr(P_g J_i H^-1 J_i^T P_g)`` degrees of freedom
+    (residual dimensions less the group's share of the hat matrix's trace, 12 in all), and
+    ``Cov`` is the inverse of the information whitened by the scales ``RSS_g / (nu_g - 2)``
+    instead: the covariance of the Student-t error that an estimated scale gives. A group of
+    ``nu_g <= 2`` (e.g. the translations of 3 poses, which the fit reproduces exactly) adds
+    no information to it, so what only that group determines gets a huge variance. ``H``
+    stays the whitening's. ``ratios``: ``(2,)``, the unbiased variances ``RSS_g / nu_g``
+    (``nu_g`` at least 1) over the whitening's (translation, rotation); ones without
+    ``estimated_scales``.
     """
     dtype = A.dtype
     args = (A, B, X, Z, W, jnp.sqrt(w))
@@ -75,7 +87,6 @@ def linearised_statistics(
     H_inv = ridged_inverse(H)
     cov = matmul(matmul(H_inv, M), H_inv)
     ratios = jnp.ones(2, dtype)
-    H_fit_inv = H_inv
     if estimated_scales:
         groups = (slice(0, 3), slice(3, 6))
         lev_diag = jnp.sum(matmul(J, H_inv) * J, axis=-1)  # (n, 6): diag(J_i H^-1 J_i^T)
@@ -83,20 +94,21 @@ def linearised_statistics(
         nu = jnp.stack([dims - pairwise_sum(pairwise_sum(lev_diag[:, g], 0)) for g in groups])
         chi = jnp.stack([pairwise_sum(pairwise_sum(resid[:, g] ** 2, 0)) for g in groups])
         chi = jnp.maximum(chi, jnp.finfo(dtype).tiny)
-        factors = jnp.maximum(nu - 2.0, 1.0) / chi
-        H = sum(
+        # A scale of nu_g <= 2 degrees of freedom has no finite Student-t variance: its rows
+        # then carry no information into the covariance.
+        factors = jnp.where(nu > 2.0, nu - 2.0, 0.0) / chi
+        H_t = sum(
             f * pairwise_sum(matmul(Jt[:, :, g], J[:, g, :]), 0)
             for f, g in zip(factors, groups, strict=True)
         )
-        H_inv = ridged_inverse(H)
-        cov = H_inv
+        cov = ridged_inverse(H_t)
         ratios = chi / jnp.maximum(nu, 1.0)
 
     def held_out():
         # (I - J_i H^-1 J_i^T) is positive semi-definite (leverages in [0, 1]): Cholesky
         # in array operations, pivots floored at eps (a pose of leverage 1 gets a huge,
         # finite error).
-        lev = matmul(matmul(J, H_fit_inv), Jt)
+        lev = matmul(matmul(J, H_inv), Jt)
         eps = jnp.finfo(dtype).eps
         R = jax.vmap(partial(upper_cholesky, floor=eps))(jnp.eye(k, dtype=dtype)[None] - lev)
         loo = jax.vmap(cholesky_solve)(R, resid)
