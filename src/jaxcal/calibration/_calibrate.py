@@ -4,6 +4,7 @@ import warnings
 from functools import partial
 
 import equinox as eqx
+import jax
 import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, ArrayLike, Bool, Float, Int
@@ -271,7 +272,10 @@ def _calibrate_jitted(A, B, pose_weights, bounds, method: str, **options) -> Cal
     X0, Z0 = LINEAR_METHODS[method](As, Bs, weights=pose_weights, check=False)
     inliers = None
     if options["loss"] != "squared" and options["max_steps"] > 0:
-        start = consensus_single(As, Bs, pose_weights)
+        # After the linear start exists (a barrier): no two batched LAPACK kernels run at once
+        # (docs/design-refinement.md, "No two batched LAPACK kernels at once").
+        Ac, Bc, _ = jax.lax.optimization_barrier((As, Bs, (X0, Z0)))
+        start = consensus_single(Ac, Bc, pose_weights)
         enough = jnp.sum(pose_weights > 0) >= MIN_ROBUST_POSES
         X0, Z0 = jnp.where(enough, start.X, X0), jnp.where(enough, start.Z, Z0)
         inliers = start.inliers | ~enough
@@ -281,7 +285,9 @@ def _calibrate_jitted(A, B, pose_weights, bounds, method: str, **options) -> Cal
     rel, mask, degenerate = _unobservable(ref.information, s)
     rX, tX, rZ, tZ = _std_from_cov(ref.covariance, ref.X, ref.Z)
     pstatus = pose_pairs_status(A, B, weights=pose_weights)
-    det = determination(ref.covariance, ref.X, ref.Z, s, **bounds)
+    # The verdict's eigh after the information's (a barrier, as above).
+    cov, _ = jax.lax.optimization_barrier((ref.covariance, rel))
+    det = determination(cov, ref.X, ref.Z, s, **bounds)
     status = _combine_status(ref.result, degenerate, pstatus, det.poorly_determined)
     cal = Calibration(
         X=ref.X,
