@@ -202,7 +202,7 @@ def test_leave_one_out_under_a_traced_flag():
     cases = [(plain(jnp.asarray(wanted)), wanted) for wanted in (True, False)]
     cases += [(jax.tree_util.tree_map(lambda x, i=i: x[i], mapped), i == 0) for i in (0, 1)]
     for out, wanted in cases:
-        expected = (*static[:3], static[3] if wanted else jnp.zeros_like(static[3]))
+        expected = (*static[:3], static[3] if wanted else jnp.zeros_like(static[3]), static[4])
         for got, ref in zip(out, expected, strict=True):
             scale = float(jnp.max(jnp.abs(ref))) if jnp.any(ref) else 1.0
             np.testing.assert_allclose(got, ref, rtol=0, atol=1e-13 * scale)
