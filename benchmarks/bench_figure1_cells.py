@@ -13,9 +13,7 @@ paper E. A cell is *worse* where the default's median exceeds paper E's; the sum
 them, and those where it exceeds it by more than 5%.
 """
 
-import argparse
 import time
-from pathlib import Path
 
 import jax
 import numpy as np
@@ -23,7 +21,7 @@ import numpy as np
 jax.config.update("jax_enable_x64", True)
 
 import jaxcal  # noqa: E402
-from _tables import write_table  # noqa: E402
+from _tables import table_arguments, write_table  # noqa: E402
 
 NS = (3, 5, 10, 15, 20, 25, 30)
 CONDITIONS = ("A", "B", "AB")
@@ -63,15 +61,7 @@ HEADER = (
 
 
 def main():
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--trials", type=int, default=1000)
-    parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--ns", default=",".join(map(str, NS)))
-    parser.add_argument(
-        "--output", default=str(Path(__file__).parent / "results" / "figure1_cells.md")
-    )
-    args = parser.parse_args()
-    ns = [int(v) for v in args.ns.split(",")]
+    args, ns = table_arguments(__doc__, "figure1_cells.md", 1000, NS)
     lines = [
         "# Figure 1 cell by cell: the default against the LM on the paper's E",
         "",

@@ -17,9 +17,7 @@ problems, the default's cost against ``loss="squared"``: how many problems had a
 dropped, and the ratio of the median and of the mean ``t_X`` error (default / squared).
 """
 
-import argparse
 import time
-from pathlib import Path
 
 import jax
 import jax.numpy as jnp
@@ -28,7 +26,7 @@ import numpy as np
 jax.config.update("jax_enable_x64", True)
 
 import jaxcal  # noqa: E402
-from _tables import write_table  # noqa: E402
+from _tables import table_arguments, write_table  # noqa: E402
 from jaxcal.refinement._noise import MIN_ROBUST_POSES  # noqa: E402
 
 METHODS = ("dual_quaternion", "kronecker", "zhuang", "shah")
@@ -128,15 +126,7 @@ def row(n, r):
 
 
 def main():
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--trials", type=int, default=1000)
-    parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--ns", default=",".join(map(str, NS)))
-    parser.add_argument(
-        "--output", default=str(Path(__file__).parent / "results" / "start_agreement.md")
-    )
-    args = parser.parse_args()
-    ns = [int(v) for v in args.ns.split(",")]
+    args, ns = table_arguments(__doc__, "start_agreement.md", 1000, NS)
     lines = [
         "# Start agreement of the default refinement",
         "",
