@@ -316,9 +316,9 @@ def test_nees_estimated_scales_in_the_noise_frame():
 def test_nees_auto_noise_scales():
     """Covariance honesty of the default (noise scales estimated, frame chosen; noise on A and B).
 
-    Measured mean NEES 13.51 (median 12.2). With the frame stated (``"X.source"``) it was
-    12.87; with the frame chosen by the in-sample rotation misfit (before the leave-one-out
-    criterion) 16.1.
+    Measured with the plug-in scales, before the Student-t covariance: mean NEES 13.51
+    (median 12.2); with the frame stated (``"X.source"``) 12.87; with the frame chosen by the
+    in-sample rotation misfit (before the leave-one-out criterion) 16.1.
     """
     A, B, X, Z = _problems(jax.random.key(12), 500, 20, 0.004, 0.4, side="AB")
     fn = jax.jit(lambda A, B: jaxcal.calibrate(A, B, check=False, warn=False))
