@@ -270,16 +270,36 @@ def _calibrate_jitted(A, B, pose_weights, bounds, method: str, **options) -> Cal
     A, B, pose_weights = primal_barrier((A, B, pose_weights))
     As, Bs = drop_unused_poses(A, B, pose_weights)
     X0, Z0 = LINEAR_METHODS[method](As, Bs, weights=pose_weights, check=False)
+    # Each LAPACK solve after the one before (a barrier): no two batched LAPACK kernels run
+    # at once (docs/design-refinement.md, "No two batched LAPACK kernels at once").
+    frame_start = (X0, Z0)  # refine's frame choice starts at the Kronecker solution
+    if method != "kronecker" and _chooses_frame(options):
+        Ac, Bc, _ = jax.lax.optimization_barrier((As, Bs, (X0, Z0)))
+        frame_start = LINEAR_METHODS["kronecker"](Ac, Bc, weights=pose_weights, check=False)
+        frame_start = tuple(frame_start)
     inliers = None
     if options["loss"] != "squared" and options["max_steps"] > 0:
-        # After the linear start exists (a barrier): no two batched LAPACK kernels run at once
-        # (docs/design-refinement.md, "No two batched LAPACK kernels at once").
-        Ac, Bc, _ = jax.lax.optimization_barrier((As, Bs, (X0, Z0)))
+        Ac, Bc, _ = jax.lax.optimization_barrier((As, Bs, (X0, Z0, frame_start)))
         start = consensus_single(Ac, Bc, pose_weights)
         enough = jnp.sum(pose_weights > 0) >= MIN_ROBUST_POSES
         X0, Z0 = jnp.where(enough, start.X, X0), jnp.where(enough, start.Z, Z0)
+        # From MIN_ROBUST_POSES poses on, the consensus's last refit is the Kronecker
+        # solution of its inliers.
+        frame_start = tuple(
+            jnp.where(enough, a, b) for a, b in zip((X0, Z0), frame_start, strict=True)
+        )
         inliers = start.inliers | ~enough
-    ref = refine(As, Bs, X0, Z0, weights=pose_weights, inliers=inliers, check=False, **options)
+    ref = refine(
+        As,
+        Bs,
+        X0,
+        Z0,
+        weights=pose_weights,
+        inliers=inliers,
+        frame_start=frame_start,
+        check=False,
+        **options,
+    )
     res = pose_residuals(A, B, ref.X, ref.Z)
     s = translation_scale(As, Bs, pose_weights)
     rel, mask, degenerate = _unobservable(ref.information, s)
@@ -313,6 +333,18 @@ def _calibrate_jitted(A, B, pose_weights, bounds, method: str, **options) -> Cal
         method=method,
     )
     return primal_barrier(cal)
+
+
+def _chooses_frame(options) -> bool:
+    """Whether :func:`jaxcal.refine` with these options chooses the noise frame from first
+    rounds started at the Kronecker solution (its ``frame_start``)."""
+    return (
+        options["weighting"] == "auto"
+        and options["noise_frame"] is None
+        and options["loss"] in ("squared", "trimmed")
+        and options["max_steps"] > 0
+        and options["rounds"] > 0
+    )
 
 
 class DegenerateCalibrationWarning(UserWarning):

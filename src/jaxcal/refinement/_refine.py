@@ -181,6 +181,7 @@ def refine(
     max_steps: int = 100,
     weights: Float[ArrayLike, "..."] | None = None,
     inliers: Bool[ArrayLike, "..."] | None = None,
+    frame_start: tuple | None = None,
     check: bool = True,
 ) -> Refinement:
     """Refine ``(X0, Z0)`` by Levenberg--Marquardt on SE(3) (see the module docstring).
@@ -204,6 +205,12 @@ def refine(
       positive weight).
     - `inliers`: ``(..., n)`` bools, the poses whose median residual gives a robust loss's
       noise scales (default all; e.g. :func:`jaxcal.consensus`'s ``inliers``).
+    - `frame_start`: ``(X, Z)``, each ``(..., 4, 4)``: where the first rounds of the frame
+      choice start (``weighting="auto"``, ``noise_frame=None``, the squared and trimmed
+      losses; ignored otherwise). Default ``None``: the Kronecker solution
+      (:func:`jaxcal.kronecker`) of the poses of the first round (for the trimmed loss from
+      ``MIN_ROBUST_POSES`` poses on, the `inliers`), solved here. A caller that has
+      that solution already (:func:`jaxcal.calibrate`) passes it.
     - `check`: validate the poses and weights (``ValueError`` naming the pose; skipped for
       traced values).
 
@@ -244,6 +251,14 @@ def refine(
     inlier_weights = shared_weights(inlier_mask(inliers, A, check), inliers, batch)
     A, B, pose_weights = pad_poses(A, B, pose_weights, pose_bucket(n))
     inlier_weights = pad_weights(inlier_weights, pose_bucket(n))
+    if frame_start is not None:
+        frame_start = tuple(jnp.asarray(T, A.dtype) for T in frame_start)
+        if check and (len(frame_start) != 2 or any(T.shape[-2:] != (4, 4) for T in frame_start)):
+            raise ValueError("frame_start must be a pair (X, Z) of (..., 4, 4) transforms")
+        (Xf, xf_axis), (Zf, zf_axis) = (shared_or_batched(T, 2, batch) for T in frame_start)
+        frame_start, f_axes = (Xf, Zf), (xf_axis, zf_axis)
+    else:
+        f_axes = None
     (X0, x_axis), (Z0, z_axis), w_axis = (
         shared_or_batched(X0, 2, batch),
         shared_or_batched(Z0, 2, batch),
@@ -259,8 +274,9 @@ def refine(
         frame=None if noise_frame is None else NOISE_FRAMES.index(noise_frame),
     )
     i_axis = None if inlier_weights.ndim == 1 else 0
-    in_axes = (0, 0, x_axis, z_axis, w_axis, i_axis, None)
-    out = over_batch(solve, len(batch), in_axes)(A, B, X0, Z0, pose_weights, inlier_weights, sigmas)
+    in_axes = (0, 0, x_axis, z_axis, w_axis, i_axis, None, f_axes)
+    args = (A, B, X0, Z0, pose_weights, inlier_weights, sigmas, frame_start)
+    out = over_batch(solve, len(batch), in_axes)(*args)
     return eqx.tree_at(lambda r: r.weights, out, out.weights[..., :n])
 
 
@@ -275,13 +291,16 @@ def inlier_mask(inliers, A, check: bool):
 
 
 @eqx.filter_jit
-def _refine_jitted(A, B, X0, Z0, pose_weights, inliers, sigmas, **options) -> Refinement:
+def _refine_jitted(
+    A, B, X0, Z0, pose_weights, inliers, sigmas, frame_start, **options
+) -> Refinement:
     """:func:`refine` of one problem after validation and padding: one jitted program per
     pose bucket, dtype and set of ``options`` (static)."""
     # Barriers: inlined into a caller's jit, the program is compiled as it is alone (XLA
     # would otherwise fold the padding's constant poses into it and round differently).
-    args = primal_barrier((A, B, X0, Z0, pose_weights, inliers, sigmas))
-    A, B, X0, Z0, pose_weights, inliers, sigmas = args
+    args = primal_barrier((A, B, X0, Z0, pose_weights, inliers, sigmas, frame_start))
+    A, B, X0, Z0, pose_weights, inliers, sigmas, frame_start = args
     A, B = drop_unused_poses(A, B, pose_weights)
-    out = Refinement(*refine_single(A, B, X0, Z0, pose_weights, inliers, sigmas, **options))
+    args = (A, B, X0, Z0, pose_weights, inliers, sigmas, frame_start)
+    out = Refinement(*refine_single(*args, **options))
     return primal_barrier(out)

@@ -48,6 +48,7 @@ def refine_single(
     pose_weights,
     inliers,
     sigmas,
+    frame_start=None,
     *,
     weighting: Weighting,
     loss: Loss,
@@ -63,7 +64,9 @@ def refine_single(
     - `A`, `B`: ``(n, 4, 4)`` poses; `X0`, `Z0`: the start; `pose_weights`: ``(n,)``, 0
       for a pose left out; `inliers`: ``(n,)`` 0/1, the poses whose residuals give a robust
       loss's noise scales (all 0: the poses in use); `sigmas`: ``(translation, rotation)``
-      noise scales for ``weighting="given"``.
+      noise scales for ``weighting="given"``; `frame_start`: ``(X, Z)``, the start of the
+      frame choice's first rounds (squared and trimmed losses), or ``None`` for the
+      Kronecker solution of the poses of the first round, solved here.
     - the keywords: :func:`jaxcal.refine`'s options (``frame`` an index into
       :data:`jaxcal.NOISE_FRAMES` or ``None`` to choose it; ``rounds``, ``max_steps``
       ints, ``loss_scale`` a float).
@@ -245,10 +248,14 @@ def refine_single(
         eye = jnp.eye(4, dtype=dtype)
         choice_start = init[:3]
         if canonical:
-            # After the start exists (a barrier): the linear solvers' LAPACK kernels run one
-            # after the other (docs/design-refinement.md). No derivative: the choice is discrete.
-            Ac, Bc, _ = jax.lax.optimization_barrier((An, Bn, (X0n, Z0n)))
-            Xc, Zc = kronecker_single(*jax.lax.stop_gradient((Ac, Bc, p * start_weights)))
+            # No derivative: the choice is discrete.
+            if frame_start is None:
+                # After the start exists (a barrier): the linear solvers' LAPACK kernels run
+                # one after the other (docs/design-refinement.md).
+                Ac, Bc, _ = jax.lax.optimization_barrier((An, Bn, (X0n, Z0n)))
+                Xc, Zc = kronecker_single(*jax.lax.stop_gradient((Ac, Bc, p * start_weights)))
+            else:
+                Xc, Zc = (T.at[:3, 3].divide(s) for T in jax.lax.stop_gradient(frame_start))
             choice_start = (orthonormal_rotations(Xc), orthonormal_rotations(Zc), start_weights)
 
         def choose(held_out_errors):  # frames not fitted yet hold inf
