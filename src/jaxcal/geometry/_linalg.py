@@ -205,6 +205,20 @@ def cholesky_solve(R: Float[Array, "k k"], b: Float[Array, " k"]) -> Float[Array
     return jax.lax.fori_loop(0, k, backward, jnp.zeros_like(b))
 
 
+def ridged_inverse(H: Float[Array, "k k"], floor=None) -> Float[Array, "k k"]:
+    """``(H_s + ridge I)^-1`` of a symmetric positive semi-definite ``H``, ``H_s = (H + H^T) / 2``,
+    the ridge ``1e-12`` of its largest diagonal entry (at least 16 eps: :func:`relative_ridge`)
+    plus the smallest normal number, by :func:`upper_cholesky` (``floor`` as there) and
+    :func:`cholesky_solve`: array operations, no LAPACK kernel that could run beside another
+    batched one (docs/design-refinement.md)."""
+    dtype = H.dtype
+    Hs = 0.5 * (H + H.T)
+    ridge = relative_ridge(dtype, base=1e-12) * jnp.max(jnp.diagonal(Hs)) + jnp.finfo(dtype).tiny
+    eye = jnp.eye(H.shape[-1], dtype=dtype)
+    R_H = upper_cholesky(Hs + ridge * eye, floor=floor)
+    return jax.vmap(partial(cholesky_solve, R_H))(eye)  # rows = columns: symmetric
+
+
 def symmetric_3x3_adjugate(C: Float[Array, "*batch 3 3"]) -> tuple[Array, Array]:
     """``(adj C, det C)`` of symmetric 3 x 3 matrices by cofactors."""
     a, b, c = C[..., 0, 0], C[..., 0, 1], C[..., 0, 2]

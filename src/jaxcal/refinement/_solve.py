@@ -7,7 +7,7 @@ import jax
 import jax.numpy as jnp
 import optimistix as optx
 
-from ..geometry._linalg import cholesky_solve, matmul, relative_ridge, upper_cholesky
+from ..geometry._linalg import matmul, ridged_inverse
 from ..geometry._se3 import se3_exp
 from ._lm import StepLimit, levenberg_marquardt
 from ._loop import log_gauss_newton, residuals
@@ -101,15 +101,10 @@ def _at_optimum_jvp(primals, tangents):
         return log_gauss_newton(y_, a)[2]
 
     H = jax.jacfwd(gradient)(y, args)
-    H = 0.5 * (H + H.T)
     dg = jax.jvp(lambda a: gradient(y, a), (args,), (dargs,))[1]
     # Positive definite at a minimum; the ridge (as linearised_statistics') keeps a singular
-    # H (unobservable directions) finite. Array operations, no LAPACK kernel.
-    dtype = y.dtype
-    ridge = relative_ridge(dtype, base=1e-12) * jnp.max(jnp.diagonal(H)) + jnp.finfo(dtype).tiny
-    eye = jnp.eye(12, dtype=dtype)
-    R = upper_cholesky(H + ridge * eye, floor=jnp.finfo(dtype).tiny)
-    H_inv = jax.vmap(partial(cholesky_solve, R))(eye)  # rows = columns: H_inv is symmetric
+    # H (unobservable directions) finite, the floor a slightly indefinite one.
+    H_inv = ridged_inverse(H, floor=jnp.finfo(y.dtype).tiny)
     return y, -(H_inv @ dg)
 
 

@@ -7,22 +7,9 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array
 
-from ..geometry._linalg import cholesky_solve, matmul, pairwise_sum, relative_ridge, upper_cholesky
+from ..geometry._linalg import cholesky_solve, matmul, pairwise_sum, ridged_inverse, upper_cholesky
 from ._loop import log_residuals_and_jacobian_at_start, residuals
 from ._paper import paper_jacobian
-
-
-def ridged_inverse(H):
-    """``(H + ridge I)^-1`` of a symmetric positive semi-definite 12 x 12 ``H``, the ridge
-    ``1e-12`` of its largest diagonal entry (at least 16 eps: :func:`relative_ridge`), by
-    Cholesky in array operations: no LAPACK kernel that could run beside another batched one
-    (docs/design-refinement.md)."""
-    dtype = H.dtype
-    Hs = 0.5 * (H + H.T)
-    ridge = relative_ridge(dtype, base=1e-12) * jnp.max(jnp.diagonal(Hs)) + jnp.finfo(dtype).tiny
-    eye = jnp.eye(H.shape[-1], dtype=dtype)
-    R_H = upper_cholesky(Hs + ridge * eye)
-    return jax.vmap(partial(cholesky_solve, R_H))(eye)  # rows = columns: symmetric
 
 
 def linearised_statistics(
