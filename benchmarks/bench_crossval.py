@@ -30,6 +30,7 @@ REFINED = {
     "calibrate (paper E)": dict(weighting="paper"),
     "calibrate (cauchy)": dict(loss="cauchy"),
     "calibrate (squared)": dict(loss="squared"),
+    "calibrate (sensor)": dict(weighting="sensor"),
 }
 INITIALISER = "kronecker"
 

@@ -10,7 +10,8 @@ For each noise condition and ``n``, ``trials`` problems from :func:`jaxcal.simul
 (12-D, body-frame tangents ``(rho_X, omega_X, rho_Z, omega_Z)``, ``Cov`` the calibration's
 ``covariance``) is computed per problem. An honest covariance gives ``NEES ~ chi^2_12``:
 mean 12, median 11.34, 95% of the problems in ``[4.40, 23.34]``. Printed per row: mean,
-median and that fraction, for the default (``weighting="auto"``) and ``weighting="paper"``.
+median and that fraction, for the default (``weighting="auto"``), ``weighting="sensor"`` and
+``weighting="paper"``, and the mean errors of the default and of ``"sensor"``.
 
 Conditions (noise on A, on B, on both):
 
@@ -93,8 +94,23 @@ CONDITIONS = [
 ]
 HEADER = (
     "| noise | on | n | default: mean | median | in 95% interval "
-    "| paper E: mean | median | in 95% interval |\n|---|---|---|---|---|---|---|---|---|"
+    "| sensor: mean | median | in 95% interval "
+    "| paper E: mean | median | in 95% interval "
+    "| mean error default / sensor: R_X (deg) | t_X (mm) | R_Z (deg) | t_Z (mm) |\n"
+    "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"
 )
+
+
+def errors(cal, X, Z):
+    """Mean ``(R_X, t_X, R_Z, t_Z)`` errors (deg, mm) of the batch."""
+    out = []
+    for T, T_true in ((cal.X, X), (cal.Z, Z)):
+        d = np.asarray(jaxcal.se3_log(jaxcal.se3_inverse(T) @ T_true))
+        out += [np.degrees(np.linalg.norm(d[:, 3:], axis=-1)).mean()]
+        out += [
+            np.linalg.norm(np.asarray(T)[:, :3, 3] - np.asarray(T_true)[:, :3, 3], axis=-1).mean()
+        ]
+    return out
 
 
 FRAME_ROWS = {
@@ -163,9 +179,13 @@ def main():
         for j, n in enumerate(NS):
             key = jax.random.fold_in(jax.random.key(args.seed), 100 * i + j)
             A, B, X, Z = problems(key, args.trials, n, noise, side)
-            default = nees(jaxcal.calibrate(A, B, warn=False), X, Z)
+            cal = jaxcal.calibrate(A, B, warn=False)
+            sensor = jaxcal.calibrate(A, B, weighting="sensor", warn=False)
             paper = nees(jaxcal.calibrate(A, B, weighting="paper", warn=False), X, Z)
-            lines.append(f"| {noise} | {side} | {n} | {_cells(default)} | {_cells(paper)} |")
+            cells = " | ".join(_cells(v) for v in (nees(cal, X, Z), nees(sensor, X, Z), paper))
+            pairs = zip(errors(cal, X, Z), errors(sensor, X, Z), strict=True)
+            accuracy = " | ".join(f"{a:.4g} / {b:.4g}" for a, b in pairs)
+            lines.append(f"| {noise} | {side} | {n} | {cells} | {accuracy} |")
             print(lines[-1], flush=True)
     write_table(lines, output, t0)
 

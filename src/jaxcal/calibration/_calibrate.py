@@ -28,6 +28,7 @@ from ..refinement._refine import (
     shared_weights,
 )
 from ..refinement._residuals import pose_residuals
+from ..refinement._sensor import SETUPS
 from ._status import RESULTS
 from ._verdict import (
     MAX_RELATIVE_TRANSLATION_STD,
@@ -77,6 +78,7 @@ class Calibration(eqx.Module):
     noise_std: Float[Array, "*batch 2"]
     noise_frame: Int[Array, "*batch"]
     frame_held_out: Float[Array, "*batch 4 2"]
+    sensor_std: Float[Array, "*batch 6"]
     information_eigenvalues: Float[Array, "*batch 12"]
     unobservable: Bool[Array, "*batch 12"]
     poorly_determined_directions: Bool[Array, "*batch 12"]
@@ -166,6 +168,7 @@ def calibrate(
     rounds: int = 4,
     max_steps: int = 100,
     noise_frame: str | None = None,
+    setup: str = "eye-in-hand",
     weights: Float[ArrayLike, "..."] | None = None,
     check: bool = True,
     warn: bool = True,
@@ -219,6 +222,8 @@ def calibrate(
 
     if method not in LINEAR_METHODS:
         raise ValueError(f"method must be one of {sorted(LINEAR_METHODS)}, got {method!r}")
+    if setup not in SETUPS:
+        raise ValueError(f"setup must be one of {SETUPS}, got {setup!r}")
     A, B, pose_weights = prepare_pose_pairs(A, B, check, weights)
     options = dict(
         weighting=weighting,
@@ -229,6 +234,7 @@ def calibrate(
         rounds=int(rounds) if refine_solution else 0,
         max_steps=int(max_steps) if refine_solution else 0,
         noise_frame=noise_frame,
+        setup=setup,
     )
     n, batch = A.shape[-3], A.shape[:-3]
     pose_weights = shared_weights(pose_weights, weights, batch)
@@ -324,6 +330,7 @@ def _calibrate_jitted(A, B, pose_weights, bounds, method: str, **options) -> Cal
         noise_std=ref.noise_std,
         noise_frame=ref.noise_frame,
         frame_held_out=ref.frame_held_out,
+        sensor_std=ref.sensor_std,
         information_eigenvalues=rel,
         unobservable=mask,
         poorly_determined_directions=det.weak,

@@ -103,6 +103,21 @@ _FRAME_MEANING = {
 }
 
 
+def _sensor_lines(cal, units: str, scales: str) -> list[str]:
+    """The sensor noise model's lines: the estimated scales per sensor (1 sigma)."""
+    std = _get(cal, "sensor_std")
+    lines = [f"Noise:    sensor model, estimated; loop error RMS per coordinate {scales}"]
+    if std is not None:
+        deg = np.degrees
+        lines.append(
+            f"          robot (flange frame): rotation {deg(std[0]):.3g} deg, translation "
+            f"{std[1]:.3g} {units}; camera (camera frame): rotation {deg(std[2]):.3g} deg, "
+            f"translation {std[3]:.3g} {units} lateral, {std[4]:.3g} {units} along the "
+            f"optical axis; board (board frame): rotation {deg(std[5]):.3g} deg"
+        )
+    return lines
+
+
 def _noise_lines(cal, units: str, weighting: str | None = None) -> list[str]:
     """The noise model: scales per coordinate, frame, and the held-out errors that chose it."""
     from ..refinement._refine import NOISE_FRAMES
@@ -112,6 +127,8 @@ def _noise_lines(cal, units: str, weighting: str | None = None) -> list[str]:
         return []
     k = int(np.asarray(k))
     scales = f"rotation {np.degrees(std[1]):.3g} deg, translation {std[0]:.3g} {units}"
+    if k == -2:
+        return _sensor_lines(cal, units, scales)
     if k < 0:
         return [f"Noise:    unweighted E (the paper's); residual RMS per coordinate {scales}"]
     name = NOISE_FRAMES[k]

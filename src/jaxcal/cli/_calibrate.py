@@ -63,8 +63,11 @@ def _noise_options(args) -> tuple[str, str | None, tuple[float, float] | None]:
         return weighting, frame, (math.radians(r), t)
     if r is not None or t is not None:
         raise ValueError("--rotation-sigma / --translation-sigma need --weighting given")
-    if weighting == "paper" and frame is not None:
-        raise ValueError("--noise-frame has no effect with --weighting paper (no noise model)")
+    if weighting in ("paper", "sensor") and frame is not None:
+        raise ValueError(
+            f"--noise-frame has no effect with --weighting {weighting} "
+            "(paper: no noise model; sensor: each sensor's own frame)"
+        )
     return weighting, frame, None
 
 
@@ -233,9 +236,8 @@ def _calibrate_poses(
             weights = jnp.ones(n, jnp.float64).at[jnp.asarray(excluded)].set(0.0)
         if args.method == "kronecker" and not refine:
             _check_kronecker(A, B, weights)
-        cal = calibrate_with_settings(args.method, refine, args.loss, *noise)(
-            jnp.asarray(A, jnp.float64), jnp.asarray(B, jnp.float64), weights
-        )
+        settings = calibrate_with_settings(args.method, refine, args.loss, *noise, args.setup)
+        cal = settings(jnp.asarray(A, jnp.float64), jnp.asarray(B, jnp.float64), weights)
         cal = to_numpy(cal)
     frames = FRAMES[args.setup]
     report = format_report(

@@ -34,7 +34,7 @@ CAMERA_DIRECTIONS = ("cam<-board", "board<-cam")
 #: ``jaxcal.io.FORMATS``.
 FORMATS = ("npy", "npz", "txt", "csv", "json", "yaml")
 LOSSES = ("squared", "huber", "cauchy", "trimmed")
-WEIGHTINGS = ("auto", "given", "paper")
+WEIGHTINGS = ("auto", "given", "paper", "sensor")
 
 
 class _Parser(argparse.ArgumentParser):
@@ -285,7 +285,8 @@ def build_parser() -> argparse.ArgumentParser:
         default="auto",
         help="auto: rotation and translation noise scales estimated from the residuals; "
         "given: --rotation-sigma and --translation-sigma; paper: the unweighted "
-        "E = sum_i ||A_i X - Z B_i||_F^2 (default: %(default)s)",
+        "E = sum_i ||A_i X - Z B_i||_F^2; sensor: robot noise in the flange frame and "
+        "camera noise in the camera frame, their scales estimated (default: %(default)s)",
     )
     g.add_argument(
         "--noise-frame",

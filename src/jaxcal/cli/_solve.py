@@ -13,6 +13,7 @@ def calibrate_with_settings(
     weighting: str = "auto",
     noise_frame: str | None = None,
     sigmas: tuple[float, float] | None = None,
+    setup: str = "eye-in-hand",
 ):
     """:func:`jaxcal.calibrate` with these settings, as a function of ``(A, B, weights)``.
 
@@ -23,7 +24,7 @@ def calibrate_with_settings(
 
     - ``method``: the linear initialiser (a name of ``jaxcal.LINEAR_METHODS``).
     - ``refine_solution``: run the Levenberg--Marquardt refinement.
-    - ``loss``, ``weighting``, ``noise_frame``: as for :func:`jaxcal.calibrate`.
+    - ``loss``, ``weighting``, ``noise_frame``, ``setup``: as for :func:`jaxcal.calibrate`.
     - ``sigmas``: ``(rotation_sigma in rad, translation_sigma)`` for ``weighting="given"``.
 
     **Returns:** ``run(A, B, weights=None) -> jaxcal.Calibration``. Inputs must already be
@@ -43,6 +44,7 @@ def calibrate_with_settings(
             loss=loss,  # type: ignore[arg-type]
             weighting=weighting,  # type: ignore[arg-type]
             noise_frame=noise_frame,
+            setup=setup,
             rotation_sigma=rotation_sigma,
             translation_sigma=translation_sigma,
             weights=weights,

@@ -6,7 +6,7 @@ from typing import Literal
 import jax.numpy as jnp
 from jaxtyping import Array, Float
 
-Weighting = Literal["auto", "given", "paper"]
+Weighting = Literal["auto", "given", "paper", "sensor"]
 Loss = Literal["squared", "huber", "cauchy", "trimmed"]
 
 #: Fewer poses of positive weight than this: the robust losses start from the linear

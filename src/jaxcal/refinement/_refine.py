@@ -41,6 +41,7 @@ from ..geometry._validate import drop_unused_poses
 from ..linear._solution import prepare_pose_pairs
 from ._noise import LOSS_SCALES, NOISE_FRAMES
 from ._rounds import FRAME_TIE, refine_single
+from ._sensor import SETUPS
 
 __all__ = ["FRAME_TIE", "NOISE_FRAMES", "POSE_BUCKETS", "Refinement", "pose_bucket", "refine"]
 
@@ -163,6 +164,7 @@ class Refinement(eqx.Module):
     result: optx.RESULTS
     noise_frame: Int[Array, "*batch"]
     frame_held_out: Float[Array, "*batch 4 2"]
+    sensor_std: Float[Array, "*batch 6"]
 
 
 def refine(
@@ -182,6 +184,7 @@ def refine(
     weights: Float[ArrayLike, "..."] | None = None,
     inliers: Bool[ArrayLike, "..."] | None = None,
     frame_start: tuple | None = None,
+    setup: str = "eye-in-hand",
     check: bool = True,
 ) -> Refinement:
     """Refine ``(X0, Z0)`` by Levenberg--Marquardt on SE(3) (see the module docstring).
@@ -229,8 +232,12 @@ def refine(
     A, B, pose_weights = prepare_pose_pairs(A, B, check, weights)
     X0 = jnp.asarray(X0, A.dtype)
     Z0 = jnp.asarray(Z0, A.dtype)
-    if weighting not in ("auto", "given", "paper"):
-        raise ValueError(f"weighting must be 'auto', 'given' or 'paper', got {weighting!r}")
+    if weighting not in ("auto", "given", "paper", "sensor"):
+        raise ValueError(
+            f"weighting must be 'auto', 'given', 'paper' or 'sensor', got {weighting!r}"
+        )
+    if setup not in SETUPS:
+        raise ValueError(f"setup must be one of {SETUPS}, got {setup!r}")
     if weighting == "given" and noise_frame is None:
         noise_frame = "X.source"
     if noise_frame is not None and noise_frame not in NOISE_FRAMES:
@@ -272,6 +279,7 @@ def refine(
         rounds=int(rounds),
         max_steps=int(max_steps),
         frame=None if noise_frame is None else NOISE_FRAMES.index(noise_frame),
+        setup=setup,
     )
     i_axis = None if inlier_weights.ndim == 1 else 0
     in_axes = (0, 0, x_axis, z_axis, w_axis, i_axis, None, f_axes)

@@ -29,6 +29,14 @@ from ._noise import (
     trimmed_mean,
     weighted_median,
 )
+from ._sensor import (
+    ROTATION_SCALE,
+    initial_variances,
+    sensor_components,
+    sensor_covariance,
+    sensor_variances,
+    sensor_whitening,
+)
 from ._solve import no_solve, select, solve_round
 from ._statistics import linearised_statistics
 
@@ -56,6 +64,7 @@ def refine_single(
     rounds: int,
     max_steps: int,
     frame: int | None,
+    setup: str = "eye-in-hand",
 ):
     """The refinement of one problem (:func:`jaxcal.refine` after validation and padding).
 
@@ -101,7 +110,7 @@ def refine_single(
     # "paper": translation entries weighted by the data scale, so that the objective is E in
     # input units although the data are normalised.
     paper_weights = jnp.where(is_t, s, 1.0).astype(dtype)
-    adaptive = weighting == "auto" or loss != "squared"
+    adaptive = weighting in ("auto", "sensor") or loss != "squared"
     choose_frame = weighting == "auto" and frame is None
     n_rounds = (rounds if adaptive else 1) if max_steps > 0 else 0
 
@@ -126,13 +135,30 @@ def refine_single(
         vt, vr = variance(trans_sq, w), variance(rot_sq / 2.0, w)
         scaled = e * jnp.where(is_t, jax.lax.rsqrt(vt), jax.lax.rsqrt(2.0 * vr))[None, :]
         u = jnp.sqrt(jnp.sum(scaled**2, axis=-1) + floor)
-        return paper_weights, u, (vt, vr)
+        return paper_weights, u, (vt, vr, jnp.zeros(6, dtype))
+
+    def sensor_model(X, Z, w):
+        """(whitening, whitened norm per pose, (mean translation and rotation variance per
+        coordinate, the sensor variances theta)) of the sensor noise model (``_sensor``)."""
+        M = sensor_components(An, Bn, X, Z, setup)
+        r = se3_log(loop_errors(An, Bn, X, Z))
+        theta = initial_variances(r, w)
+        theta = sensor_variances(An, Bn, X, Z, M, w, theta, floor)
+        W, Sigma = sensor_whitening(M, theta, floor)
+        u = jnp.sqrt(pairwise_sum(matvec(W, r) ** 2) + floor)
+        share = w / jnp.maximum(pairwise_sum(w), jnp.finfo(dtype).tiny)
+        diag = jnp.diagonal(Sigma, axis1=-2, axis2=-1)  # (n, 6)
+        vt = pairwise_sum(share * pairwise_sum(diag[:, :3])) / 3.0
+        vr = pairwise_sum(share * pairwise_sum(diag[:, 3:])) / 3.0
+        return W, u, (vt, vr, theta)
 
     def whitening(onehot, X, Z, w):
         """(whitening for :func:`residuals`, whitened norm per pose, variances), with the
         noise in the frame ``onehot`` selects (see :func:`refine`)."""
         if weighting == "paper":
             return paper_whitening(X, Z, w)
+        if weighting == "sensor":
+            return sensor_model(X, Z, w)
         AdG = adjoint(noise_frame_poses(An, Bn, X, Z, onehot))
         r = matvec(AdG, se3_log(loop_errors(An, Bn, X, Z)))
         if weighting == "given":
@@ -142,7 +168,7 @@ def refine_single(
             vr = variance(pairwise_sum(r[:, 3:] ** 2), w)
         block = jnp.concatenate([jnp.full(3, vt), jnp.full(3, vr)])
         u = jnp.sqrt(pairwise_sum(r**2 / block[None, :]) + floor)
-        return jax.lax.rsqrt(block)[None, :, None] * AdG, u, (vt, vr)
+        return jax.lax.rsqrt(block)[None, :, None] * AdG, u, (vt, vr, jnp.zeros(6, dtype))
 
     def one_round(onehot, carry, limit=None, start=None):
         """Scales (and robust weights) re-estimated at ``carry``, then one LM solve from
@@ -175,7 +201,7 @@ def refine_single(
         """The fit's outputs at ``carry`` and (``leave_one_out``: ``True`` or a traced flag)
         its held-out errors (zeros where the flag is false)."""
         X, Z, robust, steps = carry
-        W, _, (vt, vr) = whitening(onehot, X, Z, p * robust)
+        W, _, (vt, vr, theta) = whitening(onehot, X, Z, p * robust)
         *stats, loo, ratios = linearised_statistics(
             An,
             Bn,
@@ -188,6 +214,10 @@ def refine_single(
             n_eff=n_eff,
             estimated_scales=weighting == "auto" and loss in ("squared", "trimmed"),
         )
+        if weighting == "sensor":
+            M = sensor_components(An, Bn, X, Z, setup)
+            cov, _ = sensor_covariance(An, Bn, X, Z, M, p * robust, theta, floor)
+            stats = [stats[0], 0.5 * (cov + cov.T), *stats[2:]]
         held_out_errors = None
         if leave_one_out is not False:
             # Held-out loop errors log(E_i) (leave-one-out, first order), unwhitened: the
@@ -216,7 +246,7 @@ def refine_single(
                 pooled = [trimmed_mean(e, used.astype(dtype)) for e in (omega_sq, rho_sq)]
                 held_out_errors = jnp.stack(pooled)
         variances = jnp.stack([vt, vr]) * ratios
-        return (X, Z, robust, steps, result, *stats, variances), held_out_errors
+        return (X, Z, robust, steps, result, *stats, variances, theta), held_out_errors
 
     # The trimmed loss starts from the poses `inliers` marks; the others from all poses.
     start_weights = jnp.ones(n, dtype)
@@ -304,6 +334,7 @@ def refine_single(
         # more; a mismatch fails the scan's carry check).
         zeros = partial(jnp.zeros, dtype=dtype)
         empty = (*init, no_solve(), zeros((12, 12)), zeros((12, 12)), zeros(()), zeros(2))
+        empty = (*empty, zeros(6))
         fits = jax.tree_util.tree_map(lambda x: jnp.zeros((5, *x.shape), x.dtype), empty)
         held_out_errors = jnp.full((4, 2), jnp.inf, dtype)
         state = (init, fits, held_out_errors)
@@ -322,19 +353,22 @@ def refine_single(
     else:
         onehot = jax.nn.one_hot(frame or 0, 4, dtype=dtype)
         outs, _ = statistics(onehot, *run_rounds(onehot, init, n_rounds), leave_one_out=False)
-        frame_index = jnp.asarray(-1 if weighting == "paper" else frame or 0, jnp.int32)
+        index = {"paper": -1, "sensor": -2}.get(weighting, frame or 0)
+        frame_index = jnp.asarray(index, jnp.int32)
         frame_held_out = jnp.zeros((4, 2), dtype)
-    X, Z, w, steps, result, info, cov, objective, variances = outs
+    X, Z, w, steps, result, info, cov, objective, variances, theta = outs
     # Back to input length units: tangent order (rho_X, omega_X, rho_Z, omega_Z).
     Ds = jnp.concatenate([jnp.full(3, s), jnp.ones(3, dtype)])
     D = jnp.concatenate([Ds, Ds])
     info_user = info / D[:, None] / D[None, :]
     cov_user = cov * D[:, None] * D[None, :]
     noise_std = jnp.sqrt(variances) * jnp.stack([s, jnp.ones((), dtype)])
+    to_input = jnp.where(jnp.asarray(ROTATION_SCALE), 1.0, s).astype(dtype)
+    sensor_std = jnp.sqrt(theta) * to_input
     Xu, Zu = X.at[:3, 3].multiply(s), Z.at[:3, 3].multiply(s)
     D_loop = matmul(A, broadcast_pose(Xu, A)) - matmul(broadcast_pose(Zu, B), B)
     E = jnp.sum(pose_weights * jnp.sum(D_loop * D_loop, axis=(-2, -1)))
     return (
         *(Xu, Zu, E, objective, w, noise_std, info_user, cov_user, steps, result),
-        *(frame_index, frame_held_out),
+        *(frame_index, frame_held_out, sensor_std),
     )
