@@ -148,3 +148,36 @@ def test_jit_vmap_grad_and_bad_setup():
     assert np.all(np.isfinite(np.asarray(g)))
     with pytest.raises(ValueError, match="setup must be one of"):
         jaxcal.calibrate(p.A, p.B, weighting="sensor", setup="eye_in_hand")
+
+
+def test_three_poses_give_a_finite_cautious_covariance():
+    """With 3 poses the fit reproduces the translations and their variances collapse to
+    round-off; the propagated uncertainty of the scales then keeps the covariance finite
+    and large (before it was NaN in 1-4 of 200 problems), and calibrate says the set is
+    poorly determined."""
+    p = jaxcal.simulate_batch(jax.random.key(7), 32, 3)
+    cal = jaxcal.calibrate(p.A, p.B, weighting="sensor", warn=False)
+    assert np.all(np.isfinite(np.asarray(cal.covariance)))
+    assert np.all(np.isfinite(np.asarray(cal.X)))
+    poorly = np.asarray(cal.status == jaxcal.RESULTS.poorly_determined)
+    assert poorly.mean() >= 0.9, poorly.mean()
+
+
+def test_one_optimum_from_every_start():
+    """24 paper-protocol problems of 5 poses reach the same X, Z from the four linear
+    starts and from the truth: the first round's scales come from the Kronecker solution,
+    its solve from the start (before, from some start 96% of the problems at n = 4 ended
+    more than 0.01 sigma from the fit from the truth)."""
+    p = jaxcal.simulate_batch(jax.random.key(21), 24, 5)
+    fn = jax.jit(
+        lambda A, B, X0, Z0: jaxcal.refine(
+            A, B, X0, Z0, weighting="sensor", loss="trimmed", check=False
+        )
+    )
+    truth = fn(p.A, p.B, p.X, p.Z)
+    for name in ("dual_quaternion", "kronecker", "zhuang", "shah"):
+        r = fn(p.A, p.B, *jaxcal.LINEAR_METHODS[name](p.A, p.B))
+        err = solution_errors(r.X, r.Z, truth.X, truth.Z, scale=1.0)
+        worst = {k: float(np.max(v)) for k, v in err.items()}
+        print(name, worst)
+        assert max(worst.values()) < 1e-7, (name, worst)  # measured <= 1.6e-9

@@ -343,11 +343,11 @@ def _calibrate_jitted(A, B, pose_weights, bounds, method: str, **options) -> Cal
 
 
 def _chooses_frame(options) -> bool:
-    """Whether :func:`jaxcal.refine` with these options chooses the noise frame from first
-    rounds started at the Kronecker solution (its ``frame_start``)."""
+    """Whether :func:`jaxcal.refine` with these options starts from the Kronecker solution
+    (its ``frame_start``): the noise frame's choice, or the sensor model's first scales."""
     return (
-        options["weighting"] == "auto"
-        and options["noise_frame"] is None
+        (options["weighting"] == "sensor" or options["weighting"] == "auto")
+        and (options["noise_frame"] is None or options["weighting"] == "sensor")
         and options["loss"] in ("squared", "trimmed")
         and options["max_steps"] > 0
         and options["rounds"] > 0

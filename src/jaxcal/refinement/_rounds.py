@@ -248,6 +248,18 @@ def refine_single(
         variances = jnp.stack([vt, vr]) * ratios
         return (X, Z, robust, steps, result, *stats, variances, theta), held_out_errors
 
+    def kronecker_start():
+        """The Kronecker solution of the poses of the first round (`frame_start` when
+        given), normalised; no derivative (it only chooses a frame or a first whitening)."""
+        if frame_start is None:
+            # After the start exists (a barrier): the linear solvers' LAPACK kernels run
+            # one after the other (docs/design-refinement.md).
+            Ac, Bc, _ = jax.lax.optimization_barrier((An, Bn, (X0n, Z0n)))
+            Xc, Zc = kronecker_single(*jax.lax.stop_gradient((Ac, Bc, p * start_weights)))
+        else:
+            Xc, Zc = (T.at[:3, 3].divide(s) for T in jax.lax.stop_gradient(frame_start))
+        return orthonormal_rotations(Xc), orthonormal_rotations(Zc)
+
     # The trimmed loss starts from the poses `inliers` marks; the others from all poses.
     start_weights = jnp.ones(n, dtype)
     if loss == "trimmed":
@@ -278,15 +290,7 @@ def refine_single(
         eye = jnp.eye(4, dtype=dtype)
         choice_start = init[:3]
         if canonical:
-            # No derivative: the choice is discrete.
-            if frame_start is None:
-                # After the start exists (a barrier): the linear solvers' LAPACK kernels run
-                # one after the other (docs/design-refinement.md).
-                Ac, Bc, _ = jax.lax.optimization_barrier((An, Bn, (X0n, Z0n)))
-                Xc, Zc = kronecker_single(*jax.lax.stop_gradient((Ac, Bc, p * start_weights)))
-            else:
-                Xc, Zc = (T.at[:3, 3].divide(s) for T in jax.lax.stop_gradient(frame_start))
-            choice_start = (orthonormal_rotations(Xc), orthonormal_rotations(Zc), start_weights)
+            choice_start = (*kronecker_start(), start_weights)
 
         def choose(held_out_errors):  # frames not fitted yet hold inf
             rot, trans = held_out_errors[:, 0], held_out_errors[:, 1]
@@ -350,6 +354,17 @@ def refine_single(
         mean = held_out_errors / jnp.where(summed, jnp.maximum(n_eff, 1.0), 1.0)
         to_user = jnp.stack([jnp.degrees(jnp.ones((), dtype)), s])
         frame_held_out = jnp.sqrt(jnp.maximum(mean, jnp.finfo(dtype).tiny)) * to_user[None, :]
+    elif weighting == "sensor" and loss in ("squared", "trimmed") and n_rounds > 0:
+        # The first round's scales (and trimmed weights) at the Kronecker solution, its solve
+        # from (X0, Z0): every start meets the same first whitening, so the same optimum.
+        onehot = jnp.zeros(4, dtype)
+        kron = (*kronecker_start(), start_weights, init[3])
+        carry, result = one_round(onehot, kron, start=init[:2])
+        if n_rounds > 1:
+            carry, result = run_rounds(onehot, carry, n_rounds - 1)
+        outs, _ = statistics(onehot, carry, result, leave_one_out=False)
+        frame_index = jnp.asarray(-2, jnp.int32)
+        frame_held_out = jnp.zeros((4, 2), dtype)
     else:
         onehot = jax.nn.one_hot(frame or 0, 4, dtype=dtype)
         outs, _ = statistics(onehot, *run_rounds(onehot, init, n_rounds), leave_one_out=False)

@@ -19,6 +19,8 @@ rotation, camera lateral and depth translation) and ``M_ik = Ad(G_i^-1) D_k Ad(G
 scales. See docs/design-refinement.md, "Sensor noise model".
 """
 
+from functools import partial
+
 import jax
 import jax.numpy as jnp
 
@@ -121,9 +123,9 @@ def sensor_variances(A, B, X, Z, M, w, theta, floor, iterations: int = VARIANCE_
     tiny = jnp.finfo(dtype).tiny
 
     def update(_, theta):
-        P = jax.vmap(ridged_inverse)(covariances(M, theta, floor))
+        P = jax.vmap(partial(ridged_inverse, floor=tiny))(covariances(M, theta, floor))
         H = pairwise_sum(w[:, None, None] * matmul(Jt, matmul(P, J)), 0)
-        C = matmul(matmul(J, ridged_inverse(H)[None]), Jt)  # (n, 6, 6)
+        C = matmul(matmul(J, ridged_inverse(H, floor=tiny)[None]), Jt)  # (n, 6, 6)
         Pr = matvec(P, r)  # (n, 6)
         PM = jnp.einsum("nab,nkbc->nkac", P, M)  # (n, 5, 6, 6)
         num = jnp.einsum("n,na,nkab,nb->k", w, Pr, M, Pr)
@@ -152,21 +154,24 @@ def sensor_covariance(A, B, X, Z, M, w, theta, floor):
 
     **Returns:** ``(covariance, Sigma_c)``: ``(12, 12)`` and the raised ``(n, 6, 6)``.
     """
+    tiny = jnp.finfo(A.dtype).tiny
     r, J, Jt = _linearisation(A, B, X, Z)
     Sigma = covariances(M, theta, floor)
-    P = jax.vmap(ridged_inverse)(Sigma)
+    P = jax.vmap(partial(ridged_inverse, floor=tiny))(Sigma)
     H = pairwise_sum(w[:, None, None] * matmul(Jt, matmul(P, J)), 0)
-    C = matmul(matmul(J, ridged_inverse(H)[None]), Jt)
+    C = matmul(matmul(J, ridged_inverse(H, floor=tiny)[None]), Jt)
     Q = P - matmul(P, matmul(C, P))
     QM = jnp.einsum("nab,nkbc->nkac", Q, M)
     info = 0.5 * jnp.einsum("n,nkab,nlba->kl", w, QM, QM)
-    V = _scaled_inverse(info)
-    PM = jnp.einsum("nab,nlbc->nlac", P, M)
-    raise_ = jnp.einsum("kl,nkab,nlbc->nac", V, M, PM)
+    # V = R^T R: the raise sum_m N_m P_i N_m, N_m = sum_k R_mk M_ik, is positive
+    # semi-definite term by term, whatever the rounding in V.
+    R = upper_cholesky(_scaled_inverse(info), floor=tiny)
+    N = jnp.einsum("mk,nkab->nmab", R, M)
+    raise_ = jnp.sum(matmul(N, matmul(P[:, None], N)), axis=1)
     Sigma_c = Sigma + 0.5 * (raise_ + jnp.swapaxes(raise_, -1, -2))
-    P_c = jax.vmap(ridged_inverse)(Sigma_c)
+    P_c = jax.vmap(partial(ridged_inverse, floor=tiny))(Sigma_c)
     H_c = pairwise_sum(w[:, None, None] * matmul(Jt, matmul(P_c, J)), 0)
-    return ridged_inverse(H_c), Sigma_c
+    return ridged_inverse(H_c, floor=tiny), Sigma_c
 
 
 def _scaled_inverse(F):
@@ -179,7 +184,7 @@ def _scaled_inverse(F):
     d = jnp.sqrt(jnp.maximum(jnp.diagonal(F), jnp.finfo(dtype).tiny))
     eye = jnp.eye(F.shape[-1], dtype=dtype)
     F_unit = F / d[:, None] / d[None, :] + INFORMATION_RIDGE * eye
-    return ridged_inverse(F_unit) / d[:, None] / d[None, :]
+    return ridged_inverse(F_unit, floor=INFORMATION_RIDGE) / d[:, None] / d[None, :]
 
 
 def _linearisation(A, B, X, Z):
@@ -194,6 +199,8 @@ def _linearisation(A, B, X, Z):
 def sensor_whitening(M, theta, floor):
     """``(W, Sigma)``: per-pose ``W_i`` with ``W_i^T W_i = Sigma_i^-1`` (the upper Cholesky
     factor of the inverse), ``(n, 6, 6)``, and the covariances ``Sigma_i``."""
+    tiny = jnp.finfo(M.dtype).tiny
     Sigma = covariances(M, theta, floor)
-    P = jax.vmap(ridged_inverse)(Sigma)
-    return jax.vmap(upper_cholesky)(0.5 * (P + jnp.swapaxes(P, -1, -2))), Sigma
+    P = jax.vmap(partial(ridged_inverse, floor=tiny))(Sigma)
+    W = jax.vmap(partial(upper_cholesky, floor=tiny))(0.5 * (P + jnp.swapaxes(P, -1, -2)))
+    return W, Sigma
