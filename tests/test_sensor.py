@@ -127,10 +127,9 @@ def test_scales_nees_and_accuracy(setup):
         assert np.mean(e_sensor[k]) < 1.05 * np.mean(e_auto[k]), k
 
 
-def test_jit_vmap_grad_and_bad_setup():
+def test_jit_vmap_and_bad_setup():
     """One code path: a batch, a caller's vmap under jit and a loop of single calls give the
-    same fit; the gradient of X with respect to the poses is finite; a wrong setup is a
-    ValueError naming it."""
+    same fit; a wrong setup is a ValueError naming it."""
     p = _problems(trials=5, n=5)  # the noise-free test's shapes: one compile fewer
     batched = jaxcal.calibrate(p.A, p.B, weighting="sensor", warn=False)
     fn = jax.jit(jax.vmap(lambda A, B: jaxcal.calibrate(A, B, weighting="sensor", check=False)))
@@ -142,12 +141,26 @@ def test_jit_vmap_grad_and_bad_setup():
             tol = 1e-7 * np.abs(a).max()  # measured <= 3.2e-9 (covariance), 1e-14 (others)
             np.testing.assert_allclose(b[i], a, rtol=0, atol=tol, err_msg=field)
             np.testing.assert_allclose(c[i], a, rtol=0, atol=tol, err_msg=field)
-    g = jax.grad(lambda A: jnp.sum(jaxcal.calibrate(A, p.B[0], weighting="sensor", check=False).X))(
-        jnp.asarray(p.A[0])
-    )
-    assert np.all(np.isfinite(np.asarray(g)))
     with pytest.raises(ValueError, match="setup must be one of"):
         jaxcal.calibrate(p.A, p.B, weighting="sensor", setup="eye_in_hand")
+
+
+@pytest.mark.slow
+def test_gradient_is_finite():
+    """The gradient of t_X with respect to the poses through the sensor model's rounds (the
+    REML scales by the chain rule, each LM solve by the implicit function theorem) is
+    finite. (Its agreement with finite differences is not asserted: the first round's
+    Kronecker start carries no derivative, and the LM's stopping test makes small
+    differences noisy; see docs/design-refinement.md.)"""
+    p = _problems(trials=1, n=5)
+    A0, B0 = jnp.asarray(p.A[0]), jnp.asarray(p.B[0])
+
+    def f(A):
+        return jnp.sum(jaxcal.calibrate(A, B0, weighting="sensor", check=False).X[:3, 3])
+
+    g = jax.grad(f)(A0)
+    assert np.all(np.isfinite(np.asarray(g)))
+    assert float(jnp.max(jnp.abs(g))) > 0.0
 
 
 def test_three_poses_give_a_finite_cautious_covariance():
