@@ -345,9 +345,9 @@ def _calibrate_jitted(A, B, pose_weights, bounds, method: str, **options) -> Cal
 def _chooses_frame(options) -> bool:
     """Whether :func:`jaxcal.refine` with these options starts from the Kronecker solution
     (its ``frame_start``): the noise frame's choice, or the sensor model's first scales."""
+    weighting = options["weighting"]
     return (
-        (options["weighting"] == "sensor" or options["weighting"] == "auto")
-        and (options["noise_frame"] is None or options["weighting"] == "sensor")
+        (weighting == "sensor" or (weighting == "auto" and options["noise_frame"] is None))
         and options["loss"] in ("squared", "trimmed")
         and options["max_steps"] > 0
         and options["rounds"] > 0

@@ -9,14 +9,16 @@ camera frame, ``B_i exp(xi_c)``, gives ``G_i = I``. The robot's flange pose with
 the flange frame gives ``G_i = X`` when ``A_i = T_base<-flange`` (eye-in-hand: ``A_i exp(xi_r)``)
 and ``G_i = Z B_i`` when ``A_i = T_flange<-base`` (eye-to-hand: ``exp(-xi_r) A_i``). With
 independent isotropic rotation and translation noise per sensor (the camera's translation along
-its optical axis ``z`` with a scale of its own), the loop error of pose ``i`` has the covariance
+its optical axis ``z`` with a scale of its own) and a rotation in the board frame
+(``G_i = B_i``), the loop error of pose ``i`` has the covariance
 
     Sigma_i = sum_k theta_k M_ik,
 
-``theta = (s_rr^2, s_rt^2, s_cr^2, s_cxy^2, s_cz^2)`` (robot rotation and translation, camera
-rotation, camera lateral and depth translation) and ``M_ik = Ad(G_i^-1) D_k Ad(G_i^-1)^T`` with
-``D_k`` the diagonal selector of the coordinates (order ``(rho, omega)``) that ``theta_k``
-scales. See docs/design-refinement.md, "Sensor noise model".
+``theta = (s_rr^2, s_rt^2, s_cr^2, s_cxy^2, s_cz^2, s_br^2)`` (robot rotation and translation,
+camera rotation, camera lateral and depth translation, board rotation: :data:`SENSOR_SCALES`)
+and ``M_ik = Ad(G_ik^-1) D_k Ad(G_ik^-1)^T`` with ``D_k`` the diagonal selector of the
+coordinates (order ``(rho, omega)``) that ``theta_k`` scales. See docs/design-refinement.md,
+"Sensor noise model".
 """
 
 from functools import partial
@@ -61,21 +63,17 @@ _SELECTORS = (
 
 
 def sensor_components(A, B, X, Z, setup: str):
-    """``M``: ``(n, 5, 6, 6)``, the loop-error covariance of pose ``i`` per unit of each
+    """``M``: ``(n, 6, 6, 6)``, the loop-error covariance of pose ``i`` per unit of each
     ``theta_k`` (module docstring) at ``(X, Z)``."""
-    dtype = A.dtype
-    if setup == "eye-in-hand":
-        G = broadcast_pose(X, A)
-    else:
-        G = matmul(broadcast_pose(Z, B), B)
-    Ad_r = adjoint(se3_inverse(G))  # (n, 6, 6)
-    D = jnp.asarray(_SELECTORS, dtype)  # (5, 6)
-    robot = matmul(Ad_r[:, None] * D[None, :2, None, :], jnp.swapaxes(Ad_r, -1, -2)[:, None])
-    camera = jax.vmap(jnp.diag)(D[2:5])  # G = I
-    camera = jnp.broadcast_to(camera[None], (A.shape[0], 3, 6, 6))
-    Ad_b = adjoint(se3_inverse(B))  # G = B_i: the board frame
-    board = matmul(Ad_b[:, None] * D[None, 5:, None, :], jnp.swapaxes(Ad_b, -1, -2)[:, None])
-    return jnp.concatenate([robot, camera, board], axis=1)
+    D = jnp.asarray(_SELECTORS, A.dtype)  # (6, 6)
+
+    def conjugated(G, selectors):  # Ad(G_i^-1) D_k Ad(G_i^-1)^T, (n, k, 6, 6)
+        Ad = adjoint(se3_inverse(G))
+        return matmul(Ad[:, None] * selectors[None, :, None, :], jnp.swapaxes(Ad, -1, -2)[:, None])
+
+    G_robot = broadcast_pose(X, A) if setup == "eye-in-hand" else matmul(broadcast_pose(Z, B), B)
+    camera = jnp.broadcast_to(jax.vmap(jnp.diag)(D[2:5])[None], (A.shape[0], 3, 6, 6))  # G = I
+    return jnp.concatenate([conjugated(G_robot, D[:2]), camera, conjugated(B, D[5:])], axis=1)
 
 
 def covariances(M, theta, floor):
@@ -113,21 +111,18 @@ def sensor_variances(A, B, X, Z, M, w, theta, floor, iterations: int = VARIANCE_
     of 3 poses) is raised to it.
 
     **Arguments:** ``A``, ``B``: ``(n, 4, 4)``; ``X``, ``Z``: the fit; ``M``:
-    :func:`sensor_components`; ``w``: ``(n,)`` pose weights; ``theta``: ``(5,)`` start;
+    :func:`sensor_components`; ``w``: ``(n,)`` pose weights; ``theta``: ``(6,)`` start;
     ``floor``: variance floor; ``iterations``: updates.
 
-    **Returns:** ``theta``, ``(5,)``.
+    **Returns:** ``theta``, ``(6,)``.
     """
-    dtype = A.dtype
     r, J, Jt = _linearisation(A, B, X, Z)
-    tiny = jnp.finfo(dtype).tiny
+    tiny = jnp.finfo(A.dtype).tiny
 
     def update(_, theta):
-        P = jax.vmap(partial(ridged_inverse, floor=tiny))(covariances(M, theta, floor))
-        H = pairwise_sum(w[:, None, None] * matmul(Jt, matmul(P, J)), 0)
-        C = matmul(matmul(J, ridged_inverse(H, floor=tiny)[None]), Jt)  # (n, 6, 6)
+        _, P, C = _precisions_and_leverages(M, theta, floor, J, Jt, w)
         Pr = matvec(P, r)  # (n, 6)
-        PM = jnp.einsum("nab,nkbc->nkac", P, M)  # (n, 5, 6, 6)
+        PM = jnp.einsum("nab,nkbc->nkac", P, M)  # (n, 6, 6, 6)
         num = jnp.einsum("n,na,nkab,nb->k", w, Pr, M, Pr)
         trace_PM = jnp.einsum("n,nkaa->k", w, PM)
         trace_PMPC = jnp.einsum("n,nkab,nbc,nca->k", w, PM, P, C)
@@ -155,11 +150,8 @@ def sensor_covariance(A, B, X, Z, M, w, theta, floor):
     **Returns:** ``(covariance, Sigma_c)``: ``(12, 12)`` and the raised ``(n, 6, 6)``.
     """
     tiny = jnp.finfo(A.dtype).tiny
-    r, J, Jt = _linearisation(A, B, X, Z)
-    Sigma = covariances(M, theta, floor)
-    P = jax.vmap(partial(ridged_inverse, floor=tiny))(Sigma)
-    H = pairwise_sum(w[:, None, None] * matmul(Jt, matmul(P, J)), 0)
-    C = matmul(matmul(J, ridged_inverse(H, floor=tiny)[None]), Jt)
+    _, J, Jt = _linearisation(A, B, X, Z)
+    Sigma, P, C = _precisions_and_leverages(M, theta, floor, J, Jt, w)
     Q = P - matmul(P, matmul(C, P))
     QM = jnp.einsum("nab,nkbc->nkac", Q, M)
     info = 0.5 * jnp.einsum("n,nkab,nlba->kl", w, QM, QM)
@@ -169,9 +161,28 @@ def sensor_covariance(A, B, X, Z, M, w, theta, floor):
     N = jnp.einsum("mk,nkab->nmab", R, M)
     raise_ = jnp.sum(matmul(N, matmul(P[:, None], N)), axis=1)
     Sigma_c = Sigma + 0.5 * (raise_ + jnp.swapaxes(raise_, -1, -2))
-    P_c = jax.vmap(partial(ridged_inverse, floor=tiny))(Sigma_c)
-    H_c = pairwise_sum(w[:, None, None] * matmul(Jt, matmul(P_c, J)), 0)
+    H_c = _information(J, Jt, _precisions(Sigma_c), w)
     return ridged_inverse(H_c, floor=tiny), Sigma_c
+
+
+def _precisions(Sigma):
+    """``Sigma_i^-1`` per pose (:func:`ridged_inverse`, pivots floored at the smallest normal
+    number)."""
+    return jax.vmap(partial(ridged_inverse, floor=jnp.finfo(Sigma.dtype).tiny))(Sigma)
+
+
+def _information(J, Jt, P, w):
+    """``H = sum_i w_i J_i^T P_i J_i``: ``(12, 12)``."""
+    return pairwise_sum(w[:, None, None] * matmul(Jt, matmul(P, J)), 0)
+
+
+def _precisions_and_leverages(M, theta, floor, J, Jt, w):
+    """``(Sigma_i, P_i = Sigma_i^-1, C_i = J_i H^-1 J_i^T)`` per pose at ``theta``
+    (:func:`sensor_variances`' notation)."""
+    Sigma = covariances(M, theta, floor)
+    P = _precisions(Sigma)
+    H_inv = ridged_inverse(_information(J, Jt, P, w), floor=jnp.finfo(M.dtype).tiny)
+    return Sigma, P, matmul(matmul(J, H_inv[None]), Jt)
 
 
 def _scaled_inverse(F):
@@ -199,8 +210,9 @@ def _linearisation(A, B, X, Z):
 def sensor_whitening(M, theta, floor):
     """``(W, Sigma)``: per-pose ``W_i`` with ``W_i^T W_i = Sigma_i^-1`` (the upper Cholesky
     factor of the inverse), ``(n, 6, 6)``, and the covariances ``Sigma_i``."""
-    tiny = jnp.finfo(M.dtype).tiny
     Sigma = covariances(M, theta, floor)
-    P = jax.vmap(partial(ridged_inverse, floor=tiny))(Sigma)
-    W = jax.vmap(partial(upper_cholesky, floor=tiny))(0.5 * (P + jnp.swapaxes(P, -1, -2)))
+    P = _precisions(Sigma)
+    W = jax.vmap(partial(upper_cholesky, floor=jnp.finfo(M.dtype).tiny))(
+        0.5 * (P + jnp.swapaxes(P, -1, -2))
+    )
     return W, Sigma
