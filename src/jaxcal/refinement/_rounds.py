@@ -357,11 +357,15 @@ def refine_single(
     elif weighting == "sensor" and loss in ("squared", "trimmed") and n_rounds > 0:
         # The first round's scales (and trimmed weights) at the Kronecker solution, its solve
         # from (X0, Z0): every start meets the same first whitening, so the same optimum.
+        # One scan over the rounds (one compiled LM loop): the first solves from (X0, Z0).
         onehot = jnp.zeros(4, dtype)
         kron = (*kronecker_start(), start_weights, init[3])
-        carry, result = one_round(onehot, kron, start=init[:2])
-        if n_rounds > 1:
-            carry, result = run_rounds(onehot, carry, n_rounds - 1)
+
+        def sensor_round(carry, i):
+            return one_round(onehot, carry, start=select(i == 0, init[:2], carry[:2]))
+
+        carry, results = jax.lax.scan(sensor_round, kron, jnp.arange(n_rounds))
+        result = jax.tree_util.tree_map(lambda x: x[-1], results)
         outs, _ = statistics(onehot, carry, result, leave_one_out=False)
         frame_index = jnp.asarray(-2, jnp.int32)
         frame_held_out = jnp.zeros((4, 2), dtype)
