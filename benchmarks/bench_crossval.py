@@ -52,8 +52,9 @@ def fold_masks(n: int, k: int, seed: int = 0) -> np.ndarray:
     return masks
 
 
-def cross_validate(name, A, B, masks):
-    """``{method: (median rot, median trans, seconds)}`` over the held-out poses."""
+def cross_validate(name, A, B, masks, setup="eye-in-hand"):
+    """``{method: (median rot, median trans, seconds)}`` over the held-out poses (`setup`:
+    the data set's, for the sensor model)."""
     Aj, Bj, W = jnp.asarray(A), jnp.asarray(B), jnp.asarray(masks)
     held_out = masks == 0
     table = {}
@@ -74,6 +75,9 @@ def cross_validate(name, A, B, masks):
         table[method] = (*pooled(X, Z), time.perf_counter() - t0)
     for label, kw in REFINED.items():
         t0 = time.perf_counter()
+
+        if kw.get("weighting") == "sensor":
+            kw = {**kw, "setup": setup}
 
         def one(w, kw=kw):
             cal = jaxcal.calibrate(Aj, Bj, weights=w, check=False, warn=False, **kw)
@@ -137,7 +141,8 @@ def main(argv=None):
         A, B = np.asarray(ds.A), np.asarray(ds.B)
         n = A.shape[0]
         for kk in (k, n) if args.loo else (k,):
-            print_table(name, ds.units, kk, n, cross_validate(name, A, B, fold_masks(n, kk)))
+            table = cross_validate(name, A, B, fold_masks(n, kk), ds.setup)
+            print_table(name, ds.units, kk, n, table)
 
 
 if __name__ == "__main__":

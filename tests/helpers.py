@@ -283,3 +283,27 @@ def compile_log():
             yield messages
     finally:
         logger.removeHandler(handler)
+
+
+#: Noise of the sensor model's tests: radians, and units of the unit-scale translations.
+SENSOR_SIGMA_R, SENSOR_SIGMA_T = 0.005, 0.01
+
+
+def sensor_problems(side="AB", n=12, trials=64, seed=0, setup="eye-in-hand") -> Problem:
+    """Gaussian noise of the sensor model's own kind: on the flange (``A_i`` right-multiplied
+    for eye-in-hand; for eye-to-hand ``A_i = T_flange<-base``, the inverse right-multiplied)
+    and on the camera (``B_i`` right-multiplied), ``trials`` problems stacked."""
+    probs = []
+    for k in range(trials):
+        p = random_problem(seed + k, n=n)
+        A, B = p.A, p.B
+        if "A" in side:
+            if setup == "eye-in-hand":
+                A = perturb(10_000 + seed + k, A, SENSOR_SIGMA_R, SENSOR_SIGMA_T)
+            else:
+                inv = np.linalg.inv
+                A = inv(perturb(10_000 + seed + k, inv(A), SENSOR_SIGMA_R, SENSOR_SIGMA_T))
+        if "B" in side:
+            B = perturb(20_000 + seed + k, B, SENSOR_SIGMA_R, SENSOR_SIGMA_T)
+        probs.append(p._replace(A=A, B=B))
+    return stack_problems(probs)

@@ -28,7 +28,7 @@ from ..refinement._refine import (
     shared_weights,
 )
 from ..refinement._residuals import pose_residuals
-from ..refinement._sensor import SETUPS
+from ..refinement._sensor import sensor_frames
 from ._status import RESULTS
 from ._verdict import (
     MAX_RELATIVE_TRANSLATION_STD,
@@ -168,7 +168,7 @@ def calibrate(
     rounds: int = 4,
     max_steps: int = 100,
     noise_frame: str | None = None,
-    setup: str = "eye-in-hand",
+    setup: str | tuple[str, ...] = "eye-in-hand",
     weights: Float[ArrayLike, "..."] | None = None,
     check: bool = True,
     warn: bool = True,
@@ -196,6 +196,9 @@ def calibrate(
       :data:`jaxcal.refinement.MIN_ROBUST_POSES` (14) poses the robust losses start from
       `method`'s solution and ``"trimmed"`` is the squared loss; ``"squared"``: every pose,
       from `method`'s solution (``docs/robustness.md``).
+    - `weighting`, `setup`: the refinement's noise model (:func:`jaxcal.refine`): ``"auto"``
+      (default), ``"sensor"`` (robot and camera noise; `setup` says where their frames are
+      in ``A_i`` and ``B_i``), ``"given"``, ``"paper"``.
     - `weights`: ``(..., n)`` relative pose weights for the linear solver and the
       refinement; a pose of weight 0 is left out of the fit but still gets its residuals.
     - `check`: validate the poses outside ``jit`` (``ValueError`` naming the pose).
@@ -222,8 +225,7 @@ def calibrate(
 
     if method not in LINEAR_METHODS:
         raise ValueError(f"method must be one of {sorted(LINEAR_METHODS)}, got {method!r}")
-    if setup not in SETUPS:
-        raise ValueError(f"setup must be one of {SETUPS}, got {setup!r}")
+    sensor_frames(setup)  # a bad setup is a ValueError here
     A, B, pose_weights = prepare_pose_pairs(A, B, check, weights)
     options = dict(
         weighting=weighting,

@@ -50,6 +50,8 @@ class CalibrationDataset:
       X, Z: a published reference solution, or ``None``.
       pose_index: for each pair, the 0-based index of the robot pose it uses.
       description: what ``A``, ``B``, ``X`` and ``Z`` are, as frames.
+      setup: where the camera and the robot's flange are in ``A`` and ``B``: the `setup`
+        of ``calibrate(..., weighting="sensor")`` for these pairs.
     """
 
     name: str
@@ -60,6 +62,7 @@ class CalibrationDataset:
     Z: np.ndarray | None = None
     pose_index: np.ndarray | None = None
     description: str = ""
+    setup: str | tuple[str, str] = "eye-in-hand"
 
     def __post_init__(self):
         for f in ("A", "B", "X", "Z", "pose_index"):
@@ -176,8 +179,9 @@ def load_tabb_ds1(root=None) -> CalibrationDataset:
     itself; default :func:`find_datasets_dir`.
 
     **Returns:** the :class:`CalibrationDataset` (88 pairs, ``units="mm"``, with ``X``,
-    ``Z``). **Raises:** ``FileNotFoundError`` without the data; :class:`PoseFileError` for a
-    damaged file.
+    ``Z``; ``setup=("Z.target", "Z.source")``: the camera is ``A``'s target frame, the
+    hand ``B``'s). **Raises:** ``FileNotFoundError`` without the data;
+    :class:`PoseFileError` for a damaged file.
     """
     folder = _folder(root, "tabb_ds1", "robot_cali.txt")
     robot = load_poses(folder / "robot_cali.txt", format="txt")
@@ -203,6 +207,7 @@ def load_tabb_ds1(root=None) -> CalibrationDataset:
             "A_i = T_camera<-board (PnP), B_i = T_hand<-base (inverse robot pose); "
             "X = T_board<-base, Z = T_camera<-hand (Tabb AA_RPI reference)"
         ),
+        setup=("Z.target", "Z.source"),
     )
 
 
@@ -247,4 +252,5 @@ def load_ali2019_kuka(root=None) -> CalibrationDataset:
             "A_i = T_base<-tcp (robot pose), B_i = T_board<-camera (inverse PnP); "
             "X = T_tcp<-camera (hand-eye), Z = T_base<-board"
         ),
+        setup="eye-in-hand",
     )

@@ -52,6 +52,19 @@ def adjoint(T: Float[Array, "*batch 4 4"]) -> Float[Array, "*batch 6 6"]:
     return _blocks(R, matmul(hat(t), R))
 
 
+def frame_pose(A, B, X, Z, index: int) -> Float[Array, "n 4 4"]:
+    """``G_i`` of ``NOISE_FRAMES[index]`` (a static index): ``I``, ``X``, ``Z B_i`` or
+    ``B_i``; noise ``xi`` in that frame's coordinates gives ``log(E_i) = Ad(G_i^-1) xi``
+    to first order."""
+    if index == 0:
+        return jnp.broadcast_to(jnp.eye(4, dtype=A.dtype), A.shape)
+    if index == 1:
+        return broadcast_pose(X, A)
+    if index == 2:
+        return matmul(broadcast_pose(Z, B), B)
+    return B
+
+
 def noise_frame_poses(A, B, X, Z, frame: Float[Array, "4"]) -> Float[Array, "n 4 4"]:
     """``G_i`` of the :data:`NOISE_FRAMES` entry selected by the one-hot ``frame``.
 

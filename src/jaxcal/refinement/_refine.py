@@ -41,7 +41,7 @@ from ..geometry._validate import drop_unused_poses
 from ..linear._solution import prepare_pose_pairs
 from ._noise import LOSS_SCALES, NOISE_FRAMES
 from ._rounds import FRAME_TIE, refine_single
-from ._sensor import SETUPS
+from ._sensor import sensor_frames
 
 __all__ = ["FRAME_TIE", "NOISE_FRAMES", "POSE_BUCKETS", "Refinement", "pose_bucket", "refine"]
 
@@ -184,7 +184,7 @@ def refine(
     weights: Float[ArrayLike, "..."] | None = None,
     inliers: Bool[ArrayLike, "..."] | None = None,
     frame_start: tuple | None = None,
-    setup: str = "eye-in-hand",
+    setup: str | tuple[str, ...] = "eye-in-hand",
     check: bool = True,
 ) -> Refinement:
     """Refine ``(X0, Z0)`` by Levenberg--Marquardt on SE(3) (see the module docstring).
@@ -199,7 +199,15 @@ def refine(
       `noise_frame` (``None``: chosen, see the module docstring); ``"given"`` uses
       `rotation_sigma` (radians) and `translation_sigma` (input length units) per
       coordinate in `noise_frame` (default ``"X.source"``); ``"paper"`` minimises
-      ``E = sum_i w_i ||A_i X - Z B_i||_F^2``.
+      ``E = sum_i w_i ||A_i X - Z B_i||_F^2``; ``"sensor"`` whitens each pose by the
+      loop-error covariance of robot noise in the flange frame and camera noise in the
+      camera frame (six variances estimated by restricted maximum likelihood each round,
+      :mod:`jaxcal.refinement._sensor`; ``Refinement.sensor_std``).
+    - `setup`: where the sensors' frames are in ``A_i`` and ``B_i`` (``"sensor"`` only):
+      ``"eye-in-hand"`` or ``"eye-to-hand"`` for the pairs of :func:`jaxcal.pose_pairs`,
+      or a pair ``(camera frame, flange frame)`` of :data:`NOISE_FRAMES` names, e.g.
+      ``("Z.target", "Z.source")`` for OpenCV's ``A_i = T_cam<-board``,
+      ``B_i = T_flange<-base``. A bad value is a ``ValueError``.
     - `loss`: ``"squared"``, ``"huber"`` or ``"cauchy"`` (iteratively reweighted per pose,
       threshold `loss_scale` on the whitened residual norm, default :data:`LOSS_SCALES`).
     - `rounds`, `max_steps`: reweighting rounds, LM steps per solve.
@@ -236,8 +244,7 @@ def refine(
         raise ValueError(
             f"weighting must be 'auto', 'given', 'paper' or 'sensor', got {weighting!r}"
         )
-    if setup not in SETUPS:
-        raise ValueError(f"setup must be one of {SETUPS}, got {setup!r}")
+    frames = sensor_frames(setup)
     if weighting == "given" and noise_frame is None:
         noise_frame = "X.source"
     if noise_frame is not None and noise_frame not in NOISE_FRAMES:
@@ -279,7 +286,7 @@ def refine(
         rounds=int(rounds),
         max_steps=int(max_steps),
         frame=None if noise_frame is None else NOISE_FRAMES.index(noise_frame),
-        setup=setup,
+        sensor_frames=frames,
     )
     i_axis = None if inlier_weights.ndim == 1 else 0
     in_axes = (0, 0, x_axis, z_axis, w_axis, i_axis, None, f_axes)

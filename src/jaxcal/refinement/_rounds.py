@@ -64,7 +64,7 @@ def refine_single(
     rounds: int,
     max_steps: int,
     frame: int | None,
-    setup: str = "eye-in-hand",
+    sensor_frames: tuple[int, int, int] = (0, 1, 3),
 ):
     """The refinement of one problem (:func:`jaxcal.refine` after validation and padding).
 
@@ -78,7 +78,8 @@ def refine_single(
       Kronecker solution of the poses of the first round, solved here.
     - the keywords: :func:`jaxcal.refine`'s options (``frame`` an index into
       :data:`jaxcal.NOISE_FRAMES` or ``None`` to choose it; ``rounds``, ``max_steps``
-      ints, ``loss_scale`` a float).
+      ints, ``loss_scale`` a float, ``sensor_frames`` the set-up's
+      :func:`._sensor.sensor_frames`).
 
     **Returns:**
 
@@ -140,7 +141,7 @@ def refine_single(
     def sensor_model(X, Z, w):
         """(whitening, whitened norm per pose, (mean translation and rotation variance per
         coordinate, the sensor variances theta)) of the sensor noise model (``_sensor``)."""
-        M = sensor_components(An, Bn, X, Z, setup)
+        M = sensor_components(An, Bn, X, Z, sensor_frames)
         r = se3_log(loop_errors(An, Bn, X, Z))
         theta = initial_variances(r, w)
         theta = sensor_variances(An, Bn, X, Z, M, w, theta, floor)
@@ -215,7 +216,7 @@ def refine_single(
             estimated_scales=weighting == "auto" and loss in ("squared", "trimmed"),
         )
         if weighting == "sensor":
-            M = sensor_components(An, Bn, X, Z, setup)
+            M = sensor_components(An, Bn, X, Z, sensor_frames)
             cov, _ = sensor_covariance(An, Bn, X, Z, M, p * robust, theta, floor)
             stats = [stats[0], 0.5 * (cov + cov.T), *stats[2:]]
         held_out_errors = None

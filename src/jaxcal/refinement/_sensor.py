@@ -2,23 +2,26 @@
 the camera frame, propagated to each pose's loop-error covariance, and its variances estimated
 by restricted maximum likelihood.
 
-Noise ``xi`` right-multiplied on a pose in the frame ``G_i`` moves the loop error
-``log(E_i)``, ``E_i = (Z B_i)^-1 A_i X``, by ``-/+ Ad(G_i^-1) xi`` to first order
-(:func:`._loop.noise_frame_poses`). The camera's pose ``B_i = T_board<-cam`` with noise in the
-camera frame, ``B_i exp(xi_c)``, gives ``G_i = I``. The robot's flange pose with noise in
-the flange frame gives ``G_i = X`` when ``A_i = T_base<-flange`` (eye-in-hand: ``A_i exp(xi_r)``)
-and ``G_i = Z B_i`` when ``A_i = T_flange<-base`` (eye-to-hand: ``exp(-xi_r) A_i``). With
-independent isotropic rotation and translation noise per sensor (the camera's translation along
-its optical axis ``z`` with a scale of its own) and a rotation in the board frame
-(``G_i = B_i``), the loop error of pose ``i`` has the covariance
+Noise ``xi`` in the coordinates of one of the four frames of :data:`NOISE_FRAMES` moves the
+loop error ``log(E_i)``, ``E_i = (Z B_i)^-1 A_i X``, by ``-/+ Ad(G_i^-1) xi`` to first order,
+``G_i`` = ``I``, ``X``, ``Z B_i``, ``B_i`` (:func:`._loop.frame_pose`). ``A_i`` maps
+``X.target`` to ``Z.target`` and ``B_i`` maps ``X.source`` to ``Z.source``, so the robot's
+flange is one frame of one pose and the camera one frame of the other; the camera pose's
+other frame is the board. A set-up names the camera's and the flange's frames
+(:data:`SETUP_FRAMES`: eye-in-hand with ``A_i = T_base<-flange``, ``B_i = T_board<-cam``
+has the camera at ``X.source``, the flange at ``X.target`` and the board at ``Z.source``;
+OpenCV's ``A_i = T_cam<-board``, ``B_i = T_flange<-base`` has them at ``Z.target``,
+``Z.source`` and ``X.target``). With independent isotropic rotation and translation noise
+per sensor (the camera's translation along its optical axis ``z`` with a scale of its own)
+and a rotation in the board frame, the loop error of pose ``i`` has the covariance
 
     Sigma_i = sum_k theta_k M_ik,
 
 ``theta = (s_rr^2, s_rt^2, s_cr^2, s_cxy^2, s_cz^2, s_br^2)`` (robot rotation and translation,
 camera rotation, camera lateral and depth translation, board rotation: :data:`SENSOR_SCALES`)
 and ``M_ik = Ad(G_ik^-1) D_k Ad(G_ik^-1)^T`` with ``D_k`` the diagonal selector of the
-coordinates (order ``(rho, omega)``) that ``theta_k`` scales. See docs/design-refinement.md,
-"Sensor noise model".
+coordinates (order ``(rho, omega)``) that ``theta_k`` scales, in the frame of its sensor.
+See docs/design-refinement.md, "Sensor noise model".
 """
 
 from functools import partial
@@ -28,10 +31,20 @@ import jax.numpy as jnp
 
 from ..geometry._linalg import matmul, matvec, pairwise_sum, ridged_inverse, upper_cholesky
 from ..geometry._se3 import se3_inverse
-from ._loop import adjoint, broadcast_pose, log_residuals_and_jacobian_at_start
+from ._loop import adjoint, frame_pose, log_residuals_and_jacobian_at_start
+from ._noise import NOISE_FRAMES
 
-#: Where the robot's flange pose sits in ``A_i`` (see the module docstring).
+#: Named set-ups of :func:`jaxcal.pose_pairs` (see the module docstring).
 SETUPS = ("eye-in-hand", "eye-to-hand")
+
+#: The frames (:data:`NOISE_FRAMES` names) of the camera and of the robot's flange in the
+#: pairs of each named set-up: eye-to-hand's ``A_i = T_flange<-base`` has the flange at
+#: ``Z.target``.
+SETUP_FRAMES = {"eye-in-hand": ("X.source", "X.target"), "eye-to-hand": ("X.source", "Z.target")}
+
+#: The two frames of each pose, as :data:`NOISE_FRAMES` indices: ``A_i`` (``X.target``,
+#: ``Z.target``) and ``B_i`` (``X.source``, ``Z.source``).
+_POSE_FRAMES = ((1, 2), (0, 3))
 
 #: Names of the sensor noise scales, in the order of ``theta``.
 SENSOR_SCALES = (
@@ -62,18 +75,51 @@ _SELECTORS = (
 )
 
 
-def sensor_components(A, B, X, Z, setup: str):
+def sensor_frames(setup) -> tuple[int, int, int]:
+    """The :data:`NOISE_FRAMES` indices ``(camera, flange, board)`` of a set-up.
+
+    **Arguments:** `setup`: a name of :data:`SETUPS`, or a pair ``(camera frame, flange
+    frame)`` of :data:`NOISE_FRAMES` names, frames of different poses.
+
+    **Returns:** three ints; the board is the camera pose's other frame.
+    **Raises:** ``ValueError`` naming what is wrong.
+    """
+    named = setup if isinstance(setup, str) else None
+    if named is not None and named in SETUP_FRAMES:
+        setup = SETUP_FRAMES[named]
+    if (
+        isinstance(setup, str)
+        or not isinstance(setup, tuple | list)
+        or len(setup) != 2
+        or any(f not in NOISE_FRAMES for f in setup)
+    ):
+        raise ValueError(
+            f"setup must be one of {SETUPS} or a pair (camera frame, flange frame) of "
+            f"{NOISE_FRAMES}, got {setup!r}"
+        )
+    camera, flange = (NOISE_FRAMES.index(f) for f in setup)
+    pose = next(frames for frames in _POSE_FRAMES if camera in frames)
+    if flange in pose:
+        raise ValueError(
+            f"setup={tuple(setup)!r}: the camera and the flange must be frames of different "
+            "poses (A_i's frames are X.target and Z.target, B_i's X.source and Z.source)"
+        )
+    board = pose[1] if pose[0] == camera else pose[0]
+    return camera, flange, board
+
+
+def sensor_components(A, B, X, Z, frames: tuple[int, int, int]):
     """``M``: ``(n, 6, 6, 6)``, the loop-error covariance of pose ``i`` per unit of each
-    ``theta_k`` (module docstring) at ``(X, Z)``."""
+    ``theta_k`` (module docstring) at ``(X, Z)``; `frames`: :func:`sensor_frames`."""
     D = jnp.asarray(_SELECTORS, A.dtype)  # (6, 6)
 
-    def conjugated(G, selectors):  # Ad(G_i^-1) D_k Ad(G_i^-1)^T, (n, k, 6, 6)
-        Ad = adjoint(se3_inverse(G))
+    def conjugated(index, selectors):  # Ad(G_i^-1) D_k Ad(G_i^-1)^T, (n, k, 6, 6)
+        Ad = adjoint(se3_inverse(frame_pose(A, B, X, Z, index)))
         return matmul(Ad[:, None] * selectors[None, :, None, :], jnp.swapaxes(Ad, -1, -2)[:, None])
 
-    G_robot = broadcast_pose(X, A) if setup == "eye-in-hand" else matmul(broadcast_pose(Z, B), B)
-    camera = jnp.broadcast_to(jax.vmap(jnp.diag)(D[2:5])[None], (A.shape[0], 3, 6, 6))  # G = I
-    return jnp.concatenate([conjugated(G_robot, D[:2]), camera, conjugated(B, D[5:])], axis=1)
+    camera, flange, board = frames
+    blocks = [conjugated(flange, D[:2]), conjugated(camera, D[2:5]), conjugated(board, D[5:])]
+    return jnp.concatenate(blocks, axis=1)
 
 
 def covariances(M, theta, floor):

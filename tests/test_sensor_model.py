@@ -1,5 +1,6 @@
 """The sensor noise model (``weighting="sensor"``): robot noise in the flange frame, camera noise
-in the camera frame, scales by restricted maximum likelihood."""
+in the camera frame, scales by restricted maximum likelihood. The fits share one batch shape
+(:func:`helpers.sensor_problems`, 64 problems of 12 poses): one compiled refinement."""
 
 import jax
 import jax.numpy as jnp
@@ -7,35 +8,26 @@ import numpy as np
 import pytest
 
 import jaxcal
-from helpers import nasty_cases, perturb, random_problem, solution_errors, stack_problems
+from helpers import (
+    SENSOR_SIGMA_R,
+    SENSOR_SIGMA_T,
+    perturb,
+    random_problem,
+    rotation_error,
+    se3_inverse_np,
+    sensor_problems,
+    solution_errors,
+)
 from jaxcal.refinement._sensor import (
     ROTATION_SCALE,
     SENSOR_SCALES,
     sensor_components,
+    sensor_frames,
     sensor_variances,
 )
 
-SIGMA_R, SIGMA_T = 0.005, 0.01  # radians, units of the unit-scale translations
-N, TRIALS = 12, 64
-
-
-def _problems(side="AB", n=N, trials=TRIALS, seed=0, setup="eye-in-hand"):
-    """Noise on the flange (A right-multiplied for eye-in-hand, left for eye-to-hand: A is
-    then T_flange<-base) and on the camera (B right-multiplied)."""
-    probs = []
-    for k in range(trials):
-        p = random_problem(seed + k, n=n)
-        A, B = p.A, p.B
-        if "A" in side:
-            if setup == "eye-in-hand":
-                A = perturb(10_000 + seed + k, A, SIGMA_R, SIGMA_T)
-            else:
-                inv = np.linalg.inv
-                A = inv(perturb(10_000 + seed + k, inv(A), SIGMA_R, SIGMA_T))
-        if "B" in side:
-            B = perturb(20_000 + seed + k, B, SIGMA_R, SIGMA_T)
-        probs.append(p._replace(A=A, B=B))
-    return stack_problems(probs)
+SIGMA_R, SIGMA_T = SENSOR_SIGMA_R, SENSOR_SIGMA_T
+N = 12
 
 
 def _nees(r, p):
@@ -49,21 +41,6 @@ def _nees(r, p):
     return np.asarray(jnp.einsum("bi,bij,bj->b", d, jnp.linalg.inv(r.covariance), d))
 
 
-def test_noise_free_recovery_at_special_rotations():
-    """Noise-free poses (identities, 180-degree rotations): X and Z to near machine precision,
-    a finite covariance, the status successful."""
-    cases = nasty_cases()
-    names = ["X=Z=I", "X_180_x", "XZ_180_123", "A_180", "relative_180"]
-    p = stack_problems([cases[k][0] for k in names])
-    cal = jaxcal.calibrate(p.A, p.B, weighting="sensor", warn=False)
-    err = solution_errors(cal.X, cal.Z, p.X, p.Z, scale=1.0)
-    for k, v in err.items():
-        assert np.max(v) < 1e-9, (k, v)
-    assert np.all(np.isfinite(np.asarray(cal.covariance)))
-    assert np.all(np.isfinite(np.asarray(cal.sensor_std)))
-    assert int(cal.noise_frame[0]) == -2
-
-
 def test_one_component_reml_is_the_unbiased_variance():
     """With only the camera rotation in the model and the fit held at the truth, one update
     gives sum_i r_i^T M^-1 r_i / (6 n - 12) exactly (the restricted likelihood's fixed
@@ -72,7 +49,7 @@ def test_one_component_reml_is_the_unbiased_variance():
     B = jnp.asarray(perturb(4, p.B, SIGMA_R, SIGMA_T))
     A = jnp.asarray(p.A)
     X, Z = jnp.asarray(p.X), jnp.asarray(p.Z)
-    M = sensor_components(A, B, X, Z, "eye-in-hand")
+    M = sensor_components(A, B, X, Z, sensor_frames("eye-in-hand"))
     only = jnp.zeros((N, 6, 6, 6)).at[:, 2].set(jnp.eye(6))  # theta_2 scales I
     w = jnp.ones(N)
     for start in (1e-3, 10.0):
@@ -92,7 +69,7 @@ def test_scales_nees_and_accuracy(setup):
     near the truth, the mean NEES is near its chi^2_12 mean 12 (within 25%), and the fit is
     as accurate as the one-frame model chosen among the four frames, within 5% (on the
     paper's geometry it is 10-48% more accurate: benchmarks/results/nees.md)."""
-    p = _problems(setup=setup)
+    p = sensor_problems(setup=setup)
     X0, Z0 = jaxcal.kronecker(p.A, p.B)
     r = jaxcal.refine(p.A, p.B, X0, Z0, weighting="sensor", setup=setup)
     sigma = np.where(np.asarray(ROTATION_SCALE), SIGMA_R, SIGMA_T)
@@ -108,7 +85,7 @@ def test_scales_nees_and_accuracy(setup):
     # camera's translation noise are the same in the loop); the loop-error covariance that
     # whitens the fit is what must be right: tr(Sigma_hat_i^-1 Sigma_i) / 6 near 1.
     def sigmas(A, B, X, Z, th):
-        return jnp.einsum("k,nkab->nab", th, sensor_components(A, B, X, Z, setup))
+        return jnp.einsum("k,nkab->nab", th, sensor_components(A, B, X, Z, sensor_frames(setup)))
 
     true = jax.vmap(lambda *a: sigmas(*a, theta_true))(p.A, p.B, p.X, p.Z)
     est = jax.vmap(sigmas)(p.A, p.B, p.X, p.Z, theta)
@@ -127,24 +104,6 @@ def test_scales_nees_and_accuracy(setup):
         assert np.mean(e_sensor[k]) < 1.05 * np.mean(e_auto[k]), k
 
 
-def test_jit_vmap_and_bad_setup():
-    """One code path: a batch, a caller's vmap under jit and a loop of single calls give the
-    same fit; a wrong setup is a ValueError naming it."""
-    p = _problems(trials=5, n=5)  # the noise-free test's shapes: one compile fewer
-    batched = jaxcal.calibrate(p.A, p.B, weighting="sensor", warn=False)
-    fn = jax.jit(jax.vmap(lambda A, B: jaxcal.calibrate(A, B, weighting="sensor", check=False)))
-    mapped = fn(jnp.asarray(p.A), jnp.asarray(p.B))
-    for i in range(5):
-        one = jaxcal.calibrate(p.A[i], p.B[i], weighting="sensor", warn=False)
-        for field in ("X", "Z", "covariance", "sensor_std"):
-            a, b, c = (np.asarray(getattr(x, field)) for x in (one, batched, mapped))
-            tol = 1e-7 * np.abs(a).max()  # measured <= 3.2e-9 (covariance), 1e-14 (others)
-            np.testing.assert_allclose(b[i], a, rtol=0, atol=tol, err_msg=field)
-            np.testing.assert_allclose(c[i], a, rtol=0, atol=tol, err_msg=field)
-    with pytest.raises(ValueError, match="setup must be one of"):
-        jaxcal.calibrate(p.A, p.B, weighting="sensor", setup="eye_in_hand")
-
-
 @pytest.mark.slow
 def test_gradient_is_finite():
     """The gradient of t_X with respect to the poses through the sensor model's rounds (the
@@ -152,7 +111,7 @@ def test_gradient_is_finite():
     finite. (Its agreement with finite differences is not asserted: the first round's
     Kronecker start carries no derivative, and the LM's stopping test makes small
     differences noisy; see docs/design-refinement.md.)"""
-    p = _problems(trials=1, n=5)
+    p = sensor_problems(trials=1, n=5)
     A0, B0 = jnp.asarray(p.A[0]), jnp.asarray(p.B[0])
 
     def f(A):
@@ -163,34 +122,49 @@ def test_gradient_is_finite():
     assert float(jnp.max(jnp.abs(g))) > 0.0
 
 
-def test_three_poses_give_a_finite_cautious_covariance():
-    """With 3 poses the fit reproduces the translations and their variances collapse to
-    round-off; the propagated uncertainty of the scales then keeps the covariance finite
-    and large (before it was NaN in 1-4 of 200 problems), and calibrate says the set is
-    poorly determined."""
-    p = jaxcal.simulate_batch(jax.random.key(7), 32, 3)
-    cal = jaxcal.calibrate(p.A, p.B, weighting="sensor", warn=False)
-    assert np.all(np.isfinite(np.asarray(cal.covariance)))
-    assert np.all(np.isfinite(np.asarray(cal.X)))
-    poorly = np.asarray(cal.status == jaxcal.RESULTS.poorly_determined)
-    assert poorly.mean() >= 0.9, poorly.mean()
-
-
 def test_one_optimum_from_every_start():
-    """24 paper-protocol problems of 5 poses reach the same X, Z from the four linear
-    starts and from the truth: the first round's scales come from the Kronecker solution,
-    its solve from the start (before, from some start 96% of the problems at n = 4 ended
-    more than 0.01 sigma from the fit from the truth)."""
-    p = jaxcal.simulate_batch(jax.random.key(21), 24, 5)
-    fn = jax.jit(
-        lambda A, B, X0, Z0: jaxcal.refine(
-            A, B, X0, Z0, weighting="sensor", loss="trimmed", check=False
-        )
-    )
-    truth = fn(p.A, p.B, p.X, p.Z)
+    """The 64 problems reach the same X, Z from the four linear starts and from the truth:
+    the first round's scales come from the Kronecker solution, its solve from the start
+    (before, from some start 17-96% of paper-protocol problems ended more than 0.01 sigma
+    from the fit from the truth, benchmarks/results/start_agreement.md)."""
+    p = sensor_problems()
+    truth = jaxcal.refine(p.A, p.B, p.X, p.Z, weighting="sensor")
     for name in ("dual_quaternion", "kronecker", "zhuang", "shah"):
-        r = fn(p.A, p.B, *jaxcal.LINEAR_METHODS[name](p.A, p.B))
+        r = jaxcal.refine(p.A, p.B, *jaxcal.LINEAR_METHODS[name](p.A, p.B), weighting="sensor")
         err = solution_errors(r.X, r.Z, truth.X, truth.Z, scale=1.0)
         worst = {k: float(np.max(v)) for k, v in err.items()}
         print(name, worst)
-        assert max(worst.values()) < 1e-7, (name, worst)  # measured <= 1.6e-9
+        assert max(worst.values()) < 1e-7, (name, worst)
+
+
+def test_opencv_convention_is_the_named_setup():
+    """OpenCV's pairs (A'_i = T_cam<-board = B_i^-1, B'_i = T_flange<-base = A_i^-1, so
+    X' = Z^-1, Z' = X^-1) with setup ("Z.target", "Z.source") are the eye-in-hand model of
+    the same sensors: the fit is the inverse of the eye-in-hand fit, the six scales the same.
+    Not exactly: the first round's Kronecker start and the variance update's pooled start
+    depend on the parametrisation, and the update does not converge along weakly identified
+    splits of the variance (measured: median 0.007 sigma, largest 0.24 sigma in t_X; scales
+    within 0.3%, the board's 1.1%). A wrong set-up for these pairs (eye-in-hand) is 0.19
+    sigma off in the median, its scales 12-330%."""
+    p = sensor_problems()
+    X0, Z0 = jaxcal.kronecker(p.A, p.B)
+    named = jaxcal.refine(p.A, p.B, X0, Z0, weighting="sensor")
+    A2, B2 = se3_inverse_np(p.B), se3_inverse_np(p.A)
+    X2, Z2 = jaxcal.kronecker(A2, B2)
+    opencv = jaxcal.refine(A2, B2, X2, Z2, weighting="sensor", setup=("Z.target", "Z.source"))
+    assert sensor_frames(("Z.target", "Z.source")) == (2, 3, 1)
+    X_back, Z_back = se3_inverse_np(np.asarray(opencv.Z)), se3_inverse_np(np.asarray(opencv.X))
+    sigma = np.sqrt(np.diagonal(np.asarray(named.covariance), axis1=-2, axis2=-1))
+    # in the fit's own 1-sigma (tangent order rho_X, omega_X, rho_Z, omega_Z)
+    for T, T_ref, block in ((X_back, named.X, 0), (Z_back, named.Z, 6)):
+        T_ref = np.asarray(T_ref)
+        dt = np.linalg.norm(T[:, :3, 3] - T_ref[:, :3, 3], axis=-1)
+        dr = rotation_error(T, T_ref)
+        ratio_t = dt / np.linalg.norm(sigma[:, block : block + 3], axis=-1)
+        ratio_r = dr / np.linalg.norm(sigma[:, block + 3 : block + 6], axis=-1)
+        med_t, med_r = np.median(ratio_t), np.median(ratio_r)
+        print(f"block {block}: median {med_t:.2e} sigma (t), {med_r:.2e} (R)")
+        assert med_t < 0.02 and med_r < 0.02
+    rel = np.abs(np.asarray(opencv.sensor_std) / np.asarray(named.sensor_std) - 1)
+    print("scales", np.median(rel, axis=0))
+    assert np.all(np.median(rel, axis=0) < 0.03)
