@@ -141,11 +141,12 @@ def test_opencv_convention_is_the_named_setup():
     """OpenCV's pairs (A'_i = T_cam<-board = B_i^-1, B'_i = T_flange<-base = A_i^-1, so
     X' = Z^-1, Z' = X^-1) with setup ("Z.target", "Z.source") are the eye-in-hand model of
     the same sensors: the fit is the inverse of the eye-in-hand fit, the six scales the same.
-    Not exactly: the first round's Kronecker start and the variance update's pooled start
-    depend on the parametrisation, and the update does not converge along weakly identified
-    splits of the variance (measured: median 0.007 sigma, largest 0.24 sigma in t_X; scales
-    within 0.3%, the board's 1.1%). A wrong set-up for these pairs (eye-in-hand) is 0.19
-    sigma off in the median, its scales 12-330%."""
+    To first order in the loop errors: the covariances are linearised at the iterate, where
+    the two parametrisations' frames G_i agree only up to E_i != I, and the first rounds start
+    at different Kronecker solutions (measured: median 0.007 sigma, largest 0.24 sigma in
+    t_X; scales within 0.3%, the board's 1.1%; 300 variance updates per round or 12 rounds
+    did not shrink it). A wrong set-up for these pairs (eye-in-hand) is 0.19 sigma off in the
+    median, its scales 12-330%."""
     p = sensor_problems()
     X0, Z0 = jaxcal.kronecker(p.A, p.B)
     named = jaxcal.refine(p.A, p.B, X0, Z0, weighting="sensor")
