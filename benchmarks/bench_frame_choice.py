@@ -12,6 +12,13 @@ whose fit has the smallest ``log(s_t) + log(s_r)`` (``noise_std``): the Gaussian
 maximised log-likelihood is ``-3 n (log s_t + log s_r) + const`` in every frame (``det Ad = 1``).
 Printed: how often each choice takes the true frame, and the medians of ``sigma_1 =
 ||X_est - X||_F``, ``sigma_2 = ||Z_est - Z||_F``.
+
+With ``../shared/datasets`` (``$JAXCAL_DATASETS``), the real sets in 8 folds: per fixed frame
+(``calibrate(noise_frame=f)``, the default's trimmed loss) the medians of the held-out loop
+residuals (as ``bench_crossval.py``), the held-out poses' mean negative log predictive density
+``|r_G|^2 / 2`` in the fit's scales ``+ 3 (log s_t + log s_r)`` (``r_G`` the log loop error
+in the frame, a proper score of the noise model), and the training folds' mean
+``log s_t + log s_r`` (the likelihood choice's score).
 """
 
 import time
@@ -21,8 +28,12 @@ import numpy as np
 
 jax.config.update("jax_enable_x64", True)
 
+import jax.numpy as jnp  # noqa: E402
+
 import jaxcal  # noqa: E402
 from _tables import table_arguments, write_table  # noqa: E402
+from bench_crossval import fold_masks  # noqa: E402
+from jaxcal.refinement._loop import adjoint, loop_errors, noise_frame_poses  # noqa: E402
 from jaxcal.studies import NoiseModel  # noqa: E402
 
 #: (label, noise kind, side, true frame or None); Gaussian amplitudes are the uniform
@@ -70,6 +81,46 @@ def measure(key, trials: int, n: int, kind: str, side: str, truth):
     )
 
 
+def real_set(ds, folds: int = 8):
+    """Markdown rows per fixed frame on a real set (module docstring)."""
+    A, B = jnp.asarray(ds.A), jnp.asarray(ds.B)
+    masks = fold_masks(A.shape[0], folds)
+    held = masks == 0
+    rows = []
+    for index, frame in enumerate(jaxcal.NOISE_FRAMES):
+
+        def one(w, frame=frame):
+            cal = jaxcal.calibrate(A, B, weights=w, check=False, warn=False, noise_frame=frame)
+            return (
+                cal.X,
+                cal.Z,
+                cal.noise_std,
+                cal.rotation_residuals_deg,
+                cal.translation_residuals,
+            )
+
+        X, Z, std, rot, trans = jax.jit(lambda W, one=one: jax.lax.map(one, W))(jnp.asarray(masks))
+        onehot = jax.nn.one_hot(index, 4, dtype=A.dtype)
+        nll = []
+        for k in range(folds):
+            test = held[k]
+            At, Bt = A[test], B[test]
+            r = jaxcal.se3_log(loop_errors(At, Bt, X[k], Z[k]))
+            r_G = jnp.einsum(
+                "nab,nb->na", adjoint(noise_frame_poses(At, Bt, X[k], Z[k], onehot)), r
+            )
+            s_t, s_r = std[k]
+            u2 = jnp.sum(r_G[:, :3] ** 2, -1) / s_t**2 + jnp.sum(r_G[:, 3:] ** 2, -1) / s_r**2
+            nll.append(np.asarray(0.5 * u2 + 3.0 * (jnp.log(s_t) + jnp.log(s_r))))
+        score = np.mean(np.sum(np.log(np.asarray(std)), axis=-1))
+        rot, trans = np.asarray(rot)[held], np.asarray(trans)[held]
+        rows.append(
+            f"| {ds.name} | {frame} | {np.median(rot):.5f} | {np.median(trans):.5g} | "
+            f"{np.mean(np.concatenate(nll)):.3f} | {score:.3f} |"
+        )
+    return rows
+
+
 def main():
     args, ns = table_arguments(__doc__, "frame_choice.md", 250, (10, 20))
     lines = [
@@ -93,6 +144,21 @@ def main():
             row = measure(cell_key, args.trials, n, kind, side, truth)
             lines.append(f"| {label} | {side} | {n} | {row}")
             print(lines[-1], flush=True)
+    data = jaxcal.find_datasets_dir()
+    if data is not None:
+        lines += [
+            "",
+            "Real sets, 8 folds, each frame fixed: held-out loop residuals (medians, rotation deg, "
+            "translation in the set's unit), held-out mean negative log predictive density (lower "
+            "is better) and the training folds' mean log(s_t) + log(s_r) (the likelihood "
+            "choice's score, lower is likelier).",
+            "",
+            "| set | frame | rot | trans | held-out NLL | log s_t + log s_r |",
+            "|---|---|---|---|---|---|",
+        ]
+        for ds in (jaxcal.load_tabb_ds1(data), jaxcal.load_ali2019_kuka(data)):
+            lines += real_set(ds)
+            print("\n".join(lines[-4:]), flush=True)
     write_table(lines, args.output, t0)
 
 
