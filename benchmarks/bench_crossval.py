@@ -10,6 +10,8 @@ same problem with its test poses weighted 0 (``weights=``), so each method compi
 data set and the folds run as one ``lax.map`` (``calibrate`` returns the residuals of
 every pose, the held-out ones included). ``--loo``: leave-one-out as well (one fold per
 pose). OpenCV's ``calibrateRobotWorldHandEye`` (SHAH, LI) is added when ``cv2`` imports.
+Where a data set has a published reference solution (tabb_ds1), each method's fit on all
+poses is also compared with it.
 """
 
 import argparse
@@ -109,6 +111,43 @@ def cross_validate(name, A, B, masks, setup="eye-in-hand"):
     return table
 
 
+def reference_distances(ds):
+    """``{method: (R_X deg, t_X, R_Z deg, t_Z)}``: each method's fit on all poses against the
+    data set's published reference ``X``, ``Z`` (tabb_ds1: Tabb's AA_RPI, which minimises
+    the reprojection error of the board's corners, an independent estimate)."""
+    A, B = jnp.asarray(ds.A), jnp.asarray(ds.B)
+    fits = {m: jaxcal.LINEAR_METHODS[m](A, B) for m in LINEAR}
+    for label, kw in REFINED.items():
+        kw = {**kw, "setup": ds.setup} if kw.get("weighting") == "sensor" else kw
+        cal = jaxcal.calibrate(A, B, warn=False, **kw)
+        fits[label] = (cal.X, cal.Z)
+    try:
+        import cv2  # noqa: F401
+
+        for label, method in [("OpenCV SHAH", "shah"), ("OpenCV LI", "li")]:
+            fits[label] = opencv_solve(np.asarray(A), np.asarray(B), method, invert=False)
+    except ImportError:
+        pass
+
+    def distance(T, ref):
+        T, ref = np.asarray(T), np.asarray(ref)
+        c = np.clip((np.trace(T[:3, :3].T @ ref[:3, :3]) - 1.0) / 2.0, -1.0, 1.0)
+        return float(np.degrees(np.arccos(c))), float(np.linalg.norm(T[:3, 3] - ref[:3, 3]))
+
+    return {m: (*distance(X, ds.X), *distance(Z, ds.Z)) for m, (X, Z) in fits.items()}
+
+
+def print_distances(name, units, table):
+    print(f"== {name}: fit on all poses against the published reference X, Z")
+    header = f"{'method':<24}{'R_X (deg)':>11}{'t_X (' + units + ')':>11}"
+    header += f"{'R_Z (deg)':>11}{'t_Z (' + units + ')':>11}"
+    print(header)
+    print("-" * len(header))
+    for m, (rx, tx, rz, tz) in table.items():
+        print(f"{m:<24}{rx:>11.4f}{tx:>11.4g}{rz:>11.4f}{tz:>11.4g}")
+    print()
+
+
 def print_table(name, units, k, n, table):
     print(f"== {name}: {k}-fold cross-validation ({n} poses), median held-out loop residuals")
     r0, t0, _ = table[INITIALISER]
@@ -143,6 +182,8 @@ def main(argv=None):
         for kk in (k, n) if args.loo else (k,):
             table = cross_validate(name, A, B, fold_masks(n, kk), ds.setup)
             print_table(name, ds.units, kk, n, table)
+        if ds.X is not None:
+            print_distances(name, ds.units, reference_distances(ds))
 
 
 if __name__ == "__main__":
