@@ -18,7 +18,8 @@ With ``../shared/datasets`` (``$JAXCAL_DATASETS``), the real sets in 8 folds: pe
 residuals (as ``bench_crossval.py``), the held-out poses' mean negative log predictive density
 ``|r_G|^2 / 2`` in the fit's scales ``+ 3 (log s_t + log s_r)`` (``r_G`` the log loop error
 in the frame, a proper score of the noise model), and the training folds' mean
-``log s_t + log s_r`` (the likelihood choice's score).
+``log s_t + log s_r`` (the likelihood choice's score); where the set has a published
+reference ``X``, ``Z`` (tabb_ds1), the fit on all poses against it.
 """
 
 import time
@@ -114,9 +115,15 @@ def real_set(ds, folds: int = 8):
             nll.append(np.asarray(0.5 * u2 + 3.0 * (jnp.log(s_t) + jnp.log(s_r))))
         score = np.mean(np.sum(np.log(np.asarray(std)), axis=-1))
         rot, trans = np.asarray(rot)[held], np.asarray(trans)[held]
+        reference = "-"
+        if ds.X is not None:
+            full = jaxcal.calibrate(A, B, warn=False, noise_frame=frame)
+            t_X = np.linalg.norm(np.asarray(full.X)[:3, 3] - ds.X[:3, 3])
+            t_Z = np.linalg.norm(np.asarray(full.Z)[:3, 3] - ds.Z[:3, 3])
+            reference = f"{t_X:.4g} / {t_Z:.4g}"
         rows.append(
             f"| {ds.name} | {frame} | {np.median(rot):.5f} | {np.median(trans):.5g} | "
-            f"{np.mean(np.concatenate(nll)):.3f} | {score:.3f} |"
+            f"{np.mean(np.concatenate(nll)):.3f} | {score:.3f} | {reference} |"
         )
     return rows
 
@@ -151,10 +158,12 @@ def main():
             "Real sets, 8 folds, each frame fixed: held-out loop residuals (medians, rotation deg, "
             "translation in the set's unit), held-out mean negative log predictive density (lower "
             "is better) and the training folds' mean log(s_t) + log(s_r) (the likelihood "
-            "choice's score, lower is likelier).",
+            "choice's score, lower is likelier); the fit on all poses against the published "
+            "reference (t_X / t_Z distance).",
             "",
-            "| set | frame | rot | trans | held-out NLL | log s_t + log s_r |",
-            "|---|---|---|---|---|---|",
+            "| set | frame | rot | trans | held-out NLL | log s_t + log s_r "
+            "| reference t_X / t_Z |",
+            "|---|---|---|---|---|---|---|",
         ]
         for ds in (jaxcal.load_tabb_ds1(data), jaxcal.load_ali2019_kuka(data)):
             lines += real_set(ds)
