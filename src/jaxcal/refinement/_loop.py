@@ -72,13 +72,8 @@ def noise_frame_poses(A, B, X, Z, frame: Float[Array, "4"]) -> Float[Array, "n 4
     selection is an exact one-hot combination (the others are multiplied by 0), so that it
     can be traced and vmapped.
     """
-    eye = jnp.broadcast_to(jnp.eye(4, dtype=A.dtype), A.shape)
-    return (
-        frame[0] * eye
-        + frame[1] * broadcast_pose(X, A)
-        + frame[2] * matmul(broadcast_pose(Z, B), B)
-        + frame[3] * B
-    )
+    terms = [frame[k] * frame_pose(A, B, X, Z, k) for k in range(4)]
+    return terms[0] + terms[1] + terms[2] + terms[3]
 
 
 def residuals(y, args):

@@ -84,9 +84,8 @@ def sensor_frames(setup) -> tuple[int, int, int]:
     **Returns:** three ints; the board is the camera pose's other frame.
     **Raises:** ``ValueError`` naming what is wrong.
     """
-    named = setup if isinstance(setup, str) else None
-    if named is not None and named in SETUP_FRAMES:
-        setup = SETUP_FRAMES[named]
+    if isinstance(setup, str) and setup in SETUP_FRAMES:
+        setup = SETUP_FRAMES[setup]
     if (
         isinstance(setup, str)
         or not isinstance(setup, tuple | list)
