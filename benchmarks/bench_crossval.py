@@ -37,6 +37,11 @@ REFINED = {
 INITIALISER = "kronecker"
 
 
+def _options(kw, setup):
+    """``calibrate``'s keywords of a :data:`REFINED` row, the sensor model given `setup`."""
+    return {**kw, "setup": setup} if kw.get("weighting") == "sensor" else kw
+
+
 def _residuals(A, B, X, Z):
     """Per-pose (rotation deg, translation) of ``A_i X = Z B_i`` by ``jaxcal.pose_residuals``
     (the rotation angle from atan2: an ``arccos`` of the trace reads the data's rounding,
@@ -77,9 +82,7 @@ def cross_validate(name, A, B, masks, setup="eye-in-hand"):
         table[method] = (*pooled(X, Z), time.perf_counter() - t0)
     for label, kw in REFINED.items():
         t0 = time.perf_counter()
-
-        if kw.get("weighting") == "sensor":
-            kw = {**kw, "setup": setup}
+        kw = _options(kw, setup)
 
         def one(w, kw=kw):
             cal = jaxcal.calibrate(Aj, Bj, weights=w, check=False, warn=False, **kw)
@@ -118,8 +121,7 @@ def reference_distances(ds):
     A, B = jnp.asarray(ds.A), jnp.asarray(ds.B)
     fits = {m: jaxcal.LINEAR_METHODS[m](A, B) for m in LINEAR}
     for label, kw in REFINED.items():
-        kw = {**kw, "setup": ds.setup} if kw.get("weighting") == "sensor" else kw
-        cal = jaxcal.calibrate(A, B, warn=False, **kw)
+        cal = jaxcal.calibrate(A, B, warn=False, **_options(kw, ds.setup))
         fits[label] = (cal.X, cal.Z)
     try:
         import cv2  # noqa: F401
@@ -129,12 +131,11 @@ def reference_distances(ds):
     except ImportError:
         pass
 
-    def distance(T, ref):
-        T, ref = np.asarray(T), np.asarray(ref)
-        c = np.clip((np.trace(T[:3, :3].T @ ref[:3, :3]) - 1.0) / 2.0, -1.0, 1.0)
-        return float(np.degrees(np.arccos(c))), float(np.linalg.norm(T[:3, 3] - ref[:3, 3]))
+    def distances(X, Z):  # pose_errors: (sigma_1, sigma_2, R_X, R_Z, t_X, t_Z)
+        e = np.asarray(jaxcal.pose_errors(jnp.asarray(X), jnp.asarray(Z), ds.X, ds.Z))
+        return tuple(float(e[k]) for k in (2, 4, 3, 5))
 
-    return {m: (*distance(X, ds.X), *distance(Z, ds.Z)) for m, (X, Z) in fits.items()}
+    return {m: distances(X, Z) for m, (X, Z) in fits.items()}
 
 
 def print_distances(name, units, table):

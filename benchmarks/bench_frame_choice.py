@@ -49,8 +49,8 @@ CONDITIONS = (
 
 
 def _sigmas(X, Z, p):
-    s1 = np.median(np.linalg.norm(np.asarray(X) - np.asarray(p.X), axis=(-2, -1)))
-    s2 = np.median(np.linalg.norm(np.asarray(Z) - np.asarray(p.Z), axis=(-2, -1)))
+    """Medians of sigma_1 and sigma_2 (:func:`jaxcal.pose_errors`), printed."""
+    s1, s2 = np.median(np.asarray(jaxcal.pose_errors(X, Z, p.X, p.Z))[:, :2], axis=0)
     return f"{s1:.4g} / {s2:.4g}"
 
 
@@ -118,8 +118,7 @@ def real_set(ds, folds: int = 8):
         reference = "-"
         if ds.X is not None:
             full = jaxcal.calibrate(A, B, warn=False, noise_frame=frame)
-            t_X = np.linalg.norm(np.asarray(full.X)[:3, 3] - ds.X[:3, 3])
-            t_Z = np.linalg.norm(np.asarray(full.Z)[:3, 3] - ds.Z[:3, 3])
+            t_X, t_Z = np.asarray(jaxcal.pose_errors(full.X, full.Z, ds.X, ds.Z))[4:]
             reference = f"{t_X:.4g} / {t_Z:.4g}"
         rows.append(
             f"| {ds.name} | {frame} | {np.median(rot):.5f} | {np.median(trans):.5g} | "
