@@ -64,6 +64,16 @@ _EXPORTS = {
     "vee": ".geometry",
     "wxyz_to_xyzw": ".geometry",
     "xyzw_to_wxyz": ".geometry",
+    "HAND_EYE_METHODS": ".axxb",
+    "HAND_EYE_TANGENT_NAMES": ".axxb",
+    "PAIRINGS": ".axxb",
+    "HandEye": ".axxb",
+    "Motions": ".axxb",
+    "daniilidis": ".axxb",
+    "hand_eye": ".axxb",
+    "park_martin": ".axxb",
+    "relative_motions": ".axxb",
+    "tsai_lenz": ".axxb",
     "CalibrationDataset": ".io",
     "find_datasets_dir": ".io",
     "from_opencv": ".io",
@@ -104,7 +114,7 @@ _EXPORTS = {
 __all__ = sorted(_EXPORTS)
 
 #: The layers, also reachable as attributes (``jaxcal.geometry``) after ``import jaxcal``.
-_SUBPACKAGES = ("geometry", "linear", "refinement", "calibration", "studies", "io", "cli")
+_SUBPACKAGES = ("geometry", "linear", "refinement", "calibration", "axxb", "studies", "io", "cli")
 
 
 def __getattr__(name: str):
@@ -130,6 +140,16 @@ def __dir__():
 
 if TYPE_CHECKING:  # the same names, for type checkers and editors
     from . import io as io
+    from .axxb import HAND_EYE_METHODS as HAND_EYE_METHODS
+    from .axxb import HAND_EYE_TANGENT_NAMES as HAND_EYE_TANGENT_NAMES
+    from .axxb import PAIRINGS as PAIRINGS
+    from .axxb import HandEye as HandEye
+    from .axxb import Motions as Motions
+    from .axxb import daniilidis as daniilidis
+    from .axxb import hand_eye as hand_eye
+    from .axxb import park_martin as park_martin
+    from .axxb import relative_motions as relative_motions
+    from .axxb import tsai_lenz as tsai_lenz
     from .calibration import CAMERA_DIRECTIONS as CAMERA_DIRECTIONS
     from .calibration import FRAMES as FRAMES
     from .calibration import RESULTS as RESULTS
