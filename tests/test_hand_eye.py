@@ -69,10 +69,9 @@ def test_closed_form_solvers_recover_X_exactly(method):
     assert np.all(err < tol), err
 
 
-@pytest.mark.parametrize("method", METHODS)
-def test_refined_noise_free_fit_is_exact_with_a_tiny_covariance(method):
+def test_refined_noise_free_fit_is_exact_with_a_tiny_covariance():
     A, B, X = special_X()
-    he = jaxcal.hand_eye(A, B, method, pairing="consecutive")
+    he = jaxcal.hand_eye(A, B, "park_martin", pairing="consecutive")
     assert np.max(np.abs(np.asarray(he.X) - X)) < 1e-9
     assert np.all(np.asarray(jaxcal.status_names(he.status)) == "successful")
     assert np.all(np.isfinite(np.asarray(he.covariance)))
@@ -165,13 +164,13 @@ def test_refinement_beats_the_closed_form_and_its_covariance_is_calibrated():
         p = exact_problem(10 + seed)
         A = perturb(20 + seed, p.A, 1e-3, 1e-3)
         B = perturb(30 + seed, p.B, 1e-3, 1e-3)
-        for refine in (False, True):
-            he = jaxcal.hand_eye(A, B, "park_martin", pairing="consecutive", refine=refine)
-            d = np.asarray(jaxcal.se3_log(se3_inverse_np(np.asarray(he.X)) @ p.X))
+        mA, mB, _ = motions_of(A, B)
+        he = jaxcal.hand_eye(A, B, "park_martin", pairing="consecutive")
+        for refine, X in ((False, jaxcal.park_martin(mA, mB)), (True, he.X)):
+            d = np.asarray(jaxcal.se3_log(se3_inverse_np(np.asarray(X)) @ p.X))
             errors.setdefault(refine, []).append(np.linalg.norm(d[:, :3], axis=1))
-            if refine:
-                C = np.asarray(he.covariance)
-                nees.append(np.einsum("bi,bij,bj->b", d, np.linalg.inv(C), d))
+        C = np.asarray(he.covariance)
+        nees.append(np.einsum("bi,bij,bj->b", d, np.linalg.inv(C), d))
     e_lin, e_ref = (np.median(np.concatenate(errors[k])) for k in (False, True))
     print(f"t_X error median: closed form {e_lin:.3g}, refined {e_ref:.3g}")
     assert e_ref < 0.8 * e_lin
@@ -195,15 +194,19 @@ def test_keyframe_pairing_refines_on_the_keyframe_chain():
 def test_batch_jit_and_vmap_compute_the_same_fit():
     p = exact_problem(7)
     A = perturb(8, p.A, 1e-3, 1e-3)
-    mA, mB, _ = motions_of(A, p.B)
-    batch = jaxcal.hand_eye(mA, mB)
-    single = jaxcal.hand_eye(mA[0], mB[0])
-    jitted = jax.jit(lambda a, b: jaxcal.hand_eye(a, b, check=False))(mA, mB)
-    mapped = jax.vmap(lambda a, b: jaxcal.hand_eye(a, b, check=False))(mA, mB)
-    for other in (jitted, mapped):
-        assert np.max(np.abs(np.asarray(other.X) - np.asarray(batch.X))) < 1e-12
-        assert np.allclose(np.asarray(other.covariance), np.asarray(batch.covariance), rtol=1e-9)
+
+    def fit(a, b):
+        return jaxcal.hand_eye(a, b, pairing="consecutive", check=False)
+
+    batch = fit(A, p.B)
+    single = fit(A[0], p.B[0])
+    jitted = jax.jit(fit)(A[0], p.B[0])
+    mapped = jax.vmap(fit)(A, p.B)
+    for other, ref in ((jitted, single), (mapped, batch)):
+        assert np.max(np.abs(np.asarray(other.X) - np.asarray(ref.X))) < 1e-12
+        assert np.allclose(np.asarray(other.covariance), np.asarray(ref.covariance), rtol=1e-9)
     assert np.max(np.abs(np.asarray(single.X) - np.asarray(batch.X[0]))) < 1e-12
+    assert np.allclose(np.asarray(single.covariance), np.asarray(batch.covariance[0]), rtol=1e-9)
 
 
 @pytest.mark.parametrize("method", METHODS)

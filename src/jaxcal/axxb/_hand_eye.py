@@ -13,6 +13,7 @@ from ..calibration._verdict import (
     COORDINATE_SHARE,
     MAX_RELATIVE_TRANSLATION_STD,
     MAX_ROTATION_STD_DEG,
+    _block_eigen,
 )
 from ..geometry._linalg import matmul, matvec, pairwise_sum
 from ..geometry._se3 import se3_exp, se3_inverse, se3_log
@@ -119,14 +120,6 @@ def _refine_single(X, A, B, w, P, rounds: int):
         one_round, (X, theta0, RESULTS.successful), None, rounds
     )
     return X, theta, jnp.sum(steps), result, s
-
-
-def _block_eigen(C):
-    """Descending eigenvalues and row eigenvectors of symmetric 3 x 3 blocks ``C``."""
-    m = jnp.max(jnp.abs(C), axis=(-2, -1), keepdims=True)
-    m = jnp.where(m > 0, m, 1.0)
-    lam, V = jnp.linalg.eigh(0.5 * (C + jnp.swapaxes(C, -1, -2)) / m)
-    return jnp.maximum(lam[..., ::-1], 0.0) * m[..., 0], jnp.swapaxes(V, -1, -2)[..., ::-1, :]
 
 
 def _statistics(X, A, B, w, W, s, r_bound, t_bound):
