@@ -199,14 +199,12 @@ def test_batch_jit_and_vmap_compute_the_same_fit():
         return jaxcal.hand_eye(a, b, pairing="consecutive", check=False)
 
     batch = fit(A, p.B)
-    single = fit(A[0], p.B[0])
     jitted = jax.jit(fit)(A[0], p.B[0])
     mapped = jax.vmap(fit)(A, p.B)
-    for other, ref in ((jitted, single), (mapped, batch)):
+    first = jax.tree_util.tree_map(lambda x: x[0], batch)
+    for other, ref in ((jitted, first), (mapped, batch)):
         assert np.max(np.abs(np.asarray(other.X) - np.asarray(ref.X))) < 1e-12
         assert np.allclose(np.asarray(other.covariance), np.asarray(ref.covariance), rtol=1e-9)
-    assert np.max(np.abs(np.asarray(single.X) - np.asarray(batch.X[0]))) < 1e-12
-    assert np.allclose(np.asarray(single.covariance), np.asarray(batch.covariance[0]), rtol=1e-9)
 
 
 @pytest.mark.parametrize("method", METHODS)

@@ -84,8 +84,9 @@ def test_default_refinement_reaches_one_optimum_from_every_start():
     paper-protocol problems of 5 poses reaches the same noise frame and the same X, Z from
     the four linear starts and from the truth: the frame is chosen from fits that start at
     the Kronecker solution, and the chosen frame's second round takes its whitening from
-    there; so does ``calibrate(method="zhuang")`` (before, from some start every one of the
-    24 ended more than 1e-8 deg or 1e-7 mm from the fit from the truth)."""
+    there (before, from some start every one of the
+    24 ended more than 1e-8 deg or 1e-7 mm from the fit from the truth; ``calibrate`` from
+    another start: :func:`test_calibrate_from_another_start_reaches_the_same_optimum`)."""
     p = jaxcal.simulate_batch(jax.random.key(21), 24, 5)
     fn = jax.jit(lambda A, B, X0, Z0: jaxcal.refine(A, B, X0, Z0, loss="trimmed", check=False))
     starts = [jaxcal.LINEAR_METHODS[m](p.A, p.B) for m in helpers.METHOD_NAMES]
@@ -97,15 +98,23 @@ def test_default_refinement_reaches_one_optimum_from_every_start():
             rot_deg, trans = _errors(T, T_truth)
             print(f"{name}: largest difference {rot_deg.max():.1e} deg, {trans.max():.1e} mm")
             assert rot_deg.max() < 1e-8 and trans.max() < 1e-7, name
-    # calibrate hands refine the frame choice's start (for "zhuang", a Kronecker solve of its
-    # own) instead of refine solving it again: the same fit.
+    with pytest.raises(ValueError, match="frame_start must be a pair"):
+        jaxcal.refine(p.A, p.B, p.X, p.Z, frame_start=(p.X,))
+
+
+@pytest.mark.slow
+def test_calibrate_from_another_start_reaches_the_same_optimum():
+    """calibrate hands refine the frame choice's start (for ``"zhuang"``, a Kronecker solve
+    of its own) instead of refine solving it again: the same fit as from the truth."""
+    p = jaxcal.simulate_batch(jax.random.key(21), 24, 5)
+    truth = jax.jit(lambda A, B, X0, Z0: jaxcal.refine(A, B, X0, Z0, loss="trimmed", check=False))(
+        p.A, p.B, p.X, p.Z
+    )
     cal = jaxcal.calibrate(p.A, p.B, method="zhuang")
     np.testing.assert_array_equal(cal.noise_frame, truth.noise_frame)
     for T, T_truth in ((cal.X, truth.X), (cal.Z, truth.Z)):
         rot_deg, trans = _errors(T, T_truth)
         assert rot_deg.max() < 1e-8 and trans.max() < 1e-7
-    with pytest.raises(ValueError, match="frame_start must be a pair"):
-        jaxcal.refine(p.A, p.B, p.X, p.Z, frame_start=(p.X,))
 
 
 @pytest.mark.slow

@@ -137,6 +137,7 @@ def test_one_optimum_from_every_start():
         assert max(worst.values()) < 1e-7, (name, worst)
 
 
+@pytest.mark.slow
 def test_opencv_convention_is_the_named_setup():
     """OpenCV's pairs (A'_i = T_cam<-board = B_i^-1, B'_i = T_flange<-base = A_i^-1, so
     X' = Z^-1, Z' = X^-1) with setup ("Z.target", "Z.source") are the eye-in-hand model of

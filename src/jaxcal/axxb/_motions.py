@@ -111,7 +111,8 @@ def relative_motions(
             signature="(n,4,4),(n,4,4)->(m,4,4),(m,4,4),(m),(m)",
         )
         mA, mB, w, first = fn(A, B)
-        return Motions(mA, mB, w, first, jnp.broadcast_to(jnp.arange(1, n), first.shape))
+        second = jnp.broadcast_to(jnp.arange(1, n), first.shape)
+        return Motions(mA, mB, w, first.astype(second.dtype), second)
     idx = _pair_indices(n, pairing)
     i, j = idx[:, 0], idx[:, 1]
     mA, mB = _motion(A[..., i, :, :], A[..., j, :, :], B[..., i, :, :], B[..., j, :, :])
