@@ -102,6 +102,34 @@ def test_calibrate_writes_result(files, scene, tmp_path, capsys):
     assert len(result["rotation_residuals_deg"]) == N
 
 
+def test_hand_eye_solves_x_alone(files, scene, capsys):
+    robot, camera = files
+    code = main(["calibrate", str(robot), str(camera), *UNITS, "--hand-eye", "park_martin"])
+    captured = capsys.readouterr()
+    assert code == 0, captured.err
+    assert "Hand-eye X (A_k X = X B_k, 19 consecutive motions, park_martin, refined)" in (
+        captured.out
+    )
+    assert "Status:   successful" in captured.out
+    row = captured.out.split("translation (mm): ")[1].splitlines()[0]
+    t = np.array([float(v.split(" ± ")[0]) for v in row.split(", ")])
+    assert np.linalg.norm(t - scene.X[:3, 3]) < 10.0
+    code = main(
+        [
+            "calibrate",
+            str(robot),
+            str(camera),
+            *UNITS,
+            "--hand-eye",
+            "tsai_lenz",
+            "--output",
+            "x.json",
+        ]
+    )
+    assert code == 2
+    assert "--output is not available with --hand-eye" in capsys.readouterr().err
+
+
 def test_exclude_leaves_poses_out_and_reports_them_held_out(files, scene, tmp_path, capsys):
     """A station with a wrong camera pose: flagged by the plain run, left out by --exclude."""
     robot, camera = files
@@ -289,6 +317,7 @@ def test_parser_choices_match_the_library():
     assert _parser.ROBOT_DIRECTIONS == jaxcal.ROBOT_DIRECTIONS
     assert _parser.CAMERA_DIRECTIONS == jaxcal.CAMERA_DIRECTIONS
     assert _parser.FORMATS == jaxcal.io.FORMATS
+    assert set(_parser.HAND_EYE_METHODS) == set(jaxcal.HAND_EYE_METHODS)
 
 
 _HELP_WITHOUT_JAX = """

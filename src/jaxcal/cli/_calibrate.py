@@ -230,6 +230,10 @@ def _calibrate_poses(
     check_pose_pairs(A, B)
     excluded = _excluded(getattr(args, "exclude", None), labels, n)
     refine = not args.no_refine
+    if getattr(args, "hand_eye", None):
+        from ._hand_eye import run_hand_eye
+
+        return run_hand_eye(args, A, B, excluded, units, note)
     with float64():
         weights = None
         if excluded:

@@ -25,6 +25,8 @@ EXIT_NOT_CONVERGED = 3
 #: ``jaxcal.LINEAR_METHODS``' names.
 METHODS = ("kronecker", "dual_quaternion", "zhuang", "shah")
 SIMULATE_METHODS = (*METHODS, "calibrate")
+#: ``jaxcal.HAND_EYE_METHODS``' names.
+HAND_EYE_METHODS = ("tsai_lenz", "park_martin", "daniilidis")
 #: ``jaxcal.NOISE_FRAMES``.
 NOISE_FRAMES = ("X.source", "X.target", "Z.target", "Z.source")
 #: ``jaxcal.SETUPS``, ``jaxcal.ROBOT_DIRECTIONS``, ``jaxcal.CAMERA_DIRECTIONS``.
@@ -265,6 +267,13 @@ def build_parser() -> argparse.ArgumentParser:
         choices=METHODS,
         default="kronecker",
         help="linear method for the initial estimate (default: %(default)s)",
+    )
+    g.add_argument(
+        "--hand-eye",
+        choices=HAND_EYE_METHODS,
+        metavar="METHOD",
+        help="solve only X from the motions between consecutive stations, A_k X = X B_k, "
+        "with METHOD (tsai_lenz, park_martin, daniilidis), refined unless --no-refine",
     )
     g.add_argument(
         "--no-refine",
