@@ -8,6 +8,7 @@ import numpy as np
 import optimistix as optx
 from jaxtyping import Array, ArrayLike, Bool, Float, Int
 
+from ..calibration._calibrate import null_directions
 from ..calibration._status import RESULTS
 from ..calibration._verdict import (
     COORDINATE_SHARE,
@@ -16,9 +17,10 @@ from ..calibration._verdict import (
     _block_eigen,
 )
 from ..geometry._linalg import matmul, matvec, pairwise_sum
-from ..geometry._se3 import se3_exp, se3_inverse, se3_log
+from ..geometry._se3 import se3_exp, se3_log
 from ..linear._solution import translation_scale
 from ..refinement._lm import levenberg_marquardt
+from ..refinement._loop import loop_errors
 from ..refinement._solve import tolerances
 from ._linear import SINGLE_SOLVERS, prepare_motions
 from ._motions import relative_motions
@@ -32,9 +34,6 @@ ROUNDS = 3
 SCALE_FLOOR = {"float64": 1e-7, "float32": 1e-3}
 #: Most LM steps per round.
 MAX_STEPS = 64
-#: An information eigenvalue below this fraction of the largest (translations normalised by
-#: the motions' RMS translation, rotations in radians) marks an unobservable direction.
-DEGENERACY_THRESHOLD = 1e-9
 #: The tangent coordinates of ``X`` (``X_true = X exp(dx)``), in the order of the covariance.
 HAND_EYE_TANGENT_NAMES = ("t_X.x", "t_X.y", "t_X.z", "R_X.x", "R_X.y", "R_X.z")
 
@@ -77,7 +76,7 @@ class HandEye(eqx.Module):
 def loop_log(X, A, B) -> Float[Array, "m 6"]:
     """``log((X B_k)^-1 A_k X)`` ``(rho, omega)``: zero where ``A_k X = X B_k``. Camera noise
     ``B_k exp(e)`` enters it as ``-e``, robot noise ``A_k exp(e)`` as ``Ad(X^-1) e``."""
-    return se3_log(matmul(se3_inverse(matmul(X, B)), matmul(A, X)))
+    return se3_log(loop_errors(A, B, X, X))
 
 
 def _whitened(y, args):
@@ -128,10 +127,8 @@ def _statistics(X, A, B, w, W, s, r_bound, t_bound):
     J = jax.jacfwd(_whitened)(jnp.zeros(6, dtype), args)  # (6m, 6)
     D = jnp.concatenate([jnp.full(3, s, dtype), jnp.ones(3, dtype)])
     Jn = J * D[None, :]
-    lam, V = jnp.linalg.eigh(matmul(Jn.T, Jn))
+    lam, V, eig, unobservable, degenerate = null_directions(matmul(Jn.T, Jn))
     lam_max = jnp.maximum(lam[-1], jnp.finfo(dtype).tiny)
-    null = lam < DEGENERACY_THRESHOLD * lam_max
-    unobservable = jnp.any((jnp.abs(V) > COORDINATE_SHARE) & null[None, :], axis=1)
     cov = matmul(V / jnp.maximum(lam, 1e-12 * lam_max)[None, :], V.T) * D[:, None] * D[None, :]
     R = X[:3, :3]
     blocks = jnp.stack([matmul(matmul(R, cov[:3, :3]), R.T), cov[3:, 3:]])
@@ -139,7 +136,7 @@ def _statistics(X, A, B, w, W, s, r_bound, t_bound):
     principal = jnp.sqrt(lam_b) * jnp.asarray([[1.0], [180.0 / np.pi]], dtype)
     weak_axes = principal > jnp.stack([t_bound, r_bound])[:, None]
     weak = jnp.any((jnp.abs(axes) >= COORDINATE_SHARE) & weak_axes[..., None], axis=1)
-    return cov, principal, weak.reshape(6), unobservable, lam / lam_max, jnp.any(null)
+    return cov, principal, weak.reshape(6), unobservable, eig, degenerate
 
 
 def _hand_eye_single(start, motions, bounds, method: str, rounds: int, stations: int):
@@ -230,7 +227,8 @@ def hand_eye(
     optimum (docs/hand-eye.md).
 
     The status is ``degenerate`` when some direction of ``X`` is unobservable (rotations
-    about one axis, fewer than two distinct axes; :data:`DEGENERACY_THRESHOLD`),
+    about one axis, fewer than two distinct axes: an information eigenvalue in normalised
+    units below 1e-9 of the largest, as for ``calibrate``),
     ``poorly_determined`` when a principal one-sigma error of ``R_X`` exceeds
     `max_rotation_std_deg` or one of ``t_X`` exceeds the translation bound, else the LM's
     status (``successful`` when it converged).

@@ -5,7 +5,6 @@ from collections.abc import Callable
 
 import equinox as eqx
 import jax.numpy as jnp
-import numpy as np
 from jaxtyping import Array, ArrayLike, Float
 
 from ..geometry._dual_quaternion import dual_quaternion_from_se3, dual_quaternion_to_se3
@@ -14,9 +13,9 @@ from ..geometry._linalg import lstsq_by_qr, matmul, matvec
 from ..geometry._quaternion import quaternion_from_matrix, quaternion_to_matrix
 from ..geometry._se3 import make_pose
 from ..geometry._so3 import hat, nearest_rotation, so3_log
-from ..geometry._validate import as_pose_array, check_pose_pairs, drop_unused_poses, is_traced
+from ..geometry._validate import drop_unused_poses
 from ..linear._dual_quaternion import unit_dual_quaternion_in_span
-from ..linear._solution import translation_scale
+from ..linear._solution import prepare_pose_pairs, translation_scale
 
 #: Fewest motions (with positive weight) a hand-eye problem needs: two with non-parallel
 #: rotation axes determine ``X``.
@@ -105,39 +104,18 @@ SINGLE_SOLVERS: dict[str, Callable] = {
 
 
 def prepare_motions(A, B, weights, check: bool) -> tuple[Array, Array, Array]:
-    """``(A, B, w)`` of one floating dtype, ``w`` ones when ``weights`` is ``None``; with
-    ``check``, concrete motions and weights are validated (``ValueError`` naming the motion):
-    rigid, finite, weights ``>= 0`` and at least :data:`MIN_MOTIONS` positive per problem."""
-    A, B = as_pose_array(A, "A"), as_pose_array(B, "B")
-    dtype = jnp.promote_types(A.dtype, B.dtype)
-    A, B = A.astype(dtype), B.astype(dtype)
-    shape = A.shape[:-2]
-    if weights is None:
-        w = jnp.ones(shape, dtype)
-    else:
-        w = jnp.asarray(weights)
-        if w.ndim == 0 or w.shape[-1] != shape[-1]:
-            raise ValueError(
-                f"weights must have one entry per motion, shape (..., {shape[-1]}); "
-                f"got shape {tuple(w.shape)}"
-            )
-        w = jnp.broadcast_to(w, shape).astype(dtype)
-    if check:
-        check_pose_pairs(A, B, min_poses=MIN_MOTIONS, used=None if weights is None else w > 0)
-        if not is_traced(w):
-            wn = np.asarray(w, np.float64)
-            bad = ~np.isfinite(wn) | (wn < 0)
-            if bad.any():
-                idx = tuple(int(i) for i in np.argwhere(bad)[0])
-                raise ValueError(f"weights{list(idx)} is {wn[idx]!r}; weights must be >= 0")
-            positive = (wn > 0).sum(axis=-1)
-            if (positive < MIN_MOTIONS).any():
-                idx = tuple(int(i) for i in np.argwhere(positive < MIN_MOTIONS)[0])
-                where = f" in problem {list(idx)}" if idx else ""
-                raise ValueError(
-                    f"only {int(positive[idx])} motions{where} have a positive weight; "
-                    f"A X = X B needs at least {MIN_MOTIONS} with non-parallel rotation axes"
-                )
+    """``(A, B, w)`` as :func:`jaxcal.linear._solution.prepare_pose_pairs` gives them for
+    motions (at least :data:`MIN_MOTIONS`, as many of positive weight), with the motions of
+    weight 0 replaced by the identity."""
+    A, B, w = prepare_pose_pairs(
+        A,
+        B,
+        check,
+        weights,
+        MIN_MOTIONS,
+        needed_for="to solve A X = X B, with non-parallel rotation axes",
+        noun="motions",
+    )
     return (*drop_unused_poses(A, B, w), w)
 
 

@@ -124,11 +124,12 @@ def _std_from_cov(cov, X, Z):
     return rot_std(3), trans_std(0, X), rot_std(9), trans_std(6, Z)
 
 
-def _unobservable(information, s):
-    """Eigen-analysis of the information matrix in normalised units."""
-    ones = jnp.ones((*s.shape, 3), information.dtype)
-    D = jnp.concatenate([s[..., None] * ones, ones, s[..., None] * ones, ones], axis=-1)
-    Hn = information * D[..., :, None] * D[..., None, :]
+def null_directions(Hn):
+    """Eigen-analysis of an information matrix ``Hn`` in normalised units (translations over
+    the data's RMS translation, rotations in radians): ``(lam, V, rel, mask, degenerate)``,
+    its ascending eigenvalues and eigenvectors (columns), the eigenvalues over the largest,
+    the coordinates that carry a large share (> 0.3) of a direction whose eigenvalue is below
+    :data:`DEGENERACY_THRESHOLD` of the largest, and whether there is such a direction."""
     lam, V = jnp.linalg.eigh(0.5 * (Hn + jnp.swapaxes(Hn, -1, -2)))
     lam_max = jnp.max(lam, axis=-1, keepdims=True)
     null = lam < DEGENERACY_THRESHOLD * lam_max
@@ -136,7 +137,15 @@ def _unobservable(information, s):
     share = jnp.abs(V) * null[..., None, :].astype(V.dtype)
     mask = jnp.max(share, axis=-1) > 0.3
     rel = lam / jnp.where(lam_max > 0, lam_max, 1.0)
-    return rel, mask, jnp.any(null, axis=-1)
+    return lam, V, rel, mask, jnp.any(null, axis=-1)
+
+
+def _unobservable(information, s):
+    """:func:`null_directions` of the 12 x 12 information matrix in normalised units."""
+    ones = jnp.ones((*s.shape, 3), information.dtype)
+    D = jnp.concatenate([s[..., None] * ones, ones, s[..., None] * ones, ones], axis=-1)
+    _, _, rel, mask, degenerate = null_directions(information * D[..., :, None] * D[..., None, :])
+    return rel, mask, degenerate
 
 
 def _combine_status(result, degenerate, pstatus, poor):

@@ -85,7 +85,15 @@ def check_poses(T, name: str = "A", atol: float = RIGID_TOLERANCE, used=None) ->
         )
 
 
-def check_pose_pairs(A, B, atol: float = RIGID_TOLERANCE, min_poses: int = 3, used=None) -> None:
+def check_pose_pairs(
+    A,
+    B,
+    atol: float = RIGID_TOLERANCE,
+    min_poses: int = 3,
+    used=None,
+    needed_for: str = "to solve A_i X = Z B_i",
+    noun: str = "pose pairs",
+) -> None:
     """Validate the pose pairs of ``A_i X = Z B_i``; raise ``ValueError`` naming the problem.
 
     Checks that ``A`` and ``B`` have the shape ``(..., n, 4, 4)``, the same shape, and
@@ -102,6 +110,8 @@ def check_pose_pairs(A, B, atol: float = RIGID_TOLERANCE, min_poses: int = 3, us
     - ``min_poses``: fewest pose pairs accepted.
     - ``used``: optional booleans ``(..., n)``; only the poses it marks are checked (the
       others have weight 0 and may hold anything).
+    - ``needed_for``, ``noun``: the wording of the too-few message (``"at least 3 pose pairs
+      are needed to solve A_i X = Z B_i"``).
 
     **Returns:** ``None``; raises ``ValueError`` naming the first bad pose, e.g.
     ``"A[2] (pose 2) contains non-finite values (nan or inf)"``.
@@ -118,19 +128,25 @@ def check_pose_pairs(A, B, atol: float = RIGID_TOLERANCE, min_poses: int = 3, us
             f"A and B must have the same batch shape: got {tuple(A.shape)} and {tuple(B.shape)}"
         )
     if A.shape[-3] < min_poses:
-        raise ValueError(
-            f"at least {min_poses} pose pairs are needed to solve A_i X = Z B_i, got {A.shape[-3]}"
-        )
+        raise ValueError(f"at least {min_poses} {noun} are needed {needed_for}, got {A.shape[-3]}")
     check_poses(A, "A", atol, used)
     check_poses(B, "B", atol, used)
 
 
-def as_pose_weights(weights, A: Array, check: bool = True) -> Array:
+def as_pose_weights(
+    weights,
+    A: Array,
+    check: bool = True,
+    min_positive: int = 3,
+    needed_for: str = "to solve A_i X = Z B_i",
+    noun: str = "poses",
+) -> Array:
     """Per-pose weights of shape ``A.shape[:-2]`` (``(..., n)``), ones when ``weights`` is None.
 
     Weights are relative (scaling them all changes no estimate); a weight of 0 drops the
     pose from the fit. Outside ``jit`` (with ``check``) a ``ValueError`` names the first
-    weight that is negative or non-finite and any problem with fewer than 3 positive weights.
+    weight that is negative or non-finite and any problem with fewer than ``min_positive``
+    positive weights (the message counts ``noun`` and says they are ``needed_for``).
     """
     shape = A.shape[:-2]
     if weights is None:
@@ -156,12 +172,12 @@ def as_pose_weights(weights, A: Array, check: bool = True) -> Array:
                 f"{_where('weights', idx)} is {wn[idx]!r}; pose weights must be finite and >= 0"
             )
         positive = (wn > 0).sum(axis=-1)
-        if (positive < 3).any():
-            idx = tuple(int(i) for i in np.argwhere(positive < 3)[0])
+        if (positive < min_positive).any():
+            idx = tuple(int(i) for i in np.argwhere(positive < min_positive)[0])
             where = f" of problem {idx}" if idx else ""
             raise ValueError(
-                f"only {int(positive[idx])} poses{where} have a positive weight; "
-                "at least 3 are needed to solve A_i X = Z B_i"
+                f"only {int(positive[idx])} {noun}{where} have a positive weight; "
+                f"at least {min_positive} are needed {needed_for}"
             )
     return w
 

@@ -22,9 +22,14 @@ class LinearSolution(eqx.Module):
         yield self.Z
 
 
-def prepare_pose_pairs(A, B, check: bool, weights=None) -> tuple[Array, Array, Array]:
+def prepare_pose_pairs(
+    A, B, check: bool, weights=None, min_poses: int = 3, **weight_message
+) -> tuple[Array, Array, Array]:
     """``(A, B, w)``: arrays of one floating dtype and the pose weights (ones if ``None``);
-    validated (raising ``ValueError``) when ``check``. Poses of weight 0 are not checked
+    validated (raising ``ValueError``) when ``check``, with at least ``min_poses`` poses and
+    as many positive weights (``weight_message``: ``needed_for`` and ``noun``, the wording of
+    the too-few messages of :func:`jaxcal.check_pose_pairs` and
+    :func:`jaxcal.geometry._validate.as_pose_weights`). Poses of weight 0 are not checked
     (they may hold anything, e.g. nan for a missing detection)."""
     A = as_pose_array(A, "A")
     B = as_pose_array(B, "B")
@@ -33,9 +38,10 @@ def prepare_pose_pairs(A, B, check: bool, weights=None) -> tuple[Array, Array, A
         raise ValueError(f"A and B must have the same shape, got {A.shape} and {B.shape}")
     dtype = jnp.promote_types(A.dtype, B.dtype)
     A, B = A.astype(dtype), B.astype(dtype)
-    w = as_pose_weights(weights, A, check)
+    w = as_pose_weights(weights, A, check, min_poses, **weight_message)
     if check:
-        check_pose_pairs(A, B, used=None if weights is None else w > 0)
+        used = None if weights is None else w > 0
+        check_pose_pairs(A, B, min_poses=min_poses, used=used, **weight_message)
     return A, B, w
 
 
